@@ -1,0 +1,193 @@
+"""The bridge: SceneDesc + frame -> Scene (arrays) + Features (static)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .description import SceneDesc, TransformDesc
+from .errors import SceneError
+from .scene import Camera, Emitters, Features, Materials, Scene, Shapes
+
+_CUBE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+                         dtype=np.float64)
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    c, s = math.cos(a), math.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    m = np.eye(3)
+    m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
+    return m
+
+
+def object_to_world(t: TransformDesc) -> np.ndarray:
+    """The (3,4) affine ``T * Rx * Ry * Rz * S`` of the format, in float64."""
+    lin = _rot(0, t.rotat[0]) @ _rot(1, t.rotat[1]) @ _rot(2, t.rotat[2]) @ np.diag(t.scale)
+    return np.concatenate([lin, np.asarray(t.trans, np.float64)[:, None]], axis=1)
+
+
+def _invert(m: np.ndarray) -> np.ndarray:
+    inv = np.linalg.inv(m[:, :3])
+    return np.concatenate([inv, -inv @ m[:, 3:]], axis=1)
+
+
+def _cube_face_areas(lin: np.ndarray) -> np.ndarray:
+    """World areas of the six unit faces: |det L| * |L^-T n|."""
+    nm = np.linalg.inv(lin).T
+    return abs(np.linalg.det(lin)) * np.linalg.norm(_CUBE_NORMALS @ nm.T, axis=1)
+
+
+def _sphere_area(lin: np.ndarray) -> float:
+    """Surface area of the image of the radius-0.5 sphere (ellipsoid, Knud Thomsen's formula
+    is not exact; use the exact value for uniform scale and quadrature otherwise)."""
+    sv = np.linalg.svd(lin, compute_uv=False) * 0.5
+    if np.allclose(sv, sv[0], rtol=1e-6):
+        return 4 * math.pi * sv[0] ** 2
+    # Quadrature of |det L| |L^-T n| over the unit-sphere directions (exact in the limit).
+    n_th, n_ph = 256, 512
+    th = (np.arange(n_th) + 0.5) * math.pi / n_th
+    ph = (np.arange(n_ph) + 0.5) * 2 * math.pi / n_ph
+    th, ph = np.meshgrid(th, ph, indexing="ij")
+    n = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+    nm = np.linalg.inv(lin).T
+    j = abs(np.linalg.det(lin)) * np.linalg.norm(n @ nm.T, axis=-1)
+    return float(np.sum(j * np.sin(th)) * (math.pi / n_th) * (2 * math.pi / n_ph) * 0.25)
+
+
+def _luminance(rgb) -> float:
+    return 0.2126 * rgb[0] + 0.7152 * rgb[1] + 0.0722 * rgb[2]
+
+
+def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
+    """Build frame ``frame`` of ``desc`` into a :class:`Scene` pytree.
+
+    Args:
+      desc: a validated (or validatable) scene description.
+      frame: which frame; objects and the camera with fewer frames keep their last one.
+      dtype: float dtype of the arrays (float64 for reference checks under jax_enable_x64).
+    Returns:
+      Scene with float/int32 array leaves and static Features.
+    """
+    import jax.numpy as jnp
+
+    desc.validate()
+    if not 0 <= frame < desc.num_frames:
+        raise SceneError(f"frame {frame} does not exist; the scene has frames 0..{desc.num_frames - 1}",
+                         desc.source)
+    fdt = np.dtype(dtype)
+
+    def arr(x, dt=fdt):
+        return jnp.asarray(np.asarray(x, dtype=dt))
+
+    mats = desc.materials
+    for i, m in enumerate(mats):
+        if m.scatter == 1.0:
+            raise SceneError(f"MATERIAL {i}: SCATTER 1 (participating media) is not implemented yet",
+                             desc.source, m.line)
+    w = np.array([m.lobe_weights for m in mats], np.float64).reshape(-1, 3)
+    specex = np.array([m.specex for m in mats], np.float64)
+    materials = Materials(
+        rgb=arr([m.rgb for m in mats]), specex=arr(specex), specrgb=arr([m.specrgb for m in mats]),
+        w_diffuse=arr(w[:, 0]), w_mirror=arr(w[:, 1]), w_glass=arr(w[:, 2]),
+        ior=arr([m.ior if m.ior > 0 else 1.0 for m in mats]),
+        emission=arr([[m.emittance * c for c in m.rgb] for m in mats]),
+    )
+
+    # Transforms and emitter power per object, grouped by kind.
+    groups: dict[str, list] = {"cube": [], "sphere": []}
+    for i, o in enumerate(desc.objects):
+        if o.kind == "mesh":
+            raise SceneError(f"OBJECT {i}: meshes are not supported by this build yet",
+                             desc.source, o.line)
+        m = object_to_world(o.frame(frame))
+        lin = m[:, :3]
+        if abs(np.linalg.det(lin)) < 1e-300:
+            raise SceneError(f"OBJECT {i}: transform is singular", desc.source, o.frame(frame).line)
+        mat = mats[o.material]
+        if o.kind == "cube":
+            faces = _cube_face_areas(lin)
+            area = float(faces.sum())
+        else:
+            faces = np.zeros(6)
+            area = _sphere_area(lin)
+            sv = np.linalg.svd(lin, compute_uv=False)
+            if mat.is_emitter and not np.allclose(sv, sv[0], rtol=1e-5):
+                raise SceneError(f"OBJECT {i}: an emissive sphere must be scaled uniformly "
+                                 "(light sampling of ellipsoids is not implemented)",
+                                 desc.source, o.frame(frame).line)
+        power = mat.emittance * _luminance(mat.rgb) * area if mat.is_emitter else 0.0
+        groups[o.kind].append(dict(m=m, mat=o.material, faces=faces, area=area, power=power))
+
+    total_power = sum(g["power"] for k in groups for g in groups[k])
+    shapes = {}
+    for kind, items in groups.items():
+        if not items:
+            shapes[kind] = None
+            continue
+        ms = np.stack([g["m"] for g in items])
+        inv = np.stack([_invert(x) for x in ms])
+        shapes[kind] = Shapes(
+            to_world=arr(ms), to_object=arr(inv),
+            normal_mat=arr(np.transpose(inv[:, :, :3], (0, 2, 1))),
+            material=arr([g["mat"] for g in items], np.int32),
+            emit_pmf=arr([g["power"] / total_power if total_power > 0 else 0.0 for g in items]),
+            inv_area=arr([1.0 / g["area"] for g in items]),
+        )
+
+    emitters = None
+    emit_kinds = []
+    rows = []
+    for kind_id, kind in enumerate(("cube", "sphere")):
+        for p, g in enumerate(groups[kind]):
+            if g["power"] > 0:
+                rows.append((kind_id, p, g))
+                if kind not in emit_kinds:
+                    emit_kinds.append(kind)
+    if rows:
+        pmf = np.array([g["power"] for _, _, g in rows]) / total_power
+        cdf = np.cumsum(pmf)
+        cdf[-1] = 1.0
+        face_cdf = []
+        for _, _, g in rows:
+            fc = np.cumsum(g["faces"]) / g["faces"].sum() if g["faces"].sum() > 0 else np.ones(6)
+            fc[-1] = 1.0
+            face_cdf.append(fc)
+        emitters = Emitters(
+            kind=arr([r[0] for r in rows], np.int32), prim=arr([r[1] for r in rows], np.int32),
+            cdf=arr(cdf), face_cdf=arr(face_cdf),
+            center=arr([g["m"][:, 3] for _, _, g in rows]),
+            radius=arr([0.5 * abs(np.linalg.det(g["m"][:, :3])) ** (1 / 3) for _, _, g in rows]),
+        )
+
+    # Lobes actually used by some object's material.
+    used = {o.material for o in desc.objects}
+    lobes = set()
+    for i in used:
+        wd, wm, wg = mats[i].lobe_weights
+        if wd > 0:
+            lobes.add("diffuse")
+        if wm > 0:
+            lobes.add("mirror" if mats[i].specex == 0 else "glossy")
+        if wg > 0:
+            lobes.add("glass")
+
+    cam = desc.camera
+    cf = cam.frame(frame)
+    view = np.asarray(cf.view, np.float64)
+    fwd = view / np.linalg.norm(view)
+    right = np.cross(view, cf.up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    camera = Camera(eye=arr(cf.eye), forward=arr(fwd), right=arr(right), up=arr(up),
+                    fovy=arr(cam.fovy), focus_distance=arr(cam.focal), aperture=arr(cam.aperture),
+                    width=cam.width, height=cam.height)
+    features = Features(
+        kinds=tuple(k for k in ("cube", "sphere") if shapes[k] is not None),
+        lobes=tuple(sorted(lobes)), emitters=tuple(emit_kinds),
+        thin_lens=cam.aperture > 0 and cam.focal > 0,
+    )
+    return Scene(camera=camera, materials=materials, cubes=shapes["cube"], spheres=shapes["sphere"],
+                 emitters=emitters, features=features, depth=cam.depth)

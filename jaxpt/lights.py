@@ -1,0 +1,145 @@
+"""Next-event estimation: pick an emitter by power, sample a point on it, and the density of
+that strategy for MIS. Cubes are sampled by area (face by area, then uniformly: the affine
+map keeps a face's density uniform); uniformly scaled spheres by the solid angle of the
+visible cap. Only the emitter kinds in ``Features.emitters`` are traced."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import sampling
+from .shapes import KIND_CUBE, KIND_SPHERE
+from .vecmath import apply_affine, dot, length, normalize
+
+
+class LightSample(NamedTuple):
+    """wi: unit direction to the light point; dist: distance to it; le: emitted radiance
+    towards the shading point; pdf: solid-angle density including the emitter pick;
+    valid: the sample can contribute; kind/prim: the emitter's primitive."""
+
+    wi: jax.Array
+    dist: jax.Array
+    le: jax.Array
+    pdf: jax.Array
+    valid: jax.Array
+    kind: jax.Array
+    prim: jax.Array
+
+
+def _sphere_world(p, c, r, wi):
+    """Nearest t of the world ray (p, wi) against the sphere (c, r), clamped for tangents."""
+    oc = p - c
+    b = dot(oc, wi)
+    f = oc - b * wi
+    disc = jnp.maximum(r * r - dot(f, f), 0.0)
+    sq = jnp.sqrt(disc)
+    q = -(b + jnp.where(b >= 0, sq, -sq))
+    cc = dot(oc, oc) - r * r
+    t0 = q
+    t1 = cc / jnp.where(q == 0, 1e-30, q)
+    return jnp.maximum(jnp.minimum(t0, t1), 0.0)
+
+
+def cap_sin2(p, c, r):
+    """sin^2 of the cap half-angle of sphere (c, r) seen from p (1 inside)."""
+    d2 = dot(c - p, c - p)
+    return jnp.where(d2 > r * r, (r * r) / jnp.maximum(d2, 1e-30), 1.0)
+
+
+def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
+    """Sample an emitter point as seen from world point ``p``."""
+    em = scene.emitters
+    feats = scene.features
+    dt = p.dtype
+    e = jnp.clip(jnp.searchsorted(em.cdf, u_pick, side="right"), 0, em.cdf.shape[0] - 1)
+    pmf = em.cdf[e] - jnp.where(e > 0, em.cdf[jnp.maximum(e - 1, 0)], 0.0)
+    kind = em.kind[e]
+    prim = em.prim[e]
+    wi = jnp.zeros(3, dt)
+    dist = jnp.ones((), dt)
+    le = jnp.zeros(3, dt)
+    pdf = jnp.zeros((), dt)
+    valid = jnp.zeros((), bool)
+    mats = scene.materials
+
+    if "cube" in feats.emitters:
+        cubes = scene.cubes
+        cp = jnp.clip(prim, 0, cubes.material.shape[0] - 1)
+        f = jnp.clip(jnp.searchsorted(em.face_cdf[e], u_face, side="right"), 0, 5)
+        axis = f // 2
+        sign = jnp.where(f % 2 == 0, 0.5, -0.5)
+        ax = jnp.arange(3)
+        other = jnp.where(ax == (axis + 1) % 3, u2[0] - 0.5, u2[1] - 0.5)
+        po = jnp.where(ax == axis, sign, other)
+        x = apply_affine(cubes.to_world[cp], po)
+        n_l = normalize(cubes.normal_mat[cp] @ jnp.where(ax == axis, jnp.sign(sign), 0.0))
+        v = x - p
+        d = length(v)
+        w = v / jnp.maximum(d, 1e-30)
+        cos_l = -dot(n_l, w)
+        pdf_c = pmf * cubes.inv_area[cp] * d * d / jnp.maximum(cos_l, 1e-30)
+        le_c = mats.emission[cubes.material[cp]]
+        ok = (cos_l > 0) & (d > 0)
+        sel = kind == KIND_CUBE
+        wi, dist = jnp.where(sel, w, wi), jnp.where(sel, d, dist)
+        le, pdf = jnp.where(sel, le_c, le), jnp.where(sel, pdf_c, pdf)
+        valid = jnp.where(sel, ok, valid)
+
+    if "sphere" in feats.emitters:
+        sph = scene.spheres
+        sp = jnp.clip(prim, 0, sph.material.shape[0] - 1)
+        c = em.center[e]
+        r = em.radius[e]
+        sin2 = cap_sin2(p, c, r)
+        axis_w = normalize(c - p)
+        w = sampling.to_world(sampling.uniform_cone_from_sin2(u2, sin2), axis_w)
+        w = normalize(w)
+        t = _sphere_world(p, c, r, w)
+        pdf_s = pmf * sampling.uniform_cone_pdf_from_sin2(sin2)
+        le_s = mats.emission[sph.material[sp]]
+        ok = sin2 < 1.0
+        sel = kind == KIND_SPHERE
+        wi, dist = jnp.where(sel, w, wi), jnp.where(sel, t, dist)
+        le, pdf = jnp.where(sel, le_s, le), jnp.where(sel, pdf_s, pdf)
+        valid = jnp.where(sel, ok, valid)
+
+    valid = valid & (pdf > 0) & jnp.all(jnp.isfinite(wi))
+    return LightSample(wi=wi, dist=dist, le=le, pdf=jnp.where(valid, pdf, 0.0), valid=valid,
+                       kind=kind, prim=prim)
+
+
+def light_pdf(scene, kind, prim, o, d, t, n_hit):
+    """Solid-angle density with which NEE from ``o`` would have chosen the point the ray
+    (o, d) hit at distance ``t`` on primitive (kind, prim) with outward normal ``n_hit``."""
+    feats = scene.features
+    dt = o.dtype
+    pdf = jnp.zeros((), dt)
+    if "cube" in feats.emitters:
+        cubes = scene.cubes
+        cp = jnp.clip(prim, 0, cubes.material.shape[0] - 1)
+        cos_l = jnp.abs(dot(n_hit, d))
+        p_c = cubes.emit_pmf[cp] * cubes.inv_area[cp] * t * t / jnp.maximum(cos_l, 1e-30)
+        pdf = jnp.where(kind == KIND_CUBE, p_c, pdf)
+    if "sphere" in feats.emitters:
+        sph = scene.spheres
+        sp = jnp.clip(prim, 0, sph.material.shape[0] - 1)
+        m = sph.to_world[sp]
+        c = m[:, 3]
+        r = 0.5 * length(m[:, 0])
+        p_s = sph.emit_pmf[sp] * sampling.uniform_cone_pdf_from_sin2(cap_sin2(o, c, r))
+        pdf = jnp.where(kind == KIND_SPHERE, p_s, pdf)
+    return pdf
+
+
+def power_heuristic(pa, pb):
+    """Power-heuristic MIS weight of strategy a (densities in the same measure)."""
+    # Written as 1 / (1 + (pb/pa)^2) so that huge densities (tiny emitters) cannot overflow.
+    r = pb / jnp.where(pa > 0, pa, 1.0)
+    return jnp.where(pa > 0, 1.0 / (1.0 + r * r), 0.0)
+
+
+del math

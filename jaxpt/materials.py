@@ -1,0 +1,155 @@
+"""The contract's lobe mixture: Lambertian, mirror / normalized Phong, smooth dielectric.
+
+Single-lane kernels. Directions point away from the surface (``wo`` towards the previous
+vertex, ``wi`` towards the next); ``n`` is the outward geometric normal. Only the lobes named
+in ``Features.lobes`` are traced.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import sampling
+from .vecmath import dot, normalize, reflect
+
+INV_PI = 1.0 / math.pi
+INV_2PI = 0.5 / math.pi
+
+
+class BSDFSample(NamedTuple):
+    """wi: sampled direction; weight: f*|cos|/pdf including the lobe choice; pdf: density of
+    the continuous part at wi (for MIS; 0 for a delta event); delta: a delta lobe was chosen;
+    valid: False when the path must end (sample below the surface)."""
+
+    wi: jax.Array
+    weight: jax.Array
+    pdf: jax.Array
+    delta: jax.Array
+    valid: jax.Array
+
+
+def fresnel_dielectric(cos_i, eta):
+    """Unpolarized Fresnel reflectance for cos_i >= 0 and relative IOR eta = n_t / n_i.
+
+    Returns (F, cos_t); F = 1 under total internal reflection."""
+    sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
+    tir = sin2_t >= 1.0
+    cos_t = jnp.sqrt(jnp.maximum(1.0 - sin2_t, 0.0))
+    rs = (cos_i - eta * cos_t) / jnp.maximum(cos_i + eta * cos_t, 1e-30)
+    rp = (eta * cos_i - cos_t) / jnp.maximum(eta * cos_i + cos_t, 1e-30)
+    f = 0.5 * (rs * rs + rp * rp)
+    return jnp.where(tir, 1.0, jnp.clip(f, 0.0, 1.0)), cos_t
+
+
+def _phong_cos_pow(cos_a, e):
+    """cos^e for cos in (0, 1], 0 elsewhere; stable for e in [1e-3, 1e6]."""
+    c = jnp.clip(cos_a, 1e-30, 1.0)
+    return jnp.where(cos_a > 0, jnp.exp(e * jnp.log(c)), 0.0)
+
+
+def _continuous_weights(features, mats, mid):
+    """(w_diffuse, w_glossy) of the non-delta part of material ``mid``."""
+    zero = jnp.zeros((), mats.w_diffuse.dtype)
+    w_d = mats.w_diffuse[mid] if "diffuse" in features.lobes else zero
+    if "glossy" in features.lobes:
+        w_g = jnp.where(mats.specex[mid] > 0, mats.w_mirror[mid], 0.0)
+    else:
+        w_g = zero
+    return w_d, w_g
+
+
+def eval_bsdf(features, mats, mid, wo, wi, n):
+    """Non-delta part of the BSDF times |cos| at wi, and its sampling density.
+
+    Returns (f_cos (3,), pdf)."""
+    w_d, w_g = _continuous_weights(features, mats, mid)
+    nf = jnp.where(dot(wo, n) >= 0, n, -n)
+    cos_i = dot(wi, nf)
+    above = cos_i > 0
+    f = jnp.zeros(3, wi.dtype)
+    pdf = jnp.zeros((), wi.dtype)
+    if "diffuse" in features.lobes:
+        f = f + w_d * mats.rgb[mid] * INV_PI
+        pdf = pdf + w_d * jnp.maximum(cos_i, 0.0) * INV_PI
+    if "glossy" in features.lobes:
+        e = mats.specex[mid]
+        lobe = _phong_cos_pow(dot(wi, reflect(-wo, nf)), e)
+        f = f + w_g * mats.specrgb[mid] * (e + 2.0) * INV_2PI * lobe
+        pdf = pdf + w_g * (e + 1.0) * INV_2PI * lobe
+    f_cos = jnp.where(above, f * cos_i, 0.0)
+    return f_cos, jnp.where(above, pdf, 0.0)
+
+
+def has_continuous(features, mats, mid):
+    """Whether material ``mid`` has a non-delta lobe (where NEE can contribute)."""
+    w_d, w_g = _continuous_weights(features, mats, mid)
+    return (w_d + w_g) > 0
+
+
+def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel) -> BSDFSample:
+    """Pick a lobe by its weight, then sample it.
+
+    Args:
+      mid: material id; wo: unit direction to the previous vertex; n: outward normal.
+      u_lobe, u_fresnel: uniforms; u_dir: (2,) uniforms.
+    """
+    dt = wo.dtype
+    nf = jnp.where(dot(wo, n) >= 0, n, -n)
+    w_d = mats.w_diffuse[mid]
+    w_m = mats.w_mirror[mid]
+    # Defaults (a lobe the scene lacks is never picked: its weight is 0 everywhere).
+    wi, weight = nf, jnp.zeros(3, dt)
+    pdf, delta, valid = jnp.zeros((), dt), jnp.zeros((), bool), jnp.zeros((), bool)
+    cont = ("diffuse" in features.lobes) or ("glossy" in features.lobes)
+
+    u = u_lobe * (w_d + w_m + mats.w_glass[mid])  # weights sum to 1 up to rounding
+    pick_reflect = (u >= w_d) & (u < w_d + w_m)
+    pick_glass = u >= w_d + w_m
+    is_glossy = mats.specex[mid] > 0
+
+    if cont:
+        # Continuous lobes: sample the chosen one, weight by the whole mixture.
+        wi_c = nf
+        if "diffuse" in features.lobes:
+            wi_c = sampling.to_world(sampling.cosine_hemisphere(u_dir), nf)
+        if "glossy" in features.lobes:
+            r = reflect(-wo, nf)
+            wi_g = sampling.to_world(sampling.phong_lobe(u_dir, mats.specex[mid]), r)
+            wi_c = jnp.where(pick_reflect & is_glossy, wi_g, wi_c)
+        wi_c = normalize(wi_c)
+        f_cos, p = eval_bsdf(features, mats, mid, wo, wi_c, n)
+        ok = p > 0
+        w_c = jnp.where(ok, f_cos / jnp.where(ok, p, 1.0), 0.0)
+        take = ~pick_glass & ~(pick_reflect & ~is_glossy)
+        wi = jnp.where(take, wi_c, wi)
+        weight = jnp.where(take, w_c, weight)
+        pdf = jnp.where(take, p, pdf)
+        valid = jnp.where(take, ok, valid)
+
+    if "mirror" in features.lobes:
+        take = pick_reflect & ~is_glossy
+        wi = jnp.where(take, reflect(-wo, nf), wi)
+        weight = jnp.where(take, mats.specrgb[mid], weight)
+        delta = delta | take
+        valid = valid | take
+
+    if "glass" in features.lobes:
+        entering = dot(wo, n) >= 0
+        ior = mats.ior[mid]
+        eta = jnp.where(entering, ior, 1.0 / ior)  # n_t / n_i
+        cos_i = jnp.abs(dot(wo, nf))
+        fr, cos_t = fresnel_dielectric(cos_i, eta)
+        refl = u_fresnel < fr
+        wt = -wo / eta + (cos_i / eta - cos_t) * nf
+        w_glass = jnp.where(refl, reflect(-wo, nf), normalize(wt))
+        # Radiance is scaled by (n_i / n_t)^2 across a refraction.
+        scale = jnp.where(refl, 1.0, 1.0 / (eta * eta))
+        wi = jnp.where(pick_glass, w_glass, wi)
+        weight = jnp.where(pick_glass, mats.specrgb[mid] * scale, weight)
+        delta = delta | pick_glass
+        valid = valid | pick_glass
+    return BSDFSample(wi=wi, weight=weight, pdf=pdf, delta=delta, valid=valid)

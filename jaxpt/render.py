@@ -1,0 +1,186 @@
+"""The public rendering entry points: ``render`` and the progressive ``RenderSession``.
+
+One jitted function traces a pass (``wavefront.run_pass``) and resolves it into the running
+sum; a pass holds ``spp_per_pass`` samples per film cell. Passes are accumulated in order,
+so the image depends on (scene, seed, spp, spp_per_pass) only, never on the pool size.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import sampling
+from .film import FilmLayout, check_filter, resolve
+from .scene import Scene
+from .wavefront import VARIANTS, PassConfig, _keys, jitter_of, run_pass
+
+
+def device_kind() -> str:
+    """'cpu' or the accelerator's name."""
+    d = jax.devices()[0]
+    return "cpu" if d.platform == "cpu" else getattr(d, "device_kind", d.platform)
+
+
+def default_pool_size() -> int:
+    """Lanes in the path pool: ~64k on a CPU (fits the caches), 1M on an accelerator."""
+    return 1 << 16 if jax.devices()[0].platform == "cpu" else 1 << 20
+
+
+def default_spp_per_pass(n_cells: int, spp: int) -> int:
+    """Samples per cell per pass: enough that a pass is several pools long."""
+    target = 4 * default_pool_size()
+    return int(max(1, min(spp, 256, math.ceil(target / n_cells))))
+
+
+def seed_from_key(key) -> int:
+    """A uint32 seed from an int or a JAX PRNG key."""
+    if isinstance(key, (int, np.integer)):
+        return int(key) & 0xFFFFFFFF
+    data = np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+                      else key).astype(np.uint64).ravel()
+    h = 0x811C9DC5
+    for w in data:
+        h = ((h ^ int(w)) * 0x01000193) & 0xFFFFFFFF
+    return h
+
+
+@partial(jax.jit, static_argnames=("cfg",), donate_argnums=(1,))
+def _pass_step(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
+    buf, nonfinite, segments = run_pass(scene, cfg, seed, pass_index, k_valid)
+    lay = cfg.layout
+    sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
+    cell, s = _keys(cfg, sid, pass_index)
+    jit = jax.vmap(lambda c, ss: jitter_of(jnp.asarray(seed, jnp.uint32), c, ss))(cell, s)
+    jit = jit.astype(buf.dtype).reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
+    return total + resolve(lay, buf, jit, k_valid), nonfinite, segments
+
+
+@dataclass
+class PassInfo:
+    """What one pass did: samples per pixel so far, samples dropped, seconds of the pass."""
+
+    spp_done: int
+    nonfinite: int
+    seconds: float
+
+
+class RenderSession:
+    """A progressive render: compile once, then run passes; the image is available after each.
+
+    Args:
+      scene: a built :class:`Scene` (one frame).
+      spp: samples per pixel in all.
+      key: int seed or JAX PRNG key.
+      depth: longest path in segments (default: the scene's DEPTH).
+      filter: 'box' (the seed's), 'tent' or 'gaussian'.
+      nee: next-event estimation with MIS (False: plain path tracing).
+      pool_size: lanes in the path pool (default per device).
+      variant: 'regen' (path regeneration, default) or 'mask' (refill only when all are done).
+      spp_per_pass: samples per cell per pass (default from the image size).
+    """
+
+    def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
+                 nee: bool = True, pool_size: int | None = None, variant: str = "regen",
+                 spp_per_pass: int | None = None):
+        if spp < 1:
+            raise ValueError(f"spp must be >= 1, got {spp}")
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+        cam = scene.camera
+        layout = FilmLayout(cam.width, cam.height, check_filter(filter))
+        k = spp_per_pass or default_spp_per_pass(layout.n_cells, spp)
+        pool = int(pool_size or default_pool_size())
+        pool = max(1, min(pool, k * layout.n_cells))
+        depth = scene.depth if depth is None else int(depth)
+        if depth < 0:
+            raise ValueError(f"depth must be >= 0, got {depth}")
+        self.scene = scene
+        self.spp = int(spp)
+        self.seed = seed_from_key(key)
+        self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
+                              variant=variant)
+        self.spp_done = 0
+        self.nonfinite_samples = 0
+        self.segments = 0
+        self.render_seconds = 0.0
+        self.compile_seconds = None
+        self._pass_index = 0
+        self._total = jnp.zeros((cam.height, cam.width, 3), scene.camera.eye.dtype)
+        self._compiled = None
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        f = set(self.scene.features.names())
+        if self.cfg.nee and self.scene.emitters is not None:
+            f.add("nee")
+        f.add(f"filter:{self.cfg.layout.filter}")
+        return tuple(sorted(f))
+
+    @property
+    def done(self) -> bool:
+        return self.spp_done >= self.spp
+
+    def _args(self, k_valid):
+        return (self.scene, self._total, np.uint32(self.seed), np.int32(self._pass_index),
+                np.int32(k_valid))
+
+    def compile(self) -> float:
+        """Compile the pass program (once); returns the seconds it took."""
+        if self._compiled is None:
+            t0 = time.perf_counter()
+            self._compiled = _pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile()
+            self.compile_seconds = time.perf_counter() - t0
+        return self.compile_seconds
+
+    def step(self) -> PassInfo:
+        """Run the next pass (blocking until it is done)."""
+        if self.done:
+            raise RuntimeError("all samples are done")
+        self.compile()
+        k_valid = min(self.cfg.k, self.spp - self.spp_done)
+        t0 = time.perf_counter()
+        total, nonfinite, segments = self._compiled(*self._args(k_valid))
+        total.block_until_ready()
+        dt = time.perf_counter() - t0
+        self._total = total
+        self._pass_index += 1
+        self.spp_done += k_valid
+        nf = int(nonfinite)
+        self.nonfinite_samples += nf
+        self.segments += int(segments)
+        self.render_seconds += dt
+        return PassInfo(self.spp_done, nf, dt)
+
+    def passes(self):
+        """Iterate over the remaining passes."""
+        while not self.done:
+            yield self.step()
+
+    def image(self) -> np.ndarray:
+        """The current estimate, (H, W, 3) float32 linear radiance (zeros before any pass)."""
+        if self.spp_done == 0:
+            return np.zeros(self._total.shape, np.float32)
+        return np.asarray(self._total / self.spp_done, np.float32)
+
+
+def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
+           pool_size: int | None = None, nee: bool = True, variant: str = "regen",
+           spp_per_pass: int | None = None) -> np.ndarray:
+    """Render one built frame. Returns (H, W, 3) float32 linear radiance.
+
+    See :class:`RenderSession` for the arguments."""
+    s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
+                      pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass)
+    for _ in s.passes():
+        pass
+    return s.image()
+
+
+del sampling

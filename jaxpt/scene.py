@@ -1,0 +1,126 @@
+"""Device-side scene types: pytrees of arrays plus a static, hashable ``Features``.
+
+``build.build_scene`` is the only producer. Array fields are leaves (traced, differentiable,
+shared across frames); fields marked ``static`` are hashed into the compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import jax
+
+
+def static_field(**kw):
+    return field(metadata={"static": True}, **kw)
+
+
+def pytree_dataclass(cls):
+    """Frozen dataclass registered as a pytree; fields with ``static`` metadata are aux data."""
+    cls = dataclass(frozen=True)(cls)
+    fields = dataclasses.fields(cls)
+    meta = [f.name for f in fields if f.metadata.get("static")]
+    data = [f.name for f in fields if not f.metadata.get("static")]
+    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+
+@dataclass(frozen=True)
+class Features:
+    """What a scene uses; kernels branch on this in Python, so absent parts are never traced.
+
+    kinds: primitive kinds present ("cube", "sphere"). lobes: material lobes present
+    ("diffuse", "mirror", "glossy", "glass"). emitters: emitter kinds ("cube", "sphere").
+    thin_lens: APERTURE > 0 and FOCAL > 0.
+    """
+
+    kinds: tuple[str, ...] = ()
+    lobes: tuple[str, ...] = ()
+    emitters: tuple[str, ...] = ()
+    thin_lens: bool = False
+
+    def names(self) -> tuple[str, ...]:
+        out = [f"shape:{k}" for k in self.kinds] + [f"lobe:{lobe}" for lobe in self.lobes]
+        out += [f"emitter:{e}" for e in self.emitters]
+        if self.thin_lens:
+            out.append("thin_lens")
+        return tuple(sorted(out))
+
+
+@pytree_dataclass
+class Camera:
+    """Derived camera. Vectors (3,); fovy in degrees, focus_distance and aperture scalars."""
+
+    eye: jax.Array
+    forward: jax.Array
+    right: jax.Array
+    up: jax.Array
+    fovy: jax.Array
+    focus_distance: jax.Array
+    aperture: jax.Array
+    width: int = static_field()
+    height: int = static_field()
+
+
+@pytree_dataclass
+class Shapes:
+    """Transformed unit primitives of one kind (structure of arrays, N of them).
+
+    to_world (N,3,4) object-to-world affine [L | T]; to_object (N,3,4) its inverse;
+    normal_mat (N,3,3) inverse transpose of L; material (N,) int32;
+    emit_pmf (N,) probability that light sampling picks this primitive (0: not an emitter);
+    inv_area (N,) 1 / world surface area.
+    """
+
+    to_world: jax.Array
+    to_object: jax.Array
+    normal_mat: jax.Array
+    material: jax.Array
+    emit_pmf: jax.Array
+    inv_area: jax.Array
+
+
+@pytree_dataclass
+class Materials:
+    """Per-material arrays (M of them): rgb (M,3), specex (M,), specrgb (M,3),
+    w_diffuse / w_mirror / w_glass (M,) lobe weights, ior (M,), emission (M,3) = EMITTANCE*RGB."""
+
+    rgb: jax.Array
+    specex: jax.Array
+    specrgb: jax.Array
+    w_diffuse: jax.Array
+    w_mirror: jax.Array
+    w_glass: jax.Array
+    ior: jax.Array
+    emission: jax.Array
+
+
+@pytree_dataclass
+class Emitters:
+    """Light-sampling table over all emissive primitives (E of them), cube ones first.
+
+    kind (E,) int32 (0 cube, 1 sphere); prim (E,) index into that kind's Shapes;
+    cdf (E,) cumulative pick probabilities (by power); face_cdf (E,6) cumulative face-area
+    probabilities (cubes; unused for spheres); center (E,3), radius (E,) (spheres).
+    """
+
+    kind: jax.Array
+    prim: jax.Array
+    cdf: jax.Array
+    face_cdf: jax.Array
+    center: jax.Array
+    radius: jax.Array
+
+
+@pytree_dataclass
+class Scene:
+    """One built frame: what the kernels see. ``cubes``/``spheres``/``emitters`` are None
+    when absent; ``depth`` is the default DEPTH of the file (static)."""
+
+    camera: Camera
+    materials: Materials
+    cubes: Shapes | None
+    spheres: Shapes | None
+    emitters: Emitters | None
+    features: Features = static_field()
+    depth: int = static_field(default=8)

@@ -1,0 +1,143 @@
+"""Ray intersection with transformed unit primitives, nearest hit, robust spawn offsets.
+
+Single-ray kernels (one ray against one primitive, in object space) are vmapped over the
+primitives of each kind present; absent kinds are never traced. Rays are ``(o, d)`` with
+``d`` unit length in world space; a primitive's object-space ray has direction ``L^-1 d``
+(not unit), so ``t`` is the world distance.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .vecmath import apply_affine, apply_linear, dot, normalize, safe_div
+
+KIND_CUBE, KIND_SPHERE = 0, 1
+_GAMMA_SCALE = 32.0  # error-bound multiplier: float32 eps times a safety factor
+
+
+class Hit(NamedTuple):
+    """Nearest-hit record of one ray. kind -1 means a miss (t = inf)."""
+
+    t: jax.Array
+    kind: jax.Array
+    prim: jax.Array
+
+
+def ray_sphere(o, d, tmin):
+    """Nearest t > tmin of the object-space ray against the radius-0.5 sphere (inf if none)."""
+    a = dot(d, d)
+    b = dot(o, d)
+    # Discriminant in the numerically stable form of Hearn & Baker (Ray Tracing Gems ch. 7).
+    f = o - (b / a) * d
+    disc = 0.25 - dot(f, f)
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0) * a)
+    q = -(b + jnp.where(b >= 0, sq, -sq))
+    c = dot(o, o) - 0.25
+    t0 = q / a
+    t1 = safe_div(c, q)
+    lo, hi = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+    t = jnp.where(lo > tmin, lo, jnp.where(hi > tmin, hi, jnp.inf))
+    return jnp.where(disc >= 0, t, jnp.inf)
+
+
+def ray_cube(o, d, tmin):
+    """Nearest t > tmin against the unit cube [-0.5, 0.5]^3 (slab test; inf if none)."""
+    inv = 1.0 / d  # +-inf for zero components: handled below without 0*inf
+    t_a = (-0.5 - o) * inv
+    t_b = (0.5 - o) * inv
+    # A zero component with the origin between the slabs spans all t; outside, no hit.
+    inside_slab = jnp.abs(o) <= 0.5
+    t_a = jnp.where(d == 0, jnp.where(inside_slab, -jnp.inf, jnp.inf), t_a)
+    t_b = jnp.where(d == 0, jnp.where(inside_slab, jnp.inf, -jnp.inf), t_b)
+    t_near = jnp.max(jnp.minimum(t_a, t_b))
+    t_far = jnp.min(jnp.maximum(t_a, t_b))
+    t = jnp.where(t_near > tmin, t_near, jnp.where(t_far > tmin, t_far, jnp.inf))
+    return jnp.where(t_near <= t_far, t, jnp.inf)
+
+
+def _object_ray(shapes: "Shapes", o, d):  # noqa: F821
+    to_obj = shapes.to_object
+    return jax.vmap(lambda m: (apply_affine(m, o), apply_linear(m, d)))(to_obj)
+
+
+def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
+    """t of one world ray against every primitive of one kind: (N,)."""
+    oo, dd = _object_ray(shapes, o, d)
+    fn = ray_cube if kind == KIND_CUBE else ray_sphere
+    return jax.vmap(fn, in_axes=(0, 0, None))(oo, dd, tmin)
+
+
+def nearest_hit(scene, o, d, tmin=0.0) -> Hit:
+    """Nearest hit of one world ray over every primitive kind the scene has."""
+    ts, kinds, prims = [], [], []
+    for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
+        if shapes is None:
+            continue
+        t = intersect_kind(shapes, kind, o, d, tmin)
+        ts.append(t)
+        kinds.append(jnp.full(t.shape, kind, jnp.int32))
+        prims.append(jnp.arange(t.shape[0], dtype=jnp.int32))
+    t_all = jnp.concatenate(ts)
+    i = jnp.argmin(t_all)
+    t = t_all[i]
+    miss = ~jnp.isfinite(t)
+    return Hit(t=t, kind=jnp.where(miss, -1, jnp.concatenate(kinds)[i]),
+               prim=jnp.where(miss, -1, jnp.concatenate(prims)[i]))
+
+
+class SurfacePoint(NamedTuple):
+    """Where a ray hit: world point, outward unit geometric normal, error bound (>= 0, world
+    units) for spawning, material id."""
+
+    p: jax.Array
+    n: jax.Array
+    err: jax.Array
+    material: jax.Array
+
+
+def _surface_of_kind(shapes, kind, prim, o, d, t):
+    m_obj = shapes.to_object[prim]
+    m_world = shapes.to_world[prim]
+    po = apply_affine(m_obj, o) + t * apply_linear(m_obj, d)
+    if kind == KIND_SPHERE:
+        # Re-project onto the surface: the object-space point is then exact to a few ulps.
+        po = po * (0.5 / jnp.maximum(jnp.sqrt(dot(po, po)), 1e-30))
+        n_obj = po
+    else:
+        ax = jnp.argmax(jnp.abs(po))
+        onehot = jnp.arange(3) == ax
+        po = jnp.where(onehot, jnp.where(po[ax] >= 0, 0.5, -0.5), jnp.clip(po, -0.5, 0.5))
+        n_obj = jnp.where(onehot, jnp.sign(po), 0.0)
+    p = apply_affine(m_world, po)
+    n = normalize(shapes.normal_mat[prim] @ n_obj)
+    # Forward error bound of the affine map (pbrt-v4 Transform::ApplyPoint error).
+    eps = jnp.asarray(jnp.finfo(p.dtype).eps, p.dtype) * _GAMMA_SCALE
+    err = eps * (jnp.abs(m_world[:, :3]) @ jnp.abs(po) + jnp.abs(m_world[:, 3]))
+    return SurfacePoint(p=p, n=n, err=err, material=shapes.material[prim])
+
+
+def surface_point(scene, hit: Hit, o, d) -> SurfacePoint:
+    """Surface data at a hit (garbage but finite for a miss; callers mask)."""
+    outs = []
+    for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
+        if shapes is None:
+            continue
+        prim = jnp.clip(hit.prim, 0, shapes.material.shape[0] - 1)
+        t = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
+        outs.append((kind, _surface_of_kind(shapes, kind, prim, o, d, t)))
+    sp = outs[0][1]
+    for kind, other in outs[1:]:
+        sel = hit.kind == kind
+        sp = jax.tree_util.tree_map(lambda a, b: jnp.where(sel, b, a), sp, other)
+    return sp
+
+
+def offset_origin(p, n, err, w):
+    """Spawn point for direction ``w`` from a surface point: pushed along the normal, to
+    ``w``'s side, by the error bound projected on the normal (scale-invariant, no epsilon)."""
+    off = dot(jnp.abs(n), err) * n
+    return p + jnp.where(dot(w, n) >= 0, off, -off)

@@ -1,0 +1,44 @@
+"""Small vector helpers for single-lane kernels (vectors are (3,) arrays)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+def length(v):
+    return jnp.sqrt(dot(v, v))
+
+
+def normalize(v):
+    """Unit vector; a zero vector stays zero (no NaN, and a finite gradient)."""
+    n2 = dot(v, v)
+    safe = jnp.where(n2 > 0, n2, 1.0)
+    return jnp.where(n2 > 0, v / jnp.sqrt(safe), 0.0)
+
+
+def reflect(d, n):
+    """Mirror direction of an incoming direction ``d`` about the normal ``n``."""
+    return d - 2.0 * dot(d, n) * n
+
+
+def apply_affine(m, p):
+    """(3,4) affine times point."""
+    return m[:, :3] @ p + m[:, 3]
+
+
+def apply_linear(m, v):
+    return m[:, :3] @ v
+
+
+def safe_div(a, b):
+    """a / b with b == 0 giving a large finite value of a's sign, not inf/NaN."""
+    tiny = jnp.asarray(1e-30, b.dtype)
+    return a / jnp.where(jnp.abs(b) < tiny, jnp.where(b < 0, -tiny, tiny), b)
+
+
+def max3(v):
+    return jnp.max(v, axis=-1)

@@ -1,0 +1,213 @@
+"""The integrator: one ``lax.while_loop`` over a fixed-size pool of paths.
+
+Each iteration runs the wavefront stages of pbrt-v4 over every lane of the pool: hand fresh
+camera samples to dead lanes (path regeneration through an exclusive prefix sum over a
+global sample counter), intersect, add emission (MIS-weighted), next-event estimation with a
+shadow ray, sample the BSDF, Russian roulette, and write finished paths into the pass buffer.
+Random numbers are keyed by (cell, sample index, bounce, purpose), never by lane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import sampling
+from .camera import generate_ray
+from .film import FilmLayout, film_point
+from .lights import light_pdf, power_heuristic, sample_light
+from .materials import eval_bsdf, has_continuous, sample_bsdf
+from .shapes import nearest_hit, offset_origin, surface_point
+from .vecmath import dot
+
+VARIANTS = ("regen", "mask")
+
+# Random-number purposes (the last word of the key).
+P_JITTER, P_LENS, P_LOBE, P_DIR, P_FRESNEL, P_PICK, P_FACE, P_LIGHT, P_RR = range(9)
+
+
+@dataclass(frozen=True)
+class PassConfig:
+    """Static configuration of one compiled pass."""
+
+    layout: FilmLayout
+    k: int  # samples per cell per pass (buffer slots)
+    depth: int  # longest path in segments
+    nee: bool
+    pool: int
+    variant: str = "regen"
+    rr_start: int = 3  # Russian roulette from this many segments on
+
+
+class PoolState(NamedTuple):
+    """Loop state: one entry per lane unless noted."""
+
+    next_id: jax.Array  # () next sample id of the pass to hand out
+    sid: jax.Array  # (P,) sample id in the pass, -1 when the lane is free
+    o: jax.Array  # (P,3) ray origin
+    d: jax.Array  # (P,3) unit ray direction
+    beta: jax.Array  # (P,3) path throughput
+    L: jax.Array  # (P,3) radiance gathered so far
+    bounce: jax.Array  # (P,) segments traced
+    pdf_prev: jax.Array  # (P,) solid-angle density of the last BSDF sample (MIS)
+    delta_prev: jax.Array  # (P,) last event was a delta lobe or the camera
+    buffer: jax.Array  # (k*n_cells, 3) radiance of finished samples
+    nonfinite: jax.Array  # () samples dropped by the film guard
+    segments: jax.Array  # () path segments traced (for statistics)
+
+
+def _keys(cfg: PassConfig, sid, pass_index):
+    """(cell, global sample index) of a pass sample id."""
+    n_cells = cfg.layout.n_cells
+    j = sid // n_cells
+    cell = sid % n_cells
+    return cell, pass_index * cfg.k + j
+
+
+def jitter_of(seed, cell, s):
+    return sampling.rand(seed, cell, s, 0, P_JITTER, 2)
+
+
+def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
+    """Camera ray of one pass sample."""
+    cell, s = _keys(cfg, sid, pass_index)
+    dt = scene.camera.eye.dtype
+    jit = jitter_of(seed, cell, s).astype(dt)
+    x, y = film_point(cfg.layout, cell, jit)
+    u_lens = sampling.rand(seed, cell, s, 0, P_LENS, 2).astype(dt)
+    return generate_ray(scene.camera, x, y, u_lens, scene.features.thin_lens)
+
+
+def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
+    """Trace one pass: ``k_valid * n_cells`` samples (traced count), buffer of ``k`` slots.
+
+    Returns (buffer (k, cells_h, cells_w, 3), nonfinite count, segments traced)."""
+    feats = scene.features
+    lay = cfg.layout
+    P = cfg.pool
+    n_buf = cfg.k * lay.n_cells
+    n_total = k_valid * lay.n_cells
+    dt = scene.camera.eye.dtype
+    mats = scene.materials
+    do_nee = cfg.nee and scene.emitters is not None
+    nee_lobes = ("diffuse" in feats.lobes) or ("glossy" in feats.lobes)
+    seed = jnp.asarray(seed, jnp.uint32)
+
+    cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
+    hit_fn = jax.vmap(lambda o, d: nearest_hit(scene, o, d))
+    surf_fn = jax.vmap(lambda h, o, d: surface_point(scene, h, o, d))
+
+    def rand(sid, bounce, purpose, n):
+        cell, s = _keys(cfg, jnp.maximum(sid, 0), pass_index)
+        return jax.vmap(lambda c, ss, b: sampling.rand(seed, c, ss, b, purpose, n))(
+            cell, s, bounce).astype(dt)
+
+    def body(st: PoolState) -> PoolState:
+        # Generate camera rays for free lanes (regeneration), or refill all at once (masking).
+        free = st.sid < 0
+        want = free if cfg.variant == "regen" else free & jnp.all(free)
+        rank = jnp.cumsum(want.astype(jnp.int32)) - 1
+        new_id = st.next_id + rank
+        give = want & (new_id < n_total)
+        next_id = jnp.minimum(st.next_id + jnp.sum(want.astype(jnp.int32)), n_total)
+        co, cd = cam_fn(jnp.where(give, new_id, 0))
+        g3 = give[:, None]
+        sid = jnp.where(give, new_id, st.sid)
+        o = jnp.where(g3, co, st.o)
+        d = jnp.where(g3, cd, st.d)
+        beta = jnp.where(g3, 1.0, st.beta)
+        L = jnp.where(g3, 0.0, st.L)
+        bounce = jnp.where(give, 0, st.bounce)
+        pdf_prev = jnp.where(give, 0.0, st.pdf_prev)
+        delta_prev = jnp.where(give, True, st.delta_prev)
+        active = sid >= 0
+
+        # Intersect.
+        hit = hit_fn(o, d)
+        sp = surf_fn(hit, o, d)
+        bounce = bounce + active.astype(jnp.int32)
+        miss = hit.kind < 0
+        wo = -d
+        mid = sp.material
+        front = dot(wo, sp.n) > 0
+
+        # Emission, MIS-weighted against light sampling when NEE could have found it.
+        le = jnp.where((front & ~miss)[:, None], mats.emission[mid], 0.0)
+        if do_nee:
+            p_light = jax.vmap(lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_))(
+                hit.kind, hit.prim, o, d, jnp.where(miss, 1.0, hit.t), sp.n)
+            w_e = jnp.where(delta_prev, 1.0, power_heuristic(pdf_prev, p_light))
+            le = le * w_e[:, None]
+        L = L + jnp.where(active[:, None], beta * le, 0.0)
+        end = miss | (bounce >= cfg.depth)
+        going = active & ~end
+
+        # Next-event estimation.
+        if do_nee and nee_lobes:
+            u_pick = rand(sid, bounce, P_PICK, 1)[:, 0]
+            u_face = rand(sid, bounce, P_FACE, 1)[:, 0]
+            u_l = rand(sid, bounce, P_LIGHT, 2)
+            ls = jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c))(sp.p, u_pick, u_face, u_l)
+            f_cos, p_b = jax.vmap(lambda m_, wo_, wi_, n_: eval_bsdf(feats, mats, m_, wo_, wi_, n_))(
+                mid, wo, ls.wi, sp.n)
+            so = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, ls.wi)
+            sh = hit_fn(so, ls.wi)
+            visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= ls.dist * (1 - 1e-4))
+            cont = jax.vmap(lambda m_: has_continuous(feats, mats, m_))(mid)
+            ok = going & ls.valid & visible & cont
+            w_l = power_heuristic(ls.pdf, p_b)
+            pdf_safe = jnp.where(ok, ls.pdf, 1.0)
+            L = L + jnp.where(ok[:, None], beta * f_cos * ls.le * (w_l / pdf_safe)[:, None], 0.0)
+
+        # Sample the BSDF for the next segment.
+        u_lobe = rand(sid, bounce, P_LOBE, 1)[:, 0]
+        u_dir = rand(sid, bounce, P_DIR, 2)
+        u_fr = rand(sid, bounce, P_FRESNEL, 1)[:, 0]
+        bs = jax.vmap(lambda m_, wo_, n_, a, b, c: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c))(
+            mid, wo, sp.n, u_lobe, u_dir, u_fr)
+        beta = beta * bs.weight
+        end = end | ~bs.valid | jnp.all(beta <= 0, axis=-1)
+
+        # Russian roulette, unbiased: survivors are reweighted by 1/p.
+        p_cont = jnp.clip(jnp.max(beta, axis=-1), 0.0, 1.0)
+        u_rr = rand(sid, bounce, P_RR, 1)[:, 0]
+        roulette = bounce >= cfg.rr_start
+        kill = roulette & (u_rr >= p_cont)
+        beta = jnp.where((roulette & ~kill)[:, None], beta / jnp.where(p_cont > 0, p_cont, 1.0)[:, None], beta)
+        end = end | kill
+
+        o_next = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, bs.wi)
+        o = jnp.where(going[:, None], o_next, o)
+        d = jnp.where(going[:, None], bs.wi, d)
+        pdf_prev = jnp.where(going, bs.pdf, pdf_prev)
+        delta_prev = jnp.where(going, bs.delta, delta_prev)
+
+        # Film guard and write-out of finished paths.
+        term = active & end
+        finite = jnp.all(jnp.isfinite(L), axis=-1)
+        nonfinite = st.nonfinite + jnp.sum((term & ~finite).astype(jnp.int32))
+        idx = jnp.where(term, sid, n_buf)
+        buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], L, 0.0), mode="drop")
+        sid = jnp.where(term, -1, sid)
+        segments = st.segments + jnp.sum(active.astype(jnp.int32))
+        return PoolState(next_id, sid, o, d, beta, L, bounce, pdf_prev, delta_prev, buffer, nonfinite,
+                         segments)
+
+    def cond(st: PoolState):
+        return (st.next_id < n_total) | jnp.any(st.sid >= 0)
+
+    z3 = jnp.zeros((P, 3), dt)
+    init = PoolState(
+        next_id=jnp.zeros((), jnp.int32), sid=jnp.full((P,), -1, jnp.int32), o=z3, d=z3, beta=z3, L=z3,
+        bounce=jnp.zeros((P,), jnp.int32), pdf_prev=jnp.zeros((P,), dt),
+        delta_prev=jnp.ones((P,), bool), buffer=jnp.zeros((n_buf, 3), dt),
+        nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32))
+    if cfg.depth <= 0:
+        final = init
+    else:
+        final = jax.lax.while_loop(cond, body, init)
+    buf = final.buffer.reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
+    return buf, final.nonfinite, final.segments
