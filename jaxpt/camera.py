@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from . import sampling
@@ -28,8 +29,13 @@ def generate_ray(cam, x, y, u_lens, thin_lens: bool):
     d = pinhole_direction(cam, sx, sy)
     if not thin_lens:
         return cam.eye, normalize(d)
-    # Modify ray for depth of field: start on the lens, pass through the focal-plane point.
-    lens = sampling.concentric_disk(u_lens) * cam.aperture
+    return _thin_lens(cam, d, u_lens)
+
+
+@jax.named_scope("thin_lens")
+def _thin_lens(cam, d, u_lens):
+    """Modify ray for depth of field: start on the lens, pass through the focal-plane point."""
+    lens = sampling.concentric_disk(u_lens).astype(d.dtype) * cam.aperture
     o = cam.eye + lens[0] * cam.right + lens[1] * cam.up
     focus = cam.eye + cam.focus_distance * d
     return o, normalize(focus - o)

@@ -83,7 +83,7 @@ def resolve(layout: FilmLayout, values, jitter, k_valid):
     """
     m, h, w = layout.margin, layout.height, layout.width
     k = values.shape[0]
-    keep = (jnp.arange(k) < k_valid)[:, None, None, None]
+    keep = (jnp.arange(k, dtype=jnp.int32) < k_valid)[:, None, None, None]
     values = jnp.where(keep, values, 0.0)
     if m == 0:
         return jnp.sum(values, axis=0)

@@ -55,7 +55,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
     em = scene.emitters
     feats = scene.features
     dt = p.dtype
-    e = jnp.clip(jnp.searchsorted(em.cdf, u_pick, side="right"), 0, em.cdf.shape[0] - 1)
+    e = jnp.clip(jnp.searchsorted(em.cdf, u_pick, side="right").astype(jnp.int32), 0, em.cdf.shape[0] - 1)
     pmf = em.cdf[e] - jnp.where(e > 0, em.cdf[jnp.maximum(e - 1, 0)], 0.0)
     kind = em.kind[e]
     prim = em.prim[e]
@@ -69,10 +69,10 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
     if "cube" in feats.emitters:
         cubes = scene.cubes
         cp = jnp.clip(prim, 0, cubes.material.shape[0] - 1)
-        f = jnp.clip(jnp.searchsorted(em.face_cdf[e], u_face, side="right"), 0, 5)
+        f = jnp.clip(jnp.searchsorted(em.face_cdf[e], u_face, side="right").astype(jnp.int32), 0, 5)
         axis = f // 2
         sign = jnp.where(f % 2 == 0, 0.5, -0.5)
-        ax = jnp.arange(3)
+        ax = jnp.arange(3, dtype=jnp.int32)
         other = jnp.where(ax == (axis + 1) % 3, u2[0] - 0.5, u2[1] - 0.5)
         po = jnp.where(ax == axis, sign, other)
         x = apply_affine(cubes.to_world[cp], po)
@@ -96,10 +96,10 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         r = em.radius[e]
         sin2 = cap_sin2(p, c, r)
         axis_w = normalize(c - p)
-        w = sampling.to_world(sampling.uniform_cone_from_sin2(u2, sin2), axis_w)
+        w = sampling.to_world(sampling.uniform_cone_from_sin2(u2, sin2), axis_w).astype(dt)
         w = normalize(w)
         t = _sphere_world(p, c, r, w)
-        pdf_s = pmf * sampling.uniform_cone_pdf_from_sin2(sin2)
+        pdf_s = pmf * sampling.uniform_cone_pdf_from_sin2(sin2).astype(dt)
         le_s = mats.emission[sph.material[sp]]
         ok = sin2 < 1.0
         sel = kind == KIND_SPHERE
@@ -130,7 +130,7 @@ def light_pdf(scene, kind, prim, o, d, t, n_hit):
         m = sph.to_world[sp]
         c = m[:, 3]
         r = 0.5 * length(m[:, 0])
-        p_s = sph.emit_pmf[sp] * sampling.uniform_cone_pdf_from_sin2(cap_sin2(o, c, r))
+        p_s = sph.emit_pmf[sp] * sampling.uniform_cone_pdf_from_sin2(cap_sin2(o, c, r)).astype(dt)
         pdf = jnp.where(kind == KIND_SPHERE, p_s, pdf)
     return pdf
 

@@ -23,13 +23,16 @@ INV_2PI = 0.5 / math.pi
 class BSDFSample(NamedTuple):
     """wi: sampled direction; weight: f*|cos|/pdf including the lobe choice; pdf: density of
     the continuous part at wi (for MIS; 0 for a delta event); delta: a delta lobe was chosen;
-    valid: False when the path must end (sample below the surface)."""
+    valid: False when the path must end (sample below the surface); eta2: the factor
+    (n_t / n_i)^2 that undoes the radiance scaling of a refraction (1 otherwise), so that
+    Russian roulette can look at the throughput without it (as pbrt's etaScale)."""
 
     wi: jax.Array
     weight: jax.Array
     pdf: jax.Array
     delta: jax.Array
     valid: jax.Array
+    eta2: jax.Array
 
 
 def fresnel_dielectric(cos_i, eta):
@@ -104,6 +107,7 @@ def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel) -> BSDFSam
     # Defaults (a lobe the scene lacks is never picked: its weight is 0 everywhere).
     wi, weight = nf, jnp.zeros(3, dt)
     pdf, delta, valid = jnp.zeros((), dt), jnp.zeros((), bool), jnp.zeros((), bool)
+    eta2 = jnp.ones((), dt)
     cont = ("diffuse" in features.lobes) or ("glossy" in features.lobes)
 
     u = u_lobe * (w_d + w_m + mats.w_glass[mid])  # weights sum to 1 up to rounding
@@ -112,44 +116,63 @@ def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel) -> BSDFSam
     is_glossy = mats.specex[mid] > 0
 
     if cont:
-        # Continuous lobes: sample the chosen one, weight by the whole mixture.
-        wi_c = nf
-        if "diffuse" in features.lobes:
-            wi_c = sampling.to_world(sampling.cosine_hemisphere(u_dir), nf)
-        if "glossy" in features.lobes:
-            r = reflect(-wo, nf)
-            wi_g = sampling.to_world(sampling.phong_lobe(u_dir, mats.specex[mid]), r)
-            wi_c = jnp.where(pick_reflect & is_glossy, wi_g, wi_c)
-        wi_c = normalize(wi_c)
-        f_cos, p = eval_bsdf(features, mats, mid, wo, wi_c, n)
-        ok = p > 0
-        w_c = jnp.where(ok, f_cos / jnp.where(ok, p, 1.0), 0.0)
         take = ~pick_glass & ~(pick_reflect & ~is_glossy)
+        wi_c, w_c, p, ok = _sample_continuous(features, mats, mid, wo, n, nf, u_dir,
+                                              pick_reflect & is_glossy)
         wi = jnp.where(take, wi_c, wi)
         weight = jnp.where(take, w_c, weight)
         pdf = jnp.where(take, p, pdf)
         valid = jnp.where(take, ok, valid)
-
     if "mirror" in features.lobes:
         take = pick_reflect & ~is_glossy
-        wi = jnp.where(take, reflect(-wo, nf), wi)
-        weight = jnp.where(take, mats.specrgb[mid], weight)
+        wi_m, w_m3 = _sample_mirror(mats, mid, wo, nf)
+        wi = jnp.where(take, wi_m, wi)
+        weight = jnp.where(take, w_m3, weight)
         delta = delta | take
         valid = valid | take
-
     if "glass" in features.lobes:
-        entering = dot(wo, n) >= 0
-        ior = mats.ior[mid]
-        eta = jnp.where(entering, ior, 1.0 / ior)  # n_t / n_i
-        cos_i = jnp.abs(dot(wo, nf))
-        fr, cos_t = fresnel_dielectric(cos_i, eta)
-        refl = u_fresnel < fr
-        wt = -wo / eta + (cos_i / eta - cos_t) * nf
-        w_glass = jnp.where(refl, reflect(-wo, nf), normalize(wt))
-        # Radiance is scaled by (n_i / n_t)^2 across a refraction.
-        scale = jnp.where(refl, 1.0, 1.0 / (eta * eta))
-        wi = jnp.where(pick_glass, w_glass, wi)
-        weight = jnp.where(pick_glass, mats.specrgb[mid] * scale, weight)
+        wi_g, w_g3, e2 = _sample_glass(mats, mid, wo, n, nf, u_fresnel)
+        eta2 = jnp.where(pick_glass, e2, eta2)
+        wi = jnp.where(pick_glass, wi_g, wi)
+        weight = jnp.where(pick_glass, w_g3, weight)
         delta = delta | pick_glass
         valid = valid | pick_glass
-    return BSDFSample(wi=wi, weight=weight, pdf=pdf, delta=delta, valid=valid)
+    return BSDFSample(wi=wi, weight=weight, pdf=pdf, delta=delta, valid=valid, eta2=eta2)
+
+
+def _sample_continuous(features, mats, mid, wo, n, nf, u_dir, use_glossy):
+    """Sample the diffuse or the Phong lobe; weight by the whole continuous mixture."""
+    wi = nf
+    if "diffuse" in features.lobes:
+        with jax.named_scope("lobe_diffuse"):
+            wi = sampling.to_world(sampling.cosine_hemisphere(u_dir), nf).astype(nf.dtype)
+    if "glossy" in features.lobes:
+        with jax.named_scope("lobe_glossy"):
+            r = reflect(-wo, nf)
+            wi_g = sampling.to_world(sampling.phong_lobe(u_dir, mats.specex[mid]), r).astype(nf.dtype)
+            wi = jnp.where(use_glossy, wi_g, wi)
+    wi = normalize(wi)
+    f_cos, p = eval_bsdf(features, mats, mid, wo, wi, n)
+    ok = p > 0
+    return wi, jnp.where(ok, f_cos / jnp.where(ok, p, 1.0), 0.0), p, ok
+
+
+@jax.named_scope("lobe_mirror")
+def _sample_mirror(mats, mid, wo, nf):
+    return reflect(-wo, nf), mats.specrgb[mid]
+
+
+@jax.named_scope("lobe_glass")
+def _sample_glass(mats, mid, wo, n, nf, u_fresnel):
+    """Smooth dielectric: reflect with the Fresnel probability, else refract."""
+    entering = dot(wo, n) >= 0
+    ior = mats.ior[mid]
+    eta = jnp.where(entering, ior, 1.0 / ior)  # n_t / n_i
+    cos_i = jnp.abs(dot(wo, nf))
+    fr, cos_t = fresnel_dielectric(cos_i, eta)
+    refl = u_fresnel < fr
+    wt = -wo / eta + (cos_i / eta - cos_t) * nf
+    wi = jnp.where(refl, reflect(-wo, nf), normalize(wt))
+    # Radiance is scaled by (n_i / n_t)^2 across a refraction.
+    eta2 = jnp.where(refl, 1.0, eta * eta)
+    return wi, mats.specrgb[mid] / eta2, eta2

@@ -8,6 +8,7 @@ primitives of each kind present; absent kinds are never traced. Rays are ``(o, d
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 from .vecmath import apply_affine, apply_linear, dot, normalize, safe_div
 
 KIND_CUBE, KIND_SPHERE = 0, 1
+_NAMES = {KIND_CUBE: "cube", KIND_SPHERE: "sphere"}
 _GAMMA_SCALE = 32.0  # error-bound multiplier: float32 eps times a safety factor
 
 
@@ -77,12 +79,13 @@ def nearest_hit(scene, o, d, tmin=0.0) -> Hit:
     for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
         if shapes is None:
             continue
-        t = intersect_kind(shapes, kind, o, d, tmin)
+        with jax.named_scope(f"shape_{_NAMES[kind]}"):
+            t = intersect_kind(shapes, kind, o, d, tmin)
         ts.append(t)
         kinds.append(jnp.full(t.shape, kind, jnp.int32))
         prims.append(jnp.arange(t.shape[0], dtype=jnp.int32))
     t_all = jnp.concatenate(ts)
-    i = jnp.argmin(t_all)
+    i = jnp.argmin(t_all).astype(jnp.int32)
     t = t_all[i]
     miss = ~jnp.isfinite(t)
     return Hit(t=t, kind=jnp.where(miss, -1, jnp.concatenate(kinds)[i]),
@@ -108,8 +111,8 @@ def _surface_of_kind(shapes, kind, prim, o, d, t):
         po = po * (0.5 / jnp.maximum(jnp.sqrt(dot(po, po)), 1e-30))
         n_obj = po
     else:
-        ax = jnp.argmax(jnp.abs(po))
-        onehot = jnp.arange(3) == ax
+        ax = jnp.argmax(jnp.abs(po)).astype(jnp.int32)
+        onehot = jnp.arange(3, dtype=jnp.int32) == ax
         po = jnp.where(onehot, jnp.where(po[ax] >= 0, 0.5, -0.5), jnp.clip(po, -0.5, 0.5))
         n_obj = jnp.where(onehot, jnp.sign(po), 0.0)
     p = apply_affine(m_world, po)
@@ -132,8 +135,12 @@ def surface_point(scene, hit: Hit, o, d) -> SurfacePoint:
     sp = outs[0][1]
     for kind, other in outs[1:]:
         sel = hit.kind == kind
-        sp = jax.tree_util.tree_map(lambda a, b: jnp.where(sel, b, a), sp, other)
+        sp = jax.tree_util.tree_map(partial(_select, sel), other, sp)
     return sp
+
+
+def _select(cond, a, b):
+    return jnp.where(cond, a, b)
 
 
 def offset_origin(p, n, err, w):

@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import sampling
 from .camera import generate_ray
@@ -54,6 +55,7 @@ class PoolState(NamedTuple):
     bounce: jax.Array  # (P,) segments traced
     pdf_prev: jax.Array  # (P,) solid-angle density of the last BSDF sample (MIS)
     delta_prev: jax.Array  # (P,) last event was a delta lobe or the camera
+    eta2: jax.Array  # (P,) product of refraction (n_t/n_i)^2 factors: roulette ignores them
     buffer: jax.Array  # (k*n_cells, 3) radiance of finished samples
     nonfinite: jax.Array  # () samples dropped by the film guard
     segments: jax.Array  # () path segments traced (for statistics)
@@ -67,8 +69,19 @@ def _keys(cfg: PassConfig, sid, pass_index):
     return cell, pass_index * cfg.k + j
 
 
+def lane_hash(seed, cell, s, bounce):
+    """Per-(sample, bounce) key; every random number of that vertex derives from it."""
+    return sampling.hash_u32(seed, cell, s, bounce)
+
+
+def draw(base, purpose: int, n: int):
+    """``n`` uniforms for one purpose from a lane key (one mix each). Shapes: base (...,)."""
+    words = np.array([(purpose << 8) | i for i in range(n)], np.uint32).reshape((1,) * base.ndim + (n,))
+    return sampling.uniform_from_u32(sampling.mix32(base[..., None] ^ words))
+
+
 def jitter_of(seed, cell, s):
-    return sampling.rand(seed, cell, s, 0, P_JITTER, 2)
+    return draw(lane_hash(seed, cell, s, 0), P_JITTER, 2)
 
 
 def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
@@ -77,7 +90,7 @@ def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     dt = scene.camera.eye.dtype
     jit = jitter_of(seed, cell, s).astype(dt)
     x, y = film_point(cfg.layout, cell, jit)
-    u_lens = sampling.rand(seed, cell, s, 0, P_LENS, 2).astype(dt)
+    u_lens = draw(lane_hash(seed, cell, s, 0), P_LENS, 2).astype(dt)
     return generate_ray(scene.camera, x, y, u_lens, scene.features.thin_lens)
 
 
@@ -100,19 +113,18 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     hit_fn = jax.vmap(lambda o, d: nearest_hit(scene, o, d))
     surf_fn = jax.vmap(lambda h, o, d: surface_point(scene, h, o, d))
 
-    def rand(sid, bounce, purpose, n):
+    def lane_keys(sid, bounce):
         cell, s = _keys(cfg, jnp.maximum(sid, 0), pass_index)
-        return jax.vmap(lambda c, ss, b: sampling.rand(seed, c, ss, b, purpose, n))(
-            cell, s, bounce).astype(dt)
+        return lane_hash(seed, cell, s, bounce)
 
     def body(st: PoolState) -> PoolState:
         # Generate camera rays for free lanes (regeneration), or refill all at once (masking).
         free = st.sid < 0
         want = free if cfg.variant == "regen" else free & jnp.all(free)
-        rank = jnp.cumsum(want.astype(jnp.int32)) - 1
+        rank = jnp.cumsum(want, dtype=jnp.int32) - 1
         new_id = st.next_id + rank
         give = want & (new_id < n_total)
-        next_id = jnp.minimum(st.next_id + jnp.sum(want.astype(jnp.int32)), n_total)
+        next_id = jnp.minimum(st.next_id + jnp.sum(want, dtype=jnp.int32), n_total)
         co, cd = cam_fn(jnp.where(give, new_id, 0))
         g3 = give[:, None]
         sid = jnp.where(give, new_id, st.sid)
@@ -123,6 +135,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         bounce = jnp.where(give, 0, st.bounce)
         pdf_prev = jnp.where(give, 0.0, st.pdf_prev)
         delta_prev = jnp.where(give, True, st.delta_prev)
+        eta2 = jnp.where(give, 1.0, st.eta2)
         active = sid >= 0
 
         # Intersect.
@@ -146,10 +159,15 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         going = active & ~end
 
         # Next-event estimation.
+        base = lane_keys(sid, bounce)
+
+        def rand(purpose, n):
+            return draw(base, purpose, n).astype(dt)
+
         if do_nee and nee_lobes:
-            u_pick = rand(sid, bounce, P_PICK, 1)[:, 0]
-            u_face = rand(sid, bounce, P_FACE, 1)[:, 0]
-            u_l = rand(sid, bounce, P_LIGHT, 2)
+            u_pick = rand(P_PICK, 1)[:, 0]
+            u_face = rand(P_FACE, 1)[:, 0]
+            u_l = rand(P_LIGHT, 2)
             ls = jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c))(sp.p, u_pick, u_face, u_l)
             f_cos, p_b = jax.vmap(lambda m_, wo_, wi_, n_: eval_bsdf(feats, mats, m_, wo_, wi_, n_))(
                 mid, wo, ls.wi, sp.n)
@@ -163,20 +181,22 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             L = L + jnp.where(ok[:, None], beta * f_cos * ls.le * (w_l / pdf_safe)[:, None], 0.0)
 
         # Sample the BSDF for the next segment.
-        u_lobe = rand(sid, bounce, P_LOBE, 1)[:, 0]
-        u_dir = rand(sid, bounce, P_DIR, 2)
-        u_fr = rand(sid, bounce, P_FRESNEL, 1)[:, 0]
+        u_lobe = rand(P_LOBE, 1)[:, 0]
+        u_dir = rand(P_DIR, 2)
+        u_fr = rand(P_FRESNEL, 1)[:, 0]
         bs = jax.vmap(lambda m_, wo_, n_, a, b, c: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c))(
             mid, wo, sp.n, u_lobe, u_dir, u_fr)
         beta = beta * bs.weight
+        eta2 = eta2 * bs.eta2
         end = end | ~bs.valid | jnp.all(beta <= 0, axis=-1)
 
         # Russian roulette, unbiased: survivors are reweighted by 1/p.
-        p_cont = jnp.clip(jnp.max(beta, axis=-1), 0.0, 1.0)
-        u_rr = rand(sid, bounce, P_RR, 1)[:, 0]
+        p_cont = jnp.clip(jnp.max(beta, axis=-1) * eta2, 0.0, 1.0)
+        u_rr = rand(P_RR, 1)[:, 0]
         roulette = bounce >= cfg.rr_start
         kill = roulette & (u_rr >= p_cont)
-        beta = jnp.where((roulette & ~kill)[:, None], beta / jnp.where(p_cont > 0, p_cont, 1.0)[:, None], beta)
+        survive = (roulette & ~kill)[:, None]
+        beta = jnp.where(survive, beta / jnp.where(p_cont > 0, p_cont, 1.0)[:, None], beta)
         end = end | kill
 
         o_next = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, bs.wi)
@@ -188,13 +208,13 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         # Film guard and write-out of finished paths.
         term = active & end
         finite = jnp.all(jnp.isfinite(L), axis=-1)
-        nonfinite = st.nonfinite + jnp.sum((term & ~finite).astype(jnp.int32))
+        nonfinite = st.nonfinite + jnp.sum(term & ~finite, dtype=jnp.int32)
         idx = jnp.where(term, sid, n_buf)
         buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], L, 0.0), mode="drop")
         sid = jnp.where(term, -1, sid)
-        segments = st.segments + jnp.sum(active.astype(jnp.int32))
-        return PoolState(next_id, sid, o, d, beta, L, bounce, pdf_prev, delta_prev, buffer, nonfinite,
-                         segments)
+        segments = st.segments + jnp.sum(active, dtype=jnp.int32)
+        return PoolState(next_id, sid, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
+                         nonfinite, segments)
 
     def cond(st: PoolState):
         return (st.next_id < n_total) | jnp.any(st.sid >= 0)
@@ -203,7 +223,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     init = PoolState(
         next_id=jnp.zeros((), jnp.int32), sid=jnp.full((P,), -1, jnp.int32), o=z3, d=z3, beta=z3, L=z3,
         bounce=jnp.zeros((P,), jnp.int32), pdf_prev=jnp.zeros((P,), dt),
-        delta_prev=jnp.ones((P,), bool), buffer=jnp.zeros((n_buf, 3), dt),
+        delta_prev=jnp.ones((P,), bool), eta2=jnp.ones((P,), dt), buffer=jnp.zeros((n_buf, 3), dt),
         nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32))
     if cfg.depth <= 0:
         final = init

@@ -1,0 +1,381 @@
+"""The ``jaxpt`` command line: a thin shell over the public API.
+
+    jaxpt render [SCENE] [--spp N] [--depth D] [--resolution WxH] [--frame K | --all-frames]
+                 [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
+                 [--pool-size N] [--variant regen|mask] [--json] [--quiet]
+    jaxpt info [SCENE] [--json]
+
+SCENE may be written ``scene=FILE`` (the seed program's form) and defaults to the bundled
+``cornell.txt``. Without a command, ``render`` is meant (``jaxpt scene=FILE`` works as the
+seed's program did).
+
+Exit status:
+  0    done; the image(s) are written.
+  1    an unexpected failure (a message on stderr; ``JAXPT_TRACEBACK=1`` shows the traceback).
+  2    a rejected scene (the :class:`SceneError` text, ``FILE:LINE: ...``) or bad arguments;
+       nothing is rendered or written.
+  130  interrupted (Ctrl-C): the passes done so far are written as the image, and stderr says
+       so; the status still tells scripts that the image has fewer samples than asked for.
+       A second Ctrl-C stops at once without writing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import re
+import signal
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+
+from . import __version__
+from .build import build_scene
+from .bundled import bundled_scene
+from .description import SceneDesc
+from .errors import SceneError
+from .image import output_path, write_image
+from .render import RenderSession, device_kind
+from .scene_file import load_scene
+
+__all__ = ["main"]
+
+PROG = "jaxpt"
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+_COMMANDS = ("render", "info")
+
+
+class UsageError(Exception):
+    """Bad arguments found after argparse (exit status 2)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Arguments
+# ---------------------------------------------------------------------------------------------
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m or int(m.group(1)) < 1 or int(m.group(2)) < 1:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT with positive integers (e.g. 400x300), "
+                                         f"found {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, found {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, found {v}")
+        return v
+
+    parse.__name__ = f"integer >= {lo}"
+    return parse
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG, description="A physically based wavefront path tracer in JAX.",
+        epilog="Exit status: 0 done, 1 unexpected failure, 2 rejected scene or bad arguments, "
+               "130 interrupted (the image so far is written).")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    scene_help = "scene file, also written scene=FILE (default: the bundled cornell.txt)"
+
+    r = sub.add_parser("render", help="render a scene to an image file",
+                       description="Render a scene progressively and write the image (.exr linear, "
+                                   ".png sRGB; other extensions are written as .png beside them).")
+    r.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
+    r.add_argument("--spp", type=_int_at_least(1), metavar="N",
+                   help="samples per pixel (replaces ITERATIONS)")
+    r.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
+                   "(replaces DEPTH)")
+    r.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
+    frames = r.add_mutually_exclusive_group()
+    frames.add_argument("--frame", type=_int_at_least(0), default=0, metavar="K",
+                        help="render frame K (default 0), written to the output name")
+    frames.add_argument("--all-frames", action="store_true",
+                        help="render every frame, frame N written as name.N.ext")
+    r.add_argument("--out", metavar="PATH", help="output image, relative to the current directory "
+                   "(replaces FILE)")
+    r.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    r.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
+                   help="pixel reconstruction filter (default box)")
+    r.add_argument("--no-nee", dest="nee", action="store_false",
+                   help="no next-event estimation (plain path tracing)")
+    r.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
+                   "(default per device)")
+    r.add_argument("--variant", choices=("regen", "mask"), default="regen",
+                   help="path pool strategy (default regen)")
+    r.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
+    r.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no summary line")
+
+    i = sub.add_parser("info", help="describe a scene: objects, materials, lights, frames, features")
+    i.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    return p
+
+
+def _scene_path(arg: str | None) -> Path:
+    if arg is None:
+        return bundled_scene()
+    if arg.startswith("scene=") and not Path(arg).exists():
+        arg = arg[len("scene="):]
+        if not arg:
+            raise UsageError("scene=: expected a scene file name after 'scene='")
+    return Path(arg)
+
+
+def _load(arg: str | None) -> tuple[Path, SceneDesc]:
+    path = _scene_path(arg)
+    return path, load_scene(path)
+
+
+def _with_overrides(desc: SceneDesc, args) -> SceneDesc:
+    changes = {}
+    if args.resolution is not None:
+        changes["width"], changes["height"] = args.resolution
+    if args.spp is not None:
+        changes["iterations"] = args.spp
+    if args.depth is not None:
+        changes["depth"] = args.depth
+    if args.out is not None:
+        changes["file"] = args.out
+    if not changes:
+        return desc
+    return dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, **changes)).validate()
+
+
+# ---------------------------------------------------------------------------------------------
+# Ctrl-C between passes
+# ---------------------------------------------------------------------------------------------
+
+
+class _StopAfterPass:
+    """While active, the first Ctrl-C only sets ``requested``; the second raises at once."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+
+    def _handler(self, signum, frame):
+        self.requested = True
+        signal.signal(signal.SIGINT, self._old)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="sample", unit_scale=True, file=sys.stderr,
+                dynamic_ncols=True, leave=True)
+
+
+def _note(msg: str) -> None:
+    print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Commands
+# ---------------------------------------------------------------------------------------------
+
+
+def _render(args) -> int:
+    t_start = time.perf_counter()
+    scene_path, desc = _load(args.scene)
+    desc = _with_overrides(desc, args)
+    cam = desc.camera
+    frames = list(range(desc.num_frames)) if args.all_frames else [args.frame]
+
+    # Build every frame and name every output before the first pass: a rejected scene or frame
+    # writes nothing.
+    scenes = [build_scene(desc, frame=f) for f in frames]
+    outputs = []
+    for f in frames:
+        out, warning = output_path(cam.file, frame=f if args.all_frames else None)
+        if warning and not outputs:
+            _note(f"warning: {warning}")
+        if out.is_dir():
+            raise UsageError(f"output {str(out)!r} is a directory")
+        outputs.append(out)
+
+    show = not args.quiet and sys.stderr.isatty()
+    pixels = cam.width * cam.height
+    runs = []
+    interrupted = False
+    for f, scene, out in zip(frames, scenes, outputs, strict=True):
+        session = RenderSession(scene, spp=cam.iterations, key=args.seed, depth=cam.depth,
+                                filter=args.filter, nee=args.nee, pool_size=args.pool_size,
+                                variant=args.variant)
+        label = f"frame {f}" if args.all_frames else "render"
+        with _StopAfterPass() as stop:
+            try:
+                session.compile()
+                bar = _progress(pixels * session.spp, label, show)
+                try:
+                    done = 0
+                    for info in session.passes():
+                        if bar is not None:
+                            bar.update(pixels * (info.spp_done - done))
+                        done = info.spp_done
+                        if stop.requested:
+                            break
+                finally:
+                    if bar is not None:
+                        bar.close()
+            except KeyboardInterrupt:  # a second Ctrl-C, or one during compilation
+                stop.requested = True
+        interrupted = stop.requested
+        if interrupted and session.spp_done == 0:
+            _note("interrupted before the first pass finished; nothing written")
+            return EXIT_INTERRUPTED
+        written = write_image(out, session.image())
+        if interrupted:
+            _note(f"interrupted: wrote {written} with {session.spp_done} of {session.spp} spp")
+        runs.append(dict(frame=f, output=str(written), spp=session.spp_done,
+                         compile_seconds=session.compile_seconds or 0.0,
+                         render_seconds=session.render_seconds, nonfinite_samples=session.nonfinite_samples,
+                         segments=session.segments, features=session.features, pool_size=session.cfg.pool))
+        if not args.quiet and not args.json:
+            print(f"wrote {written} ({cam.width}x{cam.height}, {session.spp_done} spp, "
+                  f"{session.render_seconds:.2f} s)", flush=True)
+        if interrupted:
+            break
+
+    if args.json:
+        render_s = sum(r["render_seconds"] for r in runs)
+        samples = sum(pixels * r["spp"] for r in runs)
+        segments = sum(r["segments"] for r in runs)
+        one = not args.all_frames
+        report = {
+            "scene": str(scene_path),
+            "output": runs[0]["output"] if one else [r["output"] for r in runs],
+            "width": cam.width,
+            "height": cam.height,
+            "spp": runs[0]["spp"] if one else min(r["spp"] for r in runs),
+            "spp_requested": cam.iterations,
+            "depth": cam.depth,
+            "seed": args.seed,
+            "frame": runs[0]["frame"] if one else [r["frame"] for r in runs],
+            "seconds": time.perf_counter() - t_start,
+            "compile_seconds": sum(r["compile_seconds"] for r in runs),
+            "render_seconds": render_s,
+            "samples_per_second": samples / render_s if render_s > 0 else None,
+            "segments_per_second": segments / render_s if render_s > 0 else None,
+            "segments": segments,
+            "device": device_kind(),
+            "features": sorted(set().union(*(r["features"] for r in runs))),
+            "nonfinite_samples": sum(r["nonfinite_samples"] for r in runs),
+            "variant": args.variant,
+            "pool_size": runs[0]["pool_size"],
+            "filter": args.filter,
+            "nee": args.nee,
+            "interrupted": interrupted,
+            "version": __version__,
+        }
+        if not one:
+            report["per_frame"] = [{k: v for k, v in r.items() if k not in ("features", "pool_size")}
+                                  for r in runs]
+        print(json.dumps(report, indent=2), flush=True)
+    return EXIT_INTERRUPTED if interrupted else EXIT_OK
+
+
+def _info(args) -> int:
+    scene_path, desc = _load(args.scene)
+    features = build_scene(desc, frame=0).features.names()
+    cam = desc.camera
+    kinds: dict[str, int] = {}
+    for o in desc.objects:
+        kinds[o.kind] = kinds.get(o.kind, 0) + 1
+    lights = sum(1 for o in desc.objects if desc.materials[o.material].is_emitter)
+    out, warning = output_path(cam.file)
+    report = {
+        "scene": str(scene_path),
+        "width": cam.width,
+        "height": cam.height,
+        "spp": cam.iterations,
+        "depth": cam.depth,
+        "frames": desc.num_frames,
+        "file": cam.file,
+        "output": str(out),
+        "materials": len(desc.materials),
+        "objects": len(desc.objects),
+        "objects_by_kind": dict(sorted(kinds.items())),
+        "lights": lights,
+        "thin_lens": cam.aperture > 0 and cam.focal > 0,
+        "features": list(features),
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return EXIT_OK
+    by_kind = ", ".join(f"{k} {n}" for k, n in report["objects_by_kind"].items()) or "none"
+    rows = [
+        ("scene", report["scene"]),
+        ("resolution", f"{cam.width}x{cam.height}"),
+        ("spp", cam.iterations),
+        ("depth", cam.depth),
+        ("frames", desc.num_frames),
+        ("output", cam.file if not warning else f"{cam.file} -> {out} (only .exr and .png are written)"),
+        ("materials", len(desc.materials)),
+        ("objects", f"{len(desc.objects)} ({by_kind})"),
+        ("lights", lights),
+        ("features", " ".join(features) or "none"),
+    ]
+    for k, v in rows:
+        print(f"{k:<11}{v}")
+    return EXIT_OK
+
+
+def _normalise_argv(argv: list[str]) -> list[str]:
+    """``jaxpt scene=FILE ...`` and ``jaxpt FILE ...`` mean ``jaxpt render ...``."""
+    if not argv or (argv[0] not in _COMMANDS and argv[0] not in ("-h", "--help", "--version")):
+        return ["render", *argv]
+    return argv
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (see the module docstring)."""
+    argv = _normalise_argv(list(sys.argv[1:] if argv is None else argv))
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse has printed its message (or the help)
+        return e.code if isinstance(e.code, int) else EXIT_USAGE
+    try:
+        return _render(args) if args.command == "render" else _info(args)
+    except (SceneError, UsageError) as e:
+        _note(f"error: {e}")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        _note("interrupted; nothing written")
+        return EXIT_INTERRUPTED
+    except Exception as e:  # noqa: BLE001 -- the last line of defence: a message, not a traceback
+        if os.environ.get("JAXPT_TRACEBACK"):
+            traceback.print_exc()
+        _note(f"error: unexpected {type(e).__name__}: {e}")
+        if not os.environ.get("JAXPT_TRACEBACK"):
+            _note("set JAXPT_TRACEBACK=1 to see the traceback")
+        return EXIT_FAILURE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

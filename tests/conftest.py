@@ -1,0 +1,56 @@
+"""Shared test set-up: strict promotion (as Equinox does) and small scene builders."""
+
+from __future__ import annotations
+
+import jax
+import pytest
+
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def box_scene(*, res=(16, 16), spp=4, depth=8, extra_materials="", extra_objects="",
+              wall_rgb="0.5 0.5 0.5", wall_emit=0.0, light=True, camera_extra="", eye="0 5 9.5"):
+    """A closed six-wall box (walls are thin cubes) with optional ceiling light.
+
+    Materials: 0 walls, 1 light; extra materials are numbered from 2. Objects: 6 walls,
+    then the light (if any), then extra objects (numbered by the caller from 6 or 7)."""
+    if camera_extra and not camera_extra.endswith("\n"):
+        camera_extra += "\n"
+    mats = f"""
+MATERIAL 0
+RGB {wall_rgb}
+EMITTANCE {wall_emit}
+
+MATERIAL 1
+RGB 1 1 1
+EMITTANCE 15
+""" + extra_materials
+    cam = f"""
+CAMERA
+RES {res[0]} {res[1]}
+FOVY 30
+ITERATIONS {spp}
+FILE out.exr
+DEPTH {depth}
+{camera_extra}frame 0
+EYE {eye}
+VIEW 0 0 -1
+UP 0 1 0
+"""
+    # Closed: side walls, floor and ceiling run from the back wall (z=-5) to the front (z=10).
+    walls = [("0 0 2.5", "10.2 0.1 15.2"), ("0 10 2.5", "10.2 0.1 15.2"), ("-5 5 2.5", "0.1 10.2 15.2"),
+             ("5 5 2.5", "0.1 10.2 15.2"), ("0 5 -5", "10.2 10.2 0.1"), ("0 5 10", "10.2 10.2 0.1")]
+    objs = ""
+    for i, (t, s) in enumerate(walls):
+        objs += f"\nOBJECT {i}\ncube\nmaterial 0\nframe 0\nTRANS {t}\nROTAT 0 0 0\nSCALE {s}\n"
+    if light:
+        objs += "\nOBJECT 6\ncube\nmaterial 1\nframe 0\nTRANS 0 9.7 0\nROTAT 0 0 0\nSCALE 3 0.3 3\n"
+    return mats + cam + objs + extra_objects
+
+
+@pytest.fixture
+def seed_scene_path():
+    from pathlib import Path
+
+    return Path(__file__).resolve().parents[1] / "scenes" / "cornell.txt"
