@@ -1,0 +1,282 @@
+"""BVH build + traversal against brute force, watertightness, and OBJ loading."""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpt.bvh import (
+    MAX_LEAF,
+    Triangles,
+    device_bvh,
+    intersect_triangles_brute,
+    intersect_triangles_bvh,
+    triangles_from_array,
+)
+from jaxpt.bvh_build import build_bvh, check_bvh
+from jaxpt.obj import MeshData, MeshError, box_mesh, icosphere, load_obj, write_obj
+
+_bvh = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, None)))
+_brute = jax.jit(jax.vmap(intersect_triangles_brute, in_axes=(None, 0, 0, None)))
+_single = jax.jit(jax.vmap(intersect_triangles_brute, in_axes=(0, 0, 0, None)))
+
+
+def _trace(tv, o, d, tmax=np.inf):
+    tv = np.asarray(tv, np.float32)
+    bvh = build_bvh(tv)
+    check_bvh(bvh, tv)
+    assert bvh.max_depth < 64 and bvh.max_leaf_size <= MAX_LEAF
+    nodes, tris = device_bvh(bvh, tv)
+    o = jnp.asarray(o, jnp.float32)
+    d = jnp.asarray(d, jnp.float32)
+    t, prim, b1, b2 = (np.asarray(x) for x in _bvh(nodes, tris, o, d, jnp.float32(tmax)))
+    orig = np.where(prim >= 0, bvh.prim_order[np.maximum(prim, 0)], -1)
+    return t, orig, b1, b2
+
+
+def _compare(tv, o, d, tmax=np.inf):
+    """BVH nearest hit == brute-force nearest hit, up to exact ties."""
+    tv = np.asarray(tv, np.float32)
+    t, prim, b1, b2 = _trace(tv, o, d, tmax)
+    tb, pb, _, _ = (np.asarray(x) for x in _brute(triangles_from_array(tv), jnp.asarray(o, jnp.float32),
+                                                  jnp.asarray(d, jnp.float32), jnp.float32(tmax)))
+    assert np.array_equal(np.isfinite(t), np.isfinite(tb))
+    assert np.array_equal(prim < 0, pb < 0)
+    hit = pb >= 0
+    np.testing.assert_allclose(t[hit], tb[hit], rtol=1e-5)
+    diff = np.flatnonzero(hit & (prim != pb))
+    if len(diff):  # ties: the BVH's triangle must be hit at the same distance
+        one = tv[prim[diff]]
+        ts, ps, _, _ = _single(Triangles(*(jnp.asarray(one[:, k, None, :]) for k in range(3))),
+                               jnp.asarray(o[diff], jnp.float32), jnp.asarray(d[diff], jnp.float32),
+                               jnp.float32(tmax))
+        np.testing.assert_allclose(np.asarray(ts), tb[diff], rtol=1e-5)
+    assert np.all((b1[hit] >= -1e-5) & (b2[hit] >= -1e-5) & (b1[hit] + b2[hit] <= 1 + 1e-5))
+    return t, prim, int(hit.sum()), len(diff)
+
+
+def _rays_at(tv, n, rng, spread=0.5, origin_scale=3.0):
+    """Rays from random origins aimed at random points on random triangles (plus noise)."""
+    i = rng.integers(0, len(tv), n)
+    w = rng.dirichlet([1, 1, 1], n)
+    target = np.einsum("nk,nkj->nj", w, tv[i])
+    o = rng.normal(size=(n, 3)) * origin_scale
+    d = target - o + rng.normal(size=(n, 3)) * spread
+    return o, d
+
+
+def test_random_soup_matches_brute():
+    rng = np.random.default_rng(0)
+    tv = rng.random((600, 3)) [:, None, :] + rng.normal(size=(600, 3, 3)) * 0.08
+    o, d = _rays_at(tv, 3000, rng, spread=0.1)
+    _, _, nhit, _ = _compare(tv, o, d)
+    assert nhit > 1500
+    # finite tmax clips hits
+    t, _, _, _ = _compare(tv, o, d, tmax=2.0)
+    assert np.all(t[np.isfinite(t)] < 2.0)
+
+
+def test_icosphere_matches_brute():
+    rng = np.random.default_rng(1)
+    tv = icosphere(4).triangles  # 5120 triangles
+    o = rng.normal(size=(2000, 3)) * 0.4  # mostly inside
+    d = rng.normal(size=(2000, 3))
+    _compare(tv, o, d)
+    o2, d2 = _rays_at(tv, 2000, rng, spread=0.3)
+    _, _, nhit, _ = _compare(tv, o2, d2)
+    assert nhit > 1000
+
+
+def test_axis_parallel_rays():
+    rng = np.random.default_rng(2)
+    tv = box_mesh().triangles
+    o = rng.uniform(-0.45, 0.45, (600, 3))
+    d = np.zeros((600, 3))
+    d[np.arange(600), rng.integers(0, 3, 600)] = rng.choice([-1.0, 1.0], 600)
+    t, _, _, _ = _compare(tv, o, d)
+    assert np.all(np.isfinite(t))
+    # origins exactly on a slab plane, ray parallel to it
+    o2 = np.array([[0.5, 0.0, 0.0], [0.0, -0.5, 0.2], [0.1, 0.2, 0.5]])
+    d2 = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    _compare(tv, o2, d2)
+
+
+def test_degenerate_meshes_match_brute():
+    rng = np.random.default_rng(3)
+    # many overlapping coplanar triangles in z = 0.25
+    n = 800
+    base = rng.random((n, 1, 3)) * [4, 4, 0] + [0, 0, 0.25]
+    cop = base + rng.normal(size=(n, 3, 3)) * [0.3, 0.3, 0.0]
+    o = rng.random((2000, 3)) * [4, 4, 0] + [0, 0, 2.0]
+    d = rng.normal(size=(2000, 3)) * [0.3, 0.3, 0] + [0, 0, -1]
+    _, _, nhit, ties = _compare(cop, o, d)
+    assert nhit > 1000
+    # duplicated triangles (identical centroids: median split fallback)
+    dup = np.concatenate([np.repeat(rng.random((1, 3, 3)), 300, axis=0), rng.random((100, 3, 3))])
+    o2, d2 = _rays_at(dup, 1500, rng, spread=0.05)
+    _compare(dup, o2, d2)
+    # slivers 1e7 long and 1e-3 wide, parallel to x, stacked in y and z
+    m = 400
+    y = rng.random(m) * 10
+    z = rng.random(m) * 10
+    x0 = rng.uniform(-1e7, 0, m)
+    sl = np.stack([
+        np.stack([x0, y, z], 1),
+        np.stack([x0 + 1e7, y, z], 1),
+        np.stack([x0 + 1e7 * rng.random(m), y + 1e-3, z + rng.normal(size=m) * 1e-3], 1),
+    ], 1)
+    k = rng.integers(0, m, 2000)
+    xs = rng.uniform(-1e7, 1e7, 2000)
+    target = np.stack([xs, y[k] + 5e-4 * rng.random(2000), z[k]], 1)
+    o3 = target + np.stack([rng.normal(size=2000), -20 + rng.normal(size=2000), rng.normal(size=2000) * 3], 1)
+    _, _, nhit3, _ = _compare(sl, o3, target - o3)
+    assert nhit3 > 100
+
+
+def test_zero_area_triangles_removed_by_load(tmp_path):
+    rng = np.random.default_rng(4)
+    v = rng.random((60, 3))
+    faces = np.array([rng.choice(60, 3, replace=False) for _ in range(100)])
+    faces[:10, 2] = faces[:10, 1]  # repeated index
+    v[0], v[1], v[59] = [0, 0, 0], [1, 1, 1], [0.5, 0.5, 0.5]  # exactly collinear
+    faces[10] = [0, 1, 59]
+    faces[11] = [0, 0, 0]
+    lines = [f"v {a!r} {b!r} {c!r}" for a, b, c in v.tolist()]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces.tolist()]
+    p = tmp_path / "degen.obj"
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.warns(UserWarning, match="degen.obj.*12"):
+        mesh = load_obj(p)
+    assert mesh.dropped_degenerate == 12 and len(mesh.faces) == 88
+    tv = mesh.triangles
+    o, d = _rays_at(tv, 1000, rng, spread=0.05)
+    _compare(tv, o, d)
+
+
+def _edge_and_vertex_targets(mesh: MeshData):
+    f = mesh.faces
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    mids = 0.5 * (mesh.vertices[e[:, 0]] + mesh.vertices[e[:, 1]])
+    rng = np.random.default_rng(5)
+    s = rng.random((len(e), 1))
+    along = mesh.vertices[e[:, 0]] + s * (mesh.vertices[e[:, 1]] - mesh.vertices[e[:, 0]])
+    return np.concatenate([mids, along, mesh.vertices])
+
+
+@pytest.mark.parametrize("name", ["icosphere", "box"])
+def test_watertight_edges_and_vertices(name):
+    mesh = icosphere(3) if name == "icosphere" else box_mesh()
+    targets = _edge_and_vertex_targets(mesh)
+    origins = [np.zeros(3), np.array([0.1, -0.2, 0.05]), np.array([0.31, 0.17, -0.23]),
+               np.array([-0.05, 0.4, 0.4])]
+    tv = mesh.triangles.astype(np.float32)
+    tris = triangles_from_array(tv)
+    for o in origins:
+        oo = np.broadcast_to(o, targets.shape)
+        d = targets - oo
+        t, prim, _, _ = _trace(tv, oo, d)
+        assert np.all(np.isfinite(t)) and np.all(prim >= 0), f"{np.sum(~np.isfinite(t))} misses from {o}"
+        np.testing.assert_allclose(t, 1.0, atol=2e-4)
+        tb = np.asarray(_brute(tris, jnp.asarray(oo, jnp.float32), jnp.asarray(d, jnp.float32), jnp.inf)[0])
+        assert np.all(np.isfinite(tb))
+
+
+def test_tmin_excludes_origin_surface():
+    tv = box_mesh().triangles
+    o = np.array([[0.0, 0.0, 0.5], [0.2, 0.1, -0.5]])
+    d = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])
+    nodes, tris = device_bvh(build_bvh(tv), tv)
+    f = jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, None, None))
+    t, prim, _, _ = f(nodes, tris, jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32), jnp.inf, 1e-4)
+    np.testing.assert_allclose(np.asarray(t), 1.0, rtol=1e-6)
+    t, prim, _, _ = f(nodes, tris, jnp.asarray(o, jnp.float32), jnp.asarray(-d, jnp.float32), jnp.inf, 1e-4)
+    assert np.all(np.isinf(np.asarray(t))) and np.all(np.asarray(prim) == -1)
+
+
+def test_build_invariants_and_depth_fallback():
+    rng = np.random.default_rng(6)
+    tv = rng.random((3000, 3, 3))
+    b = build_bvh(tv, max_depth=14)
+    check_bvh(b, tv)
+    assert b.max_depth <= 13
+    b1 = build_bvh(tv[:1])
+    assert b1.n_nodes == 1 and b1.count[0] == 1 and b1.max_depth == 0
+    with pytest.raises(ValueError):
+        build_bvh(np.zeros((0, 3, 3)))
+    with pytest.raises(ValueError):
+        build_bvh(np.full((2, 3, 3), np.nan))
+
+
+# ---------------------------------------------------------------- OBJ loading
+
+
+def test_obj_vertices_as_written_quads_and_normals(tmp_path):
+    p = tmp_path / "quad.obj"
+    p.write_text(
+        "# a quad and an unused vertex\n"
+        "o thing\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 9 9 9\n"
+        "vt 0 0\nvn 0 0 2\nvn 0 1 0\n"
+        "s off\nf 1/1/1 2/1/1 3/1/1 4/1/1\n"
+        "f -5//2 -2//2 \\\n -3//2\n"
+    )
+    m = load_obj(p)
+    np.testing.assert_array_equal(m.vertices, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [9, 9, 9]])
+    np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 2, 3], [0, 3, 2]])
+    assert m.vertices.dtype == np.float64 and m.faces.dtype == np.int64
+    # vertex 0 is used with vn 1 and vn 2: per-corner normals only
+    assert m.normals is None and m.corner_normals.shape == (3, 3, 3)
+    np.testing.assert_allclose(m.corner_normals[0], [[0, 0, 1]] * 3)
+    np.testing.assert_allclose(m.corner_normals[2], [[0, 1, 0]] * 3)
+    assert m.dropped_degenerate == 0
+
+
+def test_obj_consistent_vn_gives_vertex_normals_and_roundtrip(tmp_path):
+    ico = icosphere(1)
+    p = tmp_path / "ico.obj"
+    write_obj(p, ico)
+    m = load_obj(p)
+    np.testing.assert_array_equal(m.vertices, ico.vertices)
+    np.testing.assert_array_equal(m.faces, ico.faces)
+    assert m.normals is not None and m.normals.shape == m.vertices.shape
+    np.testing.assert_allclose(m.normals, ico.vertices / np.linalg.norm(ico.vertices, axis=1, keepdims=True))
+    np.testing.assert_allclose(m.corner_normals, m.normals[m.faces])
+    box = box_mesh()
+    write_obj(tmp_path / "box.obj", box)
+    b = load_obj(tmp_path / "box.obj")
+    assert b.normals is None and b.corner_normals is None and len(b.faces) == 12
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
+        ("", "no faces"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "out of range"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 -4\n", "out of range"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "index 0"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//2 3//1\n", "out of range"),
+        ("v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
+        ("v 0 0 inf\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
+        ("v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n", "no faces"),
+        ("v 0 0 x\nf 1 1 1\n", "bad number"),
+    ],
+)
+def test_obj_errors(tmp_path, text, match):
+    p = tmp_path / "bad.obj"
+    p.write_text(text)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(MeshError, match=match) as ei:
+            load_obj(p)
+    assert isinstance(ei.value, ValueError)
+
+
+def test_obj_missing_file(tmp_path):
+    with pytest.raises(MeshError, match="cannot read"):
+        load_obj(tmp_path / "nope.obj")
+    with pytest.raises(MeshError, match="cannot read"):
+        load_obj(tmp_path)  # a directory
