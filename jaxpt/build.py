@@ -8,7 +8,7 @@ import numpy as np
 
 from .description import SceneDesc, TransformDesc
 from .errors import SceneError
-from .scene import Camera, Emitters, Features, Materials, Scene, Shapes
+from .scene import Camera, Emitters, Features, Materials, Meshes, Scene, Shapes
 
 _CUBE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
                          dtype=np.float64)
@@ -98,10 +98,11 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
 
     # Transforms and emitter power per object, grouped by kind.
     groups: dict[str, list] = {"cube": [], "sphere": []}
+    mesh_parts = []
     for i, o in enumerate(desc.objects):
         if o.kind == "mesh":
-            raise SceneError(f"OBJECT {i}: meshes are not supported by this build yet",
-                             desc.source, o.line)
+            mesh_parts.append(_mesh_part(desc, i, o, frame))
+            continue
         m = object_to_world(o.frame(frame))
         lin = m[:, :3]
         if abs(np.linalg.det(lin)) < 1e-300:
@@ -122,6 +123,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
         groups[o.kind].append(dict(m=m, mat=o.material, faces=faces, area=area, power=power))
 
     total_power = sum(g["power"] for k in groups for g in groups[k])
+    total_power += sum(float(mp["power"].sum()) for mp in mesh_parts)
     shapes = {}
     for kind, items in groups.items():
         if not items:
@@ -137,6 +139,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
             inv_area=arr([1.0 / g["area"] for g in items]),
         )
 
+    meshes, mesh_rows = _build_meshes(mesh_parts, total_power, arr)
     emitters = None
     emit_kinds = []
     rows = []
@@ -146,21 +149,29 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
                 rows.append((kind_id, p, g))
                 if kind not in emit_kinds:
                     emit_kinds.append(kind)
-    if rows:
-        pmf = np.array([g["power"] for _, _, g in rows]) / total_power
-        cdf = np.cumsum(pmf)
+    if mesh_rows is not None:
+        emit_kinds.append("mesh")
+    if rows or mesh_rows is not None:
+        n_prim = len(rows)
+        n_tri = 0 if mesh_rows is None else len(mesh_rows[0])
+        power = np.concatenate([np.array([g["power"] for _, _, g in rows], np.float64),
+                                np.zeros(0) if mesh_rows is None else mesh_rows[1]])
+        cdf = np.cumsum(power / total_power)
         cdf[-1] = 1.0
-        face_cdf = []
-        for _, _, g in rows:
-            fc = np.cumsum(g["faces"]) / g["faces"].sum() if g["faces"].sum() > 0 else np.ones(6)
-            fc[-1] = 1.0
-            face_cdf.append(fc)
-        emitters = Emitters(
-            kind=arr([r[0] for r in rows], np.int32), prim=arr([r[1] for r in rows], np.int32),
-            cdf=arr(cdf), face_cdf=arr(face_cdf),
-            center=arr([g["m"][:, 3] for _, _, g in rows]),
-            radius=arr([0.5 * abs(np.linalg.det(g["m"][:, :3])) ** (1 / 3) for _, _, g in rows]),
-        )
+        face_cdf = np.ones((n_prim + n_tri, 6))
+        center = np.zeros((n_prim + n_tri, 3))
+        radius = np.zeros(n_prim + n_tri)
+        for r, (_, _, g) in enumerate(rows):
+            if g["faces"].sum() > 0:
+                face_cdf[r] = np.cumsum(g["faces"]) / g["faces"].sum()
+            face_cdf[r, -1] = 1.0
+            center[r] = g["m"][:, 3]
+            radius[r] = 0.5 * abs(np.linalg.det(g["m"][:, :3])) ** (1 / 3)
+        kind = np.concatenate([np.array([r[0] for r in rows], np.int32), np.full(n_tri, 2, np.int32)])
+        prim = np.concatenate([np.array([r[1] for r in rows], np.int32),
+                               np.zeros(0, np.int32) if mesh_rows is None else mesh_rows[0]])
+        emitters = Emitters(kind=arr(kind, np.int32), prim=arr(prim, np.int32), cdf=arr(cdf),
+                            face_cdf=arr(face_cdf), center=arr(center), radius=arr(radius))
 
     # Lobes actually used by some object's material.
     used = {o.material for o in desc.objects}
@@ -184,10 +195,104 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
     camera = Camera(eye=arr(cf.eye), forward=arr(fwd), right=arr(right), up=arr(up),
                     fovy=arr(cam.fovy), focus_distance=arr(cam.focal), aperture=arr(cam.aperture),
                     width=cam.width, height=cam.height)
+    kinds = [k for k in ("cube", "sphere") if shapes[k] is not None]
+    if meshes is not None:
+        kinds.append("mesh")
     features = Features(
-        kinds=tuple(k for k in ("cube", "sphere") if shapes[k] is not None),
+        kinds=tuple(kinds),
         lobes=tuple(sorted(lobes)), emitters=tuple(emit_kinds),
         thin_lens=cam.aperture > 0 and cam.focal > 0,
     )
     return Scene(camera=camera, materials=materials, cubes=shapes["cube"], spheres=shapes["sphere"],
-                 emitters=emitters, features=features, depth=cam.depth)
+                 meshes=meshes, emitters=emitters, features=features, depth=cam.depth)
+
+
+_MESH_CACHE: dict = {}
+
+
+def _load_mesh(desc: SceneDesc, index: int, o):
+    """Load (and cache by path and mtime) the .obj of OBJECT ``index``; errors name the
+    scene's FILE:LINE and the .obj."""
+    import os
+
+    from .obj import MeshError, load_obj
+
+    path = o.mesh
+    try:
+        key = (str(path), os.stat(path).st_mtime_ns)
+    except OSError as e:
+        raise SceneError(f"OBJECT {index}: cannot read mesh {path}: {e.strerror}", desc.source,
+                         o.mesh_line or o.line) from None
+    if key not in _MESH_CACHE:
+        try:
+            _MESH_CACHE[key] = load_obj(path)
+        except MeshError as e:
+            raise SceneError(f"OBJECT {index}: bad mesh {path}: {e}", desc.source,
+                             o.mesh_line or o.line) from None
+    return _MESH_CACHE[key]
+
+
+def _mesh_part(desc: SceneDesc, index: int, o, frame: int) -> dict:
+    """World-space triangles (float64) of one mesh object, with normals, material, power."""
+    mesh = _load_mesh(desc, index, o)
+    m = object_to_world(o.frame(frame))
+    lin, tr = m[:, :3], m[:, 3]
+    tris = mesh.triangles @ lin.T + tr
+    if np.linalg.det(lin) < 0:  # a mirroring transform flips the winding: keep fronts outside
+        tris = tris[:, [0, 2, 1]]
+    normals = mesh.shading_normals
+    if normals is not None:
+        nm = np.linalg.inv(lin).T
+        normals = normals @ nm.T
+        normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-300)
+        if np.linalg.det(lin) < 0:
+            normals = normals[:, [0, 2, 1]]
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=-1)
+    mat = desc.materials[o.material]
+    lum = mat.emittance * _luminance(mat.rgb) if mat.is_emitter else 0.0
+    return dict(tris=tris, normals=normals, material=o.material, area=area, power=lum * area)
+
+
+def _build_meshes(parts, total_power, arr):
+    """One BVH over every mesh triangle of the frame. Returns (Meshes | None, emitter rows
+    (triangle index in BVH order, power) | None)."""
+    if not parts:
+        return None, None
+    from .bvh import device_bvh
+    from .bvh_build import build_bvh
+
+    keep = np.concatenate([p["area"] for p in parts]) > 0
+    if not keep.all():  # triangles that collapse in world space can never be hit
+        import warnings
+
+        warnings.warn(f"{int((~keep).sum())} mesh triangles have zero area after transforming; dropped",
+                      stacklevel=3)
+        parts = [dict(p, tris=p["tris"][p["area"] > 0], area=p["area"][p["area"] > 0],
+                      power=p["power"][p["area"] > 0],
+                      normals=None if p["normals"] is None else p["normals"][p["area"] > 0])
+                 for p in parts]
+    tris = np.concatenate([p["tris"] for p in parts])
+    material = np.concatenate([np.full(len(p["tris"]), p["material"], np.int32) for p in parts])
+    area = np.concatenate([p["area"] for p in parts])
+    power = np.concatenate([p["power"] for p in parts])
+    has_normals = any(p["normals"] is not None for p in parts)
+    if has_normals:
+        geo = [np.repeat(_unit_normals(p["tris"])[:, None, :], 3, axis=1) for p in parts]
+        normals = np.concatenate([p["normals"] if p["normals"] is not None else g
+                                  for p, g in zip(parts, geo, strict=True)])
+    bvh = build_bvh(tris.astype(np.float32))
+    nodes, dtris = device_bvh(bvh, tris)
+    order = np.asarray(bvh.prim_order)
+    pmf = power[order] / total_power if total_power > 0 else np.zeros(len(order))
+    meshes = Meshes(nodes=nodes, tris=dtris,
+                    normals=arr(normals[order]) if has_normals else None,
+                    material=arr(material[order], np.int32), emit_pmf=arr(pmf),
+                    inv_area=arr(1.0 / area[order]))
+    emissive = np.nonzero(power[order] > 0)[0]
+    rows = (emissive.astype(np.int32), power[order][emissive]) if len(emissive) else None
+    return meshes, rows
+
+
+def _unit_normals(tris):
+    n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)

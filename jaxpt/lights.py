@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from . import sampling
-from .shapes import KIND_CUBE, KIND_SPHERE
+from .shapes import KIND_CUBE, KIND_MESH, KIND_SPHERE
 from .vecmath import apply_affine, dot, length, normalize
 
 
@@ -107,6 +107,26 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         le, pdf = jnp.where(sel, le_s, le), jnp.where(sel, pdf_s, pdf)
         valid = jnp.where(sel, ok, valid)
 
+    if "mesh" in feats.emitters:
+        with jax.named_scope("emitter_mesh"):
+            ms = scene.meshes
+            tp = jnp.clip(prim, 0, ms.material.shape[0] - 1)
+            v0, v1, v2 = (x[tp].astype(dt) for x in (ms.tris.v0, ms.tris.v1, ms.tris.v2))
+            b0, b1 = sampling.uniform_triangle(u2)
+            b0, b1 = b0.astype(dt), b1.astype(dt)
+            x = b0 * v0 + b1 * v1 + (1.0 - b0 - b1) * v2
+            n_l = normalize(jnp.cross(v1 - v0, v2 - v0))
+            v = x - p
+            d = length(v)
+            w = v / jnp.maximum(d, 1e-30)
+            cos_l = -dot(n_l, w)
+            pdf_m = pmf * ms.inv_area[tp] * d * d / jnp.maximum(cos_l, 1e-30)
+            sel = kind == KIND_MESH
+            wi, dist = jnp.where(sel, w, wi), jnp.where(sel, d, dist)
+            le = jnp.where(sel, mats.emission[ms.material[tp]], le)
+            pdf = jnp.where(sel, pdf_m, pdf)
+            valid = jnp.where(sel, (cos_l > 0) & (d > 0), valid)
+
     valid = valid & (pdf > 0) & jnp.all(jnp.isfinite(wi))
     return LightSample(wi=wi, dist=dist, le=le, pdf=jnp.where(valid, pdf, 0.0), valid=valid,
                        kind=kind, prim=prim)
@@ -132,6 +152,12 @@ def light_pdf(scene, kind, prim, o, d, t, n_hit):
         r = 0.5 * length(m[:, 0])
         p_s = sph.emit_pmf[sp] * sampling.uniform_cone_pdf_from_sin2(cap_sin2(o, c, r)).astype(dt)
         pdf = jnp.where(kind == KIND_SPHERE, p_s, pdf)
+    if "mesh" in feats.emitters:
+        ms = scene.meshes
+        tp = jnp.clip(prim, 0, ms.material.shape[0] - 1)
+        cos_l = jnp.abs(dot(n_hit, d))
+        p_m = ms.emit_pmf[tp] * ms.inv_area[tp] * t * t / jnp.maximum(cos_l, 1e-30)
+        pdf = jnp.where(kind == KIND_MESH, p_m, pdf)
     return pdf
 
 

@@ -65,14 +65,22 @@ def _continuous_weights(features, mats, mid):
     return w_d, w_g
 
 
-def eval_bsdf(features, mats, mid, wo, wi, n):
+def _frames(wo, n, ns):
+    """Geometric normal facing wo, and the shading normal turned to the same side."""
+    nf = jnp.where(dot(wo, n) >= 0, n, -n)
+    nsf = jnp.where(dot(ns, nf) >= 0, ns, -ns)
+    return nf, nsf
+
+
+def eval_bsdf(features, mats, mid, wo, wi, n, ns=None):
     """Non-delta part of the BSDF times |cos| at wi, and its sampling density.
 
-    Returns (f_cos (3,), pdf)."""
+    ``n`` is the geometric normal (decides the side: no light leaks through the surface),
+    ``ns`` the shading normal (defaults to ``n``). Returns (f_cos (3,), pdf)."""
     w_d, w_g = _continuous_weights(features, mats, mid)
-    nf = jnp.where(dot(wo, n) >= 0, n, -n)
+    ngf, nf = _frames(wo, n, n if ns is None else ns)
     cos_i = dot(wi, nf)
-    above = cos_i > 0
+    above = (cos_i > 0) & (dot(wi, ngf) > 0)
     f = jnp.zeros(3, wi.dtype)
     pdf = jnp.zeros((), wi.dtype)
     if "diffuse" in features.lobes:
@@ -93,15 +101,16 @@ def has_continuous(features, mats, mid):
     return (w_d + w_g) > 0
 
 
-def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel) -> BSDFSample:
+def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel, ns=None) -> BSDFSample:
     """Pick a lobe by its weight, then sample it.
 
     Args:
-      mid: material id; wo: unit direction to the previous vertex; n: outward normal.
-      u_lobe, u_fresnel: uniforms; u_dir: (2,) uniforms.
+      mid: material id; wo: unit direction to the previous vertex; n: outward geometric
+      normal; ns: shading normal (default n); u_lobe, u_fresnel: uniforms; u_dir: (2,).
     """
     dt = wo.dtype
-    nf = jnp.where(dot(wo, n) >= 0, n, -n)
+    ns = n if ns is None else ns
+    ngf, nf = _frames(wo, n, ns)
     w_d = mats.w_diffuse[mid]
     w_m = mats.w_mirror[mid]
     # Defaults (a lobe the scene lacks is never picked: its weight is 0 everywhere).
@@ -117,7 +126,7 @@ def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel) -> BSDFSam
 
     if cont:
         take = ~pick_glass & ~(pick_reflect & ~is_glossy)
-        wi_c, w_c, p, ok = _sample_continuous(features, mats, mid, wo, n, nf, u_dir,
+        wi_c, w_c, p, ok = _sample_continuous(features, mats, mid, wo, n, ns, nf, u_dir,
                                               pick_reflect & is_glossy)
         wi = jnp.where(take, wi_c, wi)
         weight = jnp.where(take, w_c, weight)
@@ -129,7 +138,7 @@ def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel) -> BSDFSam
         wi = jnp.where(take, wi_m, wi)
         weight = jnp.where(take, w_m3, weight)
         delta = delta | take
-        valid = valid | take
+        valid = valid | (take & (dot(wi_m, ngf) > 0))
     if "glass" in features.lobes:
         wi_g, w_g3, e2 = _sample_glass(mats, mid, wo, n, nf, u_fresnel)
         eta2 = jnp.where(pick_glass, e2, eta2)
@@ -140,7 +149,7 @@ def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel) -> BSDFSam
     return BSDFSample(wi=wi, weight=weight, pdf=pdf, delta=delta, valid=valid, eta2=eta2)
 
 
-def _sample_continuous(features, mats, mid, wo, n, nf, u_dir, use_glossy):
+def _sample_continuous(features, mats, mid, wo, n, ns, nf, u_dir, use_glossy):
     """Sample the diffuse or the Phong lobe; weight by the whole continuous mixture."""
     wi = nf
     if "diffuse" in features.lobes:
@@ -152,7 +161,7 @@ def _sample_continuous(features, mats, mid, wo, n, nf, u_dir, use_glossy):
             wi_g = sampling.to_world(sampling.phong_lobe(u_dir, mats.specex[mid]), r).astype(nf.dtype)
             wi = jnp.where(use_glossy, wi_g, wi)
     wi = normalize(wi)
-    f_cos, p = eval_bsdf(features, mats, mid, wo, wi, n)
+    f_cos, p = eval_bsdf(features, mats, mid, wo, wi, n, ns)
     ok = p > 0
     return wi, jnp.where(ok, f_cos / jnp.where(ok, p, 1.0), 0.0), p, ok
 
@@ -164,7 +173,8 @@ def _sample_mirror(mats, mid, wo, nf):
 
 @jax.named_scope("lobe_glass")
 def _sample_glass(mats, mid, wo, n, nf, u_fresnel):
-    """Smooth dielectric: reflect with the Fresnel probability, else refract."""
+    """Smooth dielectric: reflect with the Fresnel probability, else refract. ``n`` is the
+    outward geometric normal (it decides entering), ``nf`` the shading normal facing wo."""
     entering = dot(wo, n) >= 0
     ior = mats.ior[mid]
     eta = jnp.where(entering, ior, 1.0 / ior)  # n_t / n_i

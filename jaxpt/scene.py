@@ -29,8 +29,8 @@ def pytree_dataclass(cls):
 class Features:
     """What a scene uses; kernels branch on this in Python, so absent parts are never traced.
 
-    kinds: primitive kinds present ("cube", "sphere"). lobes: material lobes present
-    ("diffuse", "mirror", "glossy", "glass"). emitters: emitter kinds ("cube", "sphere").
+    kinds: primitive kinds present ("cube", "sphere", "mesh"). lobes: material lobes present
+    ("diffuse", "mirror", "glossy", "glass"). emitters: emitter kinds ("cube", "sphere", "mesh").
     thin_lens: APERTURE > 0 and FOCAL > 0.
     """
 
@@ -81,6 +81,23 @@ class Shapes:
 
 
 @pytree_dataclass
+class Meshes:
+    """All mesh triangles of a frame, in world space, in one BVH (F triangles, BVH order).
+
+    nodes: BVH arrays (jaxpt.bvh.BVHNodes); tris: corners v0, v1, v2 (F,3) each;
+    normals (F,3,3) per-corner unit shading normals or None; material (F,) int32;
+    emit_pmf (F,) light-sampling pick probability per triangle; inv_area (F,).
+    """
+
+    nodes: object
+    tris: object
+    normals: jax.Array | None
+    material: jax.Array
+    emit_pmf: jax.Array
+    inv_area: jax.Array
+
+
+@pytree_dataclass
 class Materials:
     """Per-material arrays (M of them): rgb (M,3), specex (M,), specrgb (M,3),
     w_diffuse / w_mirror / w_glass (M,) lobe weights, ior (M,), emission (M,3) = EMITTANCE*RGB."""
@@ -99,7 +116,8 @@ class Materials:
 class Emitters:
     """Light-sampling table over all emissive primitives (E of them), cube ones first.
 
-    kind (E,) int32 (0 cube, 1 sphere); prim (E,) index into that kind's Shapes;
+    kind (E,) int32 (0 cube, 1 sphere, 2 mesh triangle); prim (E,) index into that kind's
+    arrays (for meshes: the triangle in BVH order);
     cdf (E,) cumulative pick probabilities (by power); face_cdf (E,6) cumulative face-area
     probabilities (cubes; unused for spheres); center (E,3), radius (E,) (spheres).
     """
@@ -121,6 +139,7 @@ class Scene:
     materials: Materials
     cubes: Shapes | None
     spheres: Shapes | None
+    meshes: Meshes | None
     emitters: Emitters | None
     features: Features = static_field()
     depth: int = static_field(default=8)

@@ -16,17 +16,20 @@ import jax.numpy as jnp
 
 from .vecmath import apply_affine, apply_linear, dot, normalize, safe_div
 
-KIND_CUBE, KIND_SPHERE = 0, 1
+KIND_CUBE, KIND_SPHERE, KIND_MESH = 0, 1, 2
 _NAMES = {KIND_CUBE: "cube", KIND_SPHERE: "sphere"}
 _GAMMA_SCALE = 32.0  # error-bound multiplier: float32 eps times a safety factor
 
 
 class Hit(NamedTuple):
-    """Nearest-hit record of one ray. kind -1 means a miss (t = inf)."""
+    """Nearest-hit record of one ray. kind -1 means a miss (t = inf); b1, b2 are the
+    barycentrics of a triangle hit (0 otherwise)."""
 
     t: jax.Array
     kind: jax.Array
     prim: jax.Array
+    b1: jax.Array
+    b2: jax.Array
 
 
 def ray_sphere(o, d, tmin):
@@ -84,22 +87,41 @@ def nearest_hit(scene, o, d, tmin=0.0) -> Hit:
         ts.append(t)
         kinds.append(jnp.full(t.shape, kind, jnp.int32))
         prims.append(jnp.arange(t.shape[0], dtype=jnp.int32))
+    b1 = b2 = jnp.zeros((), d.dtype)
+    if not ts and scene.meshes is None:  # an empty scene: every ray escapes
+        z = jnp.zeros((), d.dtype)
+        return Hit(t=jnp.asarray(jnp.inf, d.dtype), kind=jnp.int32(-1), prim=jnp.int32(-1), b1=z, b2=z)
+    if scene.meshes is not None:
+        with jax.named_scope("shape_mesh"):
+            from .bvh import intersect_triangles_bvh
+
+            m = scene.meshes
+            tm, pm, b1, b2 = intersect_triangles_bvh(m.nodes, m.tris, o.astype(jnp.float32),
+                                                     d.astype(jnp.float32), tmin=tmin)
+        ts.append(tm.astype(d.dtype)[None])
+        kinds.append(jnp.full((1,), KIND_MESH, jnp.int32))
+        prims.append(pm[None])
+        b1, b2 = b1.astype(d.dtype), b2.astype(d.dtype)
     t_all = jnp.concatenate(ts)
     i = jnp.argmin(t_all).astype(jnp.int32)
     t = t_all[i]
     miss = ~jnp.isfinite(t)
-    return Hit(t=t, kind=jnp.where(miss, -1, jnp.concatenate(kinds)[i]),
-               prim=jnp.where(miss, -1, jnp.concatenate(prims)[i]))
+    kind = jnp.where(miss, -1, jnp.concatenate(kinds)[i])
+    is_mesh = kind == KIND_MESH
+    return Hit(t=t, kind=kind, prim=jnp.where(miss, -1, jnp.concatenate(prims)[i]),
+               b1=jnp.where(is_mesh, b1, 0.0), b2=jnp.where(is_mesh, b2, 0.0))
 
 
 class SurfacePoint(NamedTuple):
     """Where a ray hit: world point, outward unit geometric normal, error bound (>= 0, world
-    units) for spawning, material id."""
+    units) for spawning, material id, unit shading normal (= n except on meshes with vertex
+    normals)."""
 
     p: jax.Array
     n: jax.Array
     err: jax.Array
     material: jax.Array
+    ns: jax.Array
 
 
 def _surface_of_kind(shapes, kind, prim, o, d, t):
@@ -120,7 +142,27 @@ def _surface_of_kind(shapes, kind, prim, o, d, t):
     # Forward error bound of the affine map (pbrt-v4 Transform::ApplyPoint error).
     eps = jnp.asarray(jnp.finfo(p.dtype).eps, p.dtype) * _GAMMA_SCALE
     err = eps * (jnp.abs(m_world[:, :3]) @ jnp.abs(po) + jnp.abs(m_world[:, 3]))
-    return SurfacePoint(p=p, n=n, err=err, material=shapes.material[prim])
+    return SurfacePoint(p=p, n=n, err=err, material=shapes.material[prim], ns=n)
+
+
+@jax.named_scope("shape_mesh")
+def _surface_of_mesh(meshes, hit: Hit, dt):
+    prim = jnp.clip(hit.prim, 0, meshes.material.shape[0] - 1)
+    v0 = meshes.tris.v0[prim].astype(dt)
+    v1 = meshes.tris.v1[prim].astype(dt)
+    v2 = meshes.tris.v2[prim].astype(dt)
+    b0 = 1.0 - hit.b1 - hit.b2
+    # The barycentric point, with pbrt-v4's bound gamma(7) * sum |b_i v_i|.
+    p = b0 * v0 + hit.b1 * v1 + hit.b2 * v2
+    eps = jnp.asarray(jnp.finfo(jnp.float32).eps, dt) * _GAMMA_SCALE
+    err = eps * (jnp.abs(b0 * v0) + jnp.abs(hit.b1 * v1) + jnp.abs(hit.b2 * v2))
+    n = normalize(jnp.cross(v1 - v0, v2 - v0))
+    ns = n
+    if meshes.normals is not None:
+        c = meshes.normals[prim].astype(dt)
+        ns = normalize(b0 * c[0] + hit.b1 * c[1] + hit.b2 * c[2])
+        ns = jnp.where(dot(ns, ns) > 0, ns, n)
+    return SurfacePoint(p=p, n=n, err=err, material=meshes.material[prim], ns=ns)
 
 
 def surface_point(scene, hit: Hit, o, d) -> SurfacePoint:
@@ -132,6 +174,8 @@ def surface_point(scene, hit: Hit, o, d) -> SurfacePoint:
         prim = jnp.clip(hit.prim, 0, shapes.material.shape[0] - 1)
         t = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
         outs.append((kind, _surface_of_kind(shapes, kind, prim, o, d, t)))
+    if scene.meshes is not None:
+        outs.append((KIND_MESH, _surface_of_mesh(scene.meshes, hit, d.dtype)))
     sp = outs[0][1]
     for kind, other in outs[1:]:
         sel = hit.kind == kind

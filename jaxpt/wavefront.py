@@ -169,8 +169,9 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             u_face = rand(P_FACE, 1)[:, 0]
             u_l = rand(P_LIGHT, 2)
             ls = jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c))(sp.p, u_pick, u_face, u_l)
-            f_cos, p_b = jax.vmap(lambda m_, wo_, wi_, n_: eval_bsdf(feats, mats, m_, wo_, wi_, n_))(
-                mid, wo, ls.wi, sp.n)
+            f_cos, p_b = jax.vmap(
+                lambda m_, wo_, wi_, n_, ns_: eval_bsdf(feats, mats, m_, wo_, wi_, n_, ns_))(
+                mid, wo, ls.wi, sp.n, sp.ns)
             so = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, ls.wi)
             sh = hit_fn(so, ls.wi)
             visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= ls.dist * (1 - 1e-4))
@@ -184,8 +185,9 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         u_lobe = rand(P_LOBE, 1)[:, 0]
         u_dir = rand(P_DIR, 2)
         u_fr = rand(P_FRESNEL, 1)[:, 0]
-        bs = jax.vmap(lambda m_, wo_, n_, a, b, c: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c))(
-            mid, wo, sp.n, u_lobe, u_dir, u_fr)
+        bs = jax.vmap(
+            lambda m_, wo_, n_, a, b, c, ns_: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c, ns_))(
+            mid, wo, sp.n, u_lobe, u_dir, u_fr, sp.ns)
         beta = beta * bs.weight
         eta2 = eta2 * bs.eta2
         end = end | ~bs.valid | jnp.all(beta <= 0, axis=-1)

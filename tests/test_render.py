@@ -252,6 +252,7 @@ def test_program_leaves_out_unused_features():
     for scope in ("lobe_glass", "lobe_mirror", "lobe_glossy", "thin_lens", "shape_sphere"):
         assert scope not in diffuse, scope
         assert scope in full, scope
+    assert "shape_mesh" not in diffuse and "emitter_mesh" not in diffuse
     assert len(full) > 1.3 * len(diffuse), (len(full), len(diffuse))
 
 
