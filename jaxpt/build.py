@@ -93,7 +93,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
         rgb=arr([m.rgb for m in mats]), specex=arr(specex), specrgb=arr([m.specrgb for m in mats]),
         w_diffuse=arr(w[:, 0]), w_mirror=arr(w[:, 1]), w_glass=arr(w[:, 2]),
         ior=arr([m.ior if m.ior > 0 else 1.0 for m in mats]),
-        emission=arr([[m.emittance * c for c in m.rgb] for m in mats]),
+        emittance=arr([m.emittance if m.is_emitter else 0.0 for m in mats]),
     )
 
     # Transforms and emitter power per object, grouped by kind.

@@ -39,3 +39,40 @@ def _thin_lens(cam, d, u_lens):
     o = cam.eye + lens[0] * cam.right + lens[1] * cam.up
     focus = cam.eye + cam.focus_distance * d
     return o, normalize(focus - o)
+
+
+def exact_film_positions(cam, layout, cell, jitter, u_lens, thin_lens: bool):
+    """Film offsets of a sample, written so that focus distance and field of view move the
+    film point instead of the ray (the reparametrisation of docs/GRADIENTS.md).
+
+    For lens point l and film point s, the thin-lens ray equals the ray from the lens point
+    along ``forward + q`` with ``q = s * tan - a l / f`` (per axis): it depends on q alone.
+    Holding q fixed, ``s(f, fovy) = (q + a l / f) / tan(fovy)``; the density of s then changes
+    by the Jacobian ``tan0^2 / tan^2``. Returns (jitter (2,), weight): at the primal values
+    the jitter equals ``jitter`` and the weight 1 exactly; their derivatives are exact.
+    """
+    from jax import lax
+
+    from .film import film_point
+
+    w, h = cam.width, cam.height
+    x0, y0 = film_point(layout, cell, jitter)
+    sx0 = -1.0 + 2.0 * x0 / w
+    sy0 = 1.0 - 2.0 * y0 / h
+    ty = jnp.tan(jnp.deg2rad(cam.fovy))
+    ty0 = lax.stop_gradient(ty)
+    tx, tx0 = ty * (w / h), ty0 * (w / h)
+    qx, qy = sx0 * tx0, sy0 * ty0
+    if thin_lens:
+        lens = sampling.concentric_disk(u_lens).astype(jitter.dtype) * lax.stop_gradient(cam.aperture)
+        f = cam.focus_distance
+        f0 = lax.stop_gradient(f)
+        sx = (qx - lens[0] / f0 + lens[0] / f) / tx
+        sy = (qy - lens[1] / f0 + lens[1] / f) / ty
+    else:
+        sx, sy = qx / tx, qy / ty
+    x = (sx + 1.0) * (w / 2.0)
+    y = (1.0 - sy) * (h / 2.0)
+    moved = jnp.stack([x - lax.stop_gradient(x), y - lax.stop_gradient(y)])
+    jac = (tx0 * ty0) / (tx * ty)
+    return jitter + moved, 1.0 + (jac - lax.stop_gradient(jac))

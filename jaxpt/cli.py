@@ -4,6 +4,11 @@
                  [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
                  [--pool-size N] [--variant regen|mask] [--json] [--quiet]
     jaxpt info [SCENE] [--json]
+    jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
+                   [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
+                   [--variant regen|mask] [--depth D] [--filter box|tent|gaussian]
+    jaxpt bench ...     (delegates to jaxpt.bench; see ``jaxpt bench --help``)
+    jaxpt check ...     (delegates to jaxpt.check; see ``jaxpt check --help``)
 
 SCENE may be written ``scene=FILE`` (the seed program's form) and defaults to the bundled
 ``cornell.txt``. Without a command, ``render`` is meant (``jaxpt scene=FILE`` works as the
@@ -13,7 +18,8 @@ Exit status:
   0    done; the image(s) are written.
   1    an unexpected failure (a message on stderr; ``JAXPT_TRACEBACK=1`` shows the traceback).
   2    a rejected scene (the :class:`SceneError` text, ``FILE:LINE: ...``) or bad arguments;
-       nothing is rendered or written.
+       nothing is rendered or written. ``converge --plot`` without matplotlib installed is
+       reported here too, before anything is rendered.
   130  interrupted (Ctrl-C): the passes done so far are written as the image, and stderr says
        so; the status still tells scripts that the image has fewer samples than asked for.
        A second Ctrl-C stops at once without writing.
@@ -46,7 +52,8 @@ __all__ = ["main"]
 
 PROG = "jaxpt"
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-_COMMANDS = ("render", "info")
+_COMMANDS = ("render", "info", "converge", "bench", "check")
+_DELEGATED = {"bench": "jaxpt.bench", "check": "jaxpt.check"}
 
 
 class UsageError(Exception):
@@ -121,7 +128,65 @@ def _parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="describe a scene: objects, materials, lights, frames, features")
     i.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
     i.add_argument("--json", action="store_true", help="print one JSON object")
+
+    c = sub.add_parser(
+        "converge", help="measure error against spp and render time (convergence table)",
+        description="Render progressively, stop at each spp point, and compare with a reference: "
+                    "relMSE, RMSE, mean CIEDE2000 and relMSE*spp (flat for an unbiased estimator), "
+                    "with the slope of log relMSE against log spp (about -1 when unbiased; flatter "
+                    "than -0.8 is flagged as bias or fireflies). Seconds are cumulative render "
+                    "seconds after compilation; compile time is reported separately.")
+    c.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
+    c.add_argument("--reference", metavar="REF", help="reference image (.exr linear); one whose size is "
+                   "an integer multiple of the render's is box-downsampled. Default: a render with "
+                   "16x the largest spp and another seed")
+    c.add_argument("--spp", type=_spp_points, default=None, metavar="1,2,4,...",
+                   help="spp points, strictly increasing (default 1,2,4,...,1024)")
+    c.add_argument("--time-budget", type=_positive_float, metavar="SECONDS",
+                   help="stop adding points once the cumulative render time exceeds this")
+    c.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    c.add_argument("--plot", metavar="OUT.png", help="write a log-log figure of relMSE against seconds "
+                   "(needs matplotlib: the 'plot' extra)")
+    c.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    c.add_argument("--no-nee", dest="nee", action="store_false",
+                   help="no next-event estimation (plain path tracing)")
+    c.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
+    c.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
+                   "(replaces DEPTH)")
+    c.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
+                   help="pixel reconstruction filter (default box)")
+    c.add_argument("--variant", choices=("regen", "mask"), default="regen",
+                   help="path pool strategy (default regen)")
+    c.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
+                   help="samples per pixel per pass (default from the image size and device)")
+    c.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
+                   "(default per device)")
+    c.add_argument("--quiet", "-q", action="store_true", help="no per-point progress on stderr")
+
+    for name, what in (("bench", "throughput and compile-time benchmarks (jaxpt.bench)"),
+                       ("check", "correctness checks (jaxpt.check)")):
+        d = sub.add_parser(name, help=what, add_help=False)
+        d.add_argument("rest", nargs=argparse.REMAINDER)
     return p
+
+
+def _spp_points(text: str) -> list[int]:
+    from .converge import parse_spp_points
+
+    try:
+        return parse_spp_points(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, found {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, found {text!r}")
+    return v
 
 
 def _scene_path(arg: str | None) -> Path:
@@ -345,6 +410,66 @@ def _info(args) -> int:
     return EXIT_OK
 
 
+def _converge(args) -> int:
+    from . import converge as cv
+
+    scene_path = _scene_path(args.scene)
+    if args.plot is not None:
+        try:
+            cv.check_plot_available()
+        except cv.PlotUnavailable as e:
+            raise UsageError(str(e)) from None
+    if args.reference is not None and not Path(args.reference).is_file():
+        raise UsageError(f"reference {args.reference!r}: no such file")
+    desc = load_scene(scene_path)
+    show = not args.quiet and not args.json
+
+    def progress(pt):
+        if show:
+            _note(f"converge: {pt['spp']} spp, {pt['seconds']:.2f} s, relMSE {pt['relmse']:.4g}")
+
+    try:
+        report = cv.convergence(
+            desc, spp_points=args.spp or list(cv.DEFAULT_SPP_POINTS), reference=args.reference,
+            seed=args.seed, nee=args.nee, depth=args.depth, filter=args.filter, variant=args.variant,
+            resolution=args.resolution, time_budget=args.time_budget, spp_per_pass=args.spp_per_pass,
+            pool_size=args.pool_size, progress=progress)
+    except ValueError as e:
+        if isinstance(e, SceneError):
+            raise
+        raise UsageError(str(e)) from None
+    report["scene"] = str(scene_path)
+    if args.plot is not None:
+        report["plot"] = str(cv.plot_convergence([report], args.plot))
+    if args.json:
+        print(json.dumps(report, indent=2), flush=True)
+    else:
+        print(cv.format_report(report), flush=True)
+        if args.plot is not None:
+            print(f"wrote {report['plot']}", flush=True)
+    return EXIT_OK
+
+
+def _delegate(name: str, rest: list[str]) -> int:
+    """``jaxpt bench ...`` / ``jaxpt check ...``: hand the remaining arguments to that module."""
+    import importlib
+
+    module = _DELEGATED[name]
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name != module:
+            raise
+        _note(f"error: '{PROG} {name}' is not available: the module {module} is missing from this "
+              "installation")
+        return EXIT_FAILURE
+    try:
+        code = mod.main(list(rest))
+    except SystemExit as e:  # its argparse's --help or usage error
+        code = e.code if isinstance(e.code, int) or e.code is None else EXIT_USAGE
+    return EXIT_OK if code is None else int(code)
+
+
 def _normalise_argv(argv: list[str]) -> list[str]:
     """``jaxpt scene=FILE ...`` and ``jaxpt FILE ...`` mean ``jaxpt render ...``."""
     if not argv or (argv[0] not in _COMMANDS and argv[0] not in ("-h", "--help", "--version")):
@@ -355,13 +480,17 @@ def _normalise_argv(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (see the module docstring)."""
     argv = _normalise_argv(list(sys.argv[1:] if argv is None else argv))
-    parser = _parser()
+    delegated = argv[0] in _DELEGATED
+    if not delegated:
+        parser = _parser()
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as e:  # argparse has printed its message (or the help)
+            return e.code if isinstance(e.code, int) else EXIT_USAGE
     try:
-        args = parser.parse_args(argv)
-    except SystemExit as e:  # argparse has printed its message (or the help)
-        return e.code if isinstance(e.code, int) else EXIT_USAGE
-    try:
-        return _render(args) if args.command == "render" else _info(args)
+        if delegated:  # the rest of argv goes through unparsed
+            return _delegate(argv[0], argv[1:])
+        return {"render": _render, "info": _info, "converge": _converge}[args.command](args)
     except (SceneError, UsageError) as e:
         _note(f"error: {e}")
         return EXIT_USAGE

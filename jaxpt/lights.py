@@ -82,7 +82,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         w = v / jnp.maximum(d, 1e-30)
         cos_l = -dot(n_l, w)
         pdf_c = pmf * cubes.inv_area[cp] * d * d / jnp.maximum(cos_l, 1e-30)
-        le_c = mats.emission[cubes.material[cp]]
+        le_c = mats.emission(cubes.material[cp])
         ok = (cos_l > 0) & (d > 0)
         sel = kind == KIND_CUBE
         wi, dist = jnp.where(sel, w, wi), jnp.where(sel, d, dist)
@@ -100,7 +100,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         w = normalize(w)
         t = _sphere_world(p, c, r, w)
         pdf_s = pmf * sampling.uniform_cone_pdf_from_sin2(sin2).astype(dt)
-        le_s = mats.emission[sph.material[sp]]
+        le_s = mats.emission(sph.material[sp])
         ok = sin2 < 1.0
         sel = kind == KIND_SPHERE
         wi, dist = jnp.where(sel, w, wi), jnp.where(sel, t, dist)
@@ -123,7 +123,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
             pdf_m = pmf * ms.inv_area[tp] * d * d / jnp.maximum(cos_l, 1e-30)
             sel = kind == KIND_MESH
             wi, dist = jnp.where(sel, w, wi), jnp.where(sel, d, dist)
-            le = jnp.where(sel, mats.emission[ms.material[tp]], le)
+            le = jnp.where(sel, mats.emission(ms.material[tp]), le)
             pdf = jnp.where(sel, pdf_m, pdf)
             valid = jnp.where(sel, (cos_l > 0) & (d > 0), valid)
 

@@ -39,9 +39,10 @@ def fresnel_dielectric(cos_i, eta):
     """Unpolarized Fresnel reflectance for cos_i >= 0 and relative IOR eta = n_t / n_i.
 
     Returns (F, cos_t); F = 1 under total internal reflection."""
-    sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
-    tir = sin2_t >= 1.0
-    cos_t = jnp.sqrt(jnp.maximum(1.0 - sin2_t, 0.0))
+    # cos_t^2 = 1 - (1 - cos_i^2) / eta^2, written without cancellation: exact at eta = 1.
+    cos2_t = (cos_i * cos_i + (eta - 1.0) * (eta + 1.0)) / (eta * eta)
+    tir = cos2_t < 0.0
+    cos_t = jnp.sqrt(jnp.maximum(cos2_t, 0.0))
     rs = (cos_i - eta * cos_t) / jnp.maximum(cos_i + eta * cos_t, 1e-30)
     rp = (eta * cos_i - cos_t) / jnp.maximum(eta * cos_i + cos_t, 1e-30)
     f = 0.5 * (rs * rs + rp * rp)

@@ -7,6 +7,7 @@ so the image depends on (scene, seed, spp, spp_per_pass) only, never on the pool
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -19,7 +20,8 @@ import numpy as np
 from . import sampling
 from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
-from .wavefront import VARIANTS, PassConfig, _keys, jitter_of, run_pass
+from .camera import exact_film_positions
+from .wavefront import P_LENS, VARIANTS, PassConfig, _keys, draw, jitter_of, lane_hash, run_pass
 
 
 def device_kind() -> str:
@@ -51,15 +53,69 @@ def seed_from_key(key) -> int:
     return h
 
 
-@partial(jax.jit, static_argnames=("cfg",), donate_argnums=(1,))
-def _pass_step(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
-    buf, nonfinite, segments = run_pass(scene, cfg, seed, pass_index, k_valid)
+def _pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
+    """One pass traced and resolved into the running sum ``total`` (H, W, 3)."""
     lay = cfg.layout
+    seed = jnp.asarray(seed, jnp.uint32)
     sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
     cell, s = _keys(cfg, sid, pass_index)
-    jit = jax.vmap(lambda c, ss: jitter_of(jnp.asarray(seed, jnp.uint32), c, ss))(cell, s)
-    jit = jit.astype(buf.dtype).reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
+    dt = scene.camera.eye.dtype
+    jit = jax.vmap(lambda c, ss: jitter_of(seed, c, ss))(cell, s).astype(dt)
+    weight = None
+    ray_scene = scene
+    if cfg.gradient == "exact":
+        # Rays see the camera with focus and field of view detached; the film positions carry
+        # their whole dependence (camera.exact_film_positions).
+        cam = scene.camera
+        ray_cam = dataclasses.replace(cam, focus_distance=jax.lax.stop_gradient(cam.focus_distance),
+                                      fovy=jax.lax.stop_gradient(cam.fovy))
+        ray_scene = dataclasses.replace(scene, camera=ray_cam)
+        u_lens = jax.vmap(lambda c, ss: draw(lane_hash(seed, c, ss, 0), P_LENS, 2))(cell, s).astype(dt)
+        jit, weight = jax.vmap(lambda c, j, u: exact_film_positions(
+            cam, lay, c, j, u, scene.features.thin_lens))(cell, jit, u_lens)
+        weight = weight.reshape(cfg.k, lay.cells_h, lay.cells_w)
+    buf, nonfinite, segments = run_pass(ray_scene, cfg, seed, pass_index, k_valid)
+    if weight is not None:
+        buf = buf * weight[..., None]
+    jit = jit.reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
     return total + resolve(lay, buf, jit, k_valid), nonfinite, segments
+
+
+_pass_step = partial(jax.jit, static_argnames=("cfg",), donate_argnums=(1,))(_pass_body)
+_pass_step_traced = partial(jax.jit, static_argnames=("cfg",))(_pass_body)
+
+GRADIENTS = ("exact", "naive")
+_REVERSE_HINT = (
+    "jaxpt.render(loop='while') uses lax.while_loop with path regeneration, which JAX can only "
+    "differentiate in forward mode: use jax.jvp / jax.jacfwd, or pass loop='scan' (a bounded "
+    "lax.scan over DEPTH without regeneration) to use jax.grad / jax.vjp.")
+
+
+def _is_traced(tree) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _is_reverse_traced(tree) -> bool:
+    """Whether a leaf is being linearized for reverse mode (jax.grad / jax.vjp)."""
+    names = ("LinearizeTracer", "JaxprTracer")
+    return any(type(x).__name__ in names for x in jax.tree_util.tree_leaves(tree))
+
+
+def _render_traced(scene: Scene, cfg: PassConfig, seed: int, spp: int):
+    """Differentiable render: passes are jitted, accumulated as traced values."""
+    cam = scene.camera
+    total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
+    n_pass = math.ceil(spp / cfg.k)
+    for pi in range(n_pass):
+        kv = min(cfg.k, spp - pi * cfg.k)
+        try:
+            total, _, _ = _pass_step_traced(scene, total, np.uint32(seed), np.int32(pi), np.int32(kv),
+                                            cfg=cfg)
+        except ValueError as e:
+            if "Reverse-mode differentiation does not work" in str(e):
+                raise ValueError(_REVERSE_HINT) from e
+            raise
+    return total / spp
 
 
 @dataclass
@@ -172,15 +228,47 @@ class RenderSession:
 
 def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
            pool_size: int | None = None, nee: bool = True, variant: str = "regen",
-           spp_per_pass: int | None = None) -> np.ndarray:
+           spp_per_pass: int | None = None, gradient: str = "exact", loop: str = "while"):
     """Render one built frame. Returns (H, W, 3) float32 linear radiance.
 
-    See :class:`RenderSession` for the arguments."""
-    s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
-                      pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass)
-    for _ in s.passes():
-        pass
-    return s.image()
+    See :class:`RenderSession` for most arguments. Differentiable: when ``scene`` holds
+    tracers (inside ``jax.jvp``, ``jax.jacfwd``, ``jax.grad``...) the result is a traced
+    array.
+
+    Args:
+      gradient: how derivatives with respect to ``camera.focus_distance`` and ``camera.fovy``
+        are formed: ``"exact"`` moves each sample's film position instead of its ray, so the
+        derivative includes visibility changes at silhouettes (needs filter 'tent' or
+        'gaussian'); ``"naive"`` differentiates each ray (misses visibility; for comparison).
+      loop: ``"while"`` (path regeneration; forward-mode AD only) or ``"scan"`` (a bounded
+        ``lax.scan`` over DEPTH, one pool per pass; reverse-mode AD works, memory grows with
+        DEPTH x pixels x spp_per_pass).
+    """
+    if gradient not in GRADIENTS:
+        raise ValueError(f"unknown gradient {gradient!r}; expected one of {GRADIENTS}")
+    if loop not in ("while", "scan"):
+        raise ValueError(f"unknown loop {loop!r}; expected 'while' or 'scan'")
+    traced = _is_traced(scene)
+    if not traced and loop == "while":
+        s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
+                          pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass)
+        for _ in s.passes():
+            pass
+        return s.image()
+    if loop == "while" and _is_reverse_traced(scene):
+        raise ValueError(_REVERSE_HINT)
+    cam = scene.camera
+    if gradient == "exact" and filter == "box" and _is_traced((cam.focus_distance, cam.fovy)):
+        raise ValueError(
+            "the exact derivative with respect to focus_distance or fovy does not exist with the box "
+            "filter (its weights are discontinuous): use filter='tent' or filter='gaussian', or "
+            "gradient='naive' for the per-ray derivative")
+    base = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
+                         pool_size=pool_size, variant=variant,
+                         spp_per_pass=spp_per_pass or (1 if loop == "scan" else None))
+    cfg = dataclasses.replace(base.cfg, loop=loop,
+                              gradient="exact" if (gradient == "exact" and filter != "box") else "none")
+    return _render_traced(scene, cfg, base.seed, int(spp))
 
 
 del sampling

@@ -100,7 +100,9 @@ class Meshes:
 @pytree_dataclass
 class Materials:
     """Per-material arrays (M of them): rgb (M,3), specex (M,), specrgb (M,3),
-    w_diffuse / w_mirror / w_glass (M,) lobe weights, ior (M,), emission (M,3) = EMITTANCE*RGB."""
+    w_diffuse / w_mirror / w_glass (M,) lobe weights, ior (M,), emittance (M,) EMITTANCE.
+    The emitted radiance ``EMITTANCE * RGB`` is formed in the kernels so that derivatives
+    with respect to RGB include its emission."""
 
     rgb: jax.Array
     specex: jax.Array
@@ -109,7 +111,11 @@ class Materials:
     w_mirror: jax.Array
     w_glass: jax.Array
     ior: jax.Array
-    emission: jax.Array
+    emittance: jax.Array
+
+    def emission(self, mid):
+        """Emitted radiance (3,) of material ``mid`` (any leading shape of ``mid``)."""
+        return self.emittance[mid][..., None] * self.rgb[mid]
 
 
 @pytree_dataclass

@@ -57,7 +57,7 @@ def ray_cube(o, d, tmin):
     # A zero component with the origin between the slabs spans all t; outside, no hit.
     inside_slab = jnp.abs(o) <= 0.5
     t_a = jnp.where(d == 0, jnp.where(inside_slab, -jnp.inf, jnp.inf), t_a)
-    t_b = jnp.where(d == 0, jnp.where(inside_slab, jnp.inf, -jnp.inf), t_b)
+    t_b = jnp.where(d == 0, jnp.inf, t_b)  # outside the slab both bounds are +inf: a miss
     t_near = jnp.max(jnp.minimum(t_a, t_b))
     t_far = jnp.min(jnp.maximum(t_a, t_b))
     t = jnp.where(t_near > tmin, t_near, jnp.where(t_far > tmin, t_far, jnp.inf))

@@ -41,6 +41,8 @@ class PassConfig:
     pool: int
     variant: str = "regen"
     rr_start: int = 3  # Russian roulette from this many segments on
+    loop: str = "while"  # "while" (regeneration, forward-mode AD) or "scan" (bounded, reverse-mode AD)
+    gradient: str = "none"  # camera derivative: "none", "exact" (film reparametrisation), "naive"
 
 
 class PoolState(NamedTuple):
@@ -100,8 +102,9 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     Returns (buffer (k, cells_h, cells_w, 3), nonfinite count, segments traced)."""
     feats = scene.features
     lay = cfg.layout
-    P = cfg.pool
     n_buf = cfg.k * lay.n_cells
+    scan = cfg.loop == "scan"
+    P = n_buf if scan else cfg.pool
     n_total = k_valid * lay.n_cells
     dt = scene.camera.eye.dtype
     mats = scene.materials
@@ -120,7 +123,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     def body(st: PoolState) -> PoolState:
         # Generate camera rays for free lanes (regeneration), or refill all at once (masking).
         free = st.sid < 0
-        want = free if cfg.variant == "regen" else free & jnp.all(free)
+        want = free if (cfg.variant == "regen" and not scan) else free & jnp.all(free)
         rank = jnp.cumsum(want, dtype=jnp.int32) - 1
         new_id = st.next_id + rank
         give = want & (new_id < n_total)
@@ -148,7 +151,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         front = dot(wo, sp.n) > 0
 
         # Emission, MIS-weighted against light sampling when NEE could have found it.
-        le = jnp.where((front & ~miss)[:, None], mats.emission[mid], 0.0)
+        le = jnp.where((front & ~miss)[:, None], mats.emission(mid), 0.0)
         if do_nee:
             p_light = jax.vmap(lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_))(
                 hit.kind, hit.prim, o, d, jnp.where(miss, 1.0, hit.t), sp.n)
@@ -211,8 +214,11 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         term = active & end
         finite = jnp.all(jnp.isfinite(L), axis=-1)
         nonfinite = st.nonfinite + jnp.sum(term & ~finite, dtype=jnp.int32)
-        idx = jnp.where(term, sid, n_buf)
-        buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], L, 0.0), mode="drop")
+        if scan:  # lane i holds sample i for the whole pass: no write-out needed
+            buffer = st.buffer
+        else:
+            idx = jnp.where(term, sid, n_buf)
+            buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], L, 0.0), mode="drop")
         sid = jnp.where(term, -1, sid)
         segments = st.segments + jnp.sum(active, dtype=jnp.int32)
         return PoolState(next_id, sid, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
@@ -225,11 +231,19 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     init = PoolState(
         next_id=jnp.zeros((), jnp.int32), sid=jnp.full((P,), -1, jnp.int32), o=z3, d=z3, beta=z3, L=z3,
         bounce=jnp.zeros((P,), jnp.int32), pdf_prev=jnp.zeros((P,), dt),
-        delta_prev=jnp.ones((P,), bool), eta2=jnp.ones((P,), dt), buffer=jnp.zeros((n_buf, 3), dt),
+        delta_prev=jnp.ones((P,), bool), eta2=jnp.ones((P,), dt),
+        buffer=jnp.zeros((0 if scan else n_buf, 3), dt),
         nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32))
     if cfg.depth <= 0:
         final = init
+    elif scan:
+        # Bounded: every path ends within DEPTH segments, so DEPTH iterations finish the pass.
+        final, _ = jax.lax.scan(lambda st, _: (body(st), None), init, None, length=cfg.depth)
     else:
         final = jax.lax.while_loop(cond, body, init)
-    buf = final.buffer.reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
+    if scan:
+        ok = jnp.all(jnp.isfinite(final.L), axis=-1) & (jnp.arange(P, dtype=jnp.int32) < n_total)
+        buf = jnp.where(ok[:, None], final.L, 0.0).reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
+    else:
+        buf = final.buffer.reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
     return buf, final.nonfinite, final.segments

@@ -1,0 +1,62 @@
+"""Derivatives of images with respect to camera parameters, by forward-mode AD.
+
+``focus_gradient`` and ``fovy_gradient`` return (image, d image / d parameter) from one
+``jax.jvp`` through :func:`jaxpt.render`. With ``method="exact"`` (the default) the
+parameter moves film positions, not rays, so the derivative includes the visibility changes
+at silhouettes; ``method="naive"`` differentiates each camera ray, as a plain autodiff
+renderer would, and misses them. See docs/GRADIENTS.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .render import render
+from .scene import Scene
+
+WRT = {"focal": "focus_distance", "focus_distance": "focus_distance", "fovy": "fovy"}
+
+
+def with_camera(scene: Scene, **values) -> Scene:
+    """A copy of ``scene`` whose camera fields (``focus_distance``, ``fovy``, ...) are replaced."""
+    cam = scene.camera
+    vals = {k: jnp.asarray(v, getattr(cam, k).dtype) for k, v in values.items()}
+    return dataclasses.replace(scene, camera=dataclasses.replace(cam, **vals))
+
+
+def camera_gradient(scene: Scene, wrt: str, *, spp: int, key=0, filter: str = "tent",
+                    method: str = "exact", **render_kw):
+    """(image, d image / d wrt) as float32 numpy arrays (H, W, 3).
+
+    Args:
+      wrt: 'focal' (= 'focus_distance') or 'fovy' (degrees).
+      method: 'exact' (film reparametrisation; needs filter 'tent' or 'gaussian') or 'naive'.
+      render_kw: passed to :func:`jaxpt.render` (depth, nee, ...).
+    """
+    if wrt not in WRT:
+        raise ValueError(f"unknown parameter {wrt!r}; expected one of {sorted(WRT)}")
+    field = WRT[wrt]
+    x0 = getattr(scene.camera, field)
+
+    def f(x):
+        return render(with_camera(scene, **{field: x}), spp=spp, key=key, filter=filter,
+                      gradient=method, **render_kw)
+
+    img, d_img = jax.jvp(f, (x0,), (jnp.ones_like(x0),))
+    return np.asarray(img, np.float32), np.asarray(d_img, np.float32)
+
+
+def focus_gradient(scene: Scene, *, spp: int, key=0, filter: str = "tent", method: str = "exact",
+                   **render_kw):
+    """(image, d image / d focus_distance); see :func:`camera_gradient`."""
+    return camera_gradient(scene, "focal", spp=spp, key=key, filter=filter, method=method, **render_kw)
+
+
+def fovy_gradient(scene: Scene, *, spp: int, key=0, filter: str = "tent", method: str = "exact",
+                  **render_kw):
+    """(image, d image / d fovy in degrees); see :func:`camera_gradient`."""
+    return camera_gradient(scene, "fovy", spp=spp, key=key, filter=filter, method=method, **render_kw)

@@ -1,0 +1,215 @@
+"""``jaxpt.converge`` and ``jaxpt converge``: unbiasedness shows as relMSE falling like 1/spp.
+
+Tolerances, on a 16x16 closed box (tests/conftest.py ``box_scene``, depth 3, NEE on), spp points
+1, 2, 4, ..., 64 of one progressive session, against a 1024 spp render with another seed:
+
+- relMSE*spp stays within a factor 2 across the points (max / min <= 2). Measured: 1.64 for
+  seed 0. With 256 pixels the relMSE of one image is itself noisy, and heavy-tailed samples make
+  low-spp relMSE typically fall below its expectation, so a tighter bound would be fragile.
+- the slope of log relMSE against log spp lies in [-1.25, -0.8]. Measured: -1.08.
+- biased estimators are flagged (slope flatter than -0.8): a per-sample clamped estimator (every
+  1-spp sample clamped at 1.0, as firefly clamping does; measured slope -0.60) and a constant
+  offset of 10% of the mean (-0.72).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxpt import RenderSession, build_scene, metrics, parse_scene, render
+from jaxpt.converge import (SLOPE_THRESHOLD, box_downsample, convergence, fit_slope, format_report,
+                            parse_spp_points, reference_seed)
+
+from conftest import box_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+PTS = [1, 2, 4, 8, 16, 32, 64]
+FLAT_FACTOR = 2.0
+SLOPE_RANGE = (-1.25, -0.8)
+
+
+@pytest.fixture(scope="module")
+def box():
+    desc = parse_scene(box_scene(res=(16, 16), depth=3, spp=4))
+    scene = build_scene(desc)
+    ref = render(scene, spp=16 * PTS[-1], key=reference_seed(0), spp_per_pass=PTS[-1])
+    return desc, scene, ref
+
+
+# ---------------------------------------------------------------------------------------------
+# fit_slope and helpers (no rendering)
+# ---------------------------------------------------------------------------------------------
+
+
+def test_fit_slope_exact_power_laws():
+    spp = np.array([1, 2, 4, 8, 16, 32])
+    f = fit_slope(spp, 3.0 / spp)
+    assert f.slope == pytest.approx(-1.0) and f.intercept == pytest.approx(math.log(3.0))
+    assert not f.flagged and f.n == 6 and f.threshold == SLOPE_THRESHOLD
+    assert fit_slope(spp, spp ** -0.5).flagged  # flatter than -0.8
+    assert not fit_slope(spp, spp ** -2.0).flagged
+    # A bias floor: error = variance/spp + bias^2 flattens the tail.
+    assert fit_slope(spp, 1.0 / spp + 0.1).flagged
+
+
+def test_fit_slope_skips_unusable_points():
+    f = fit_slope([1, 2, 4, 8], [1.0, 0.0, 0.25, float("nan")])  # zero and NaN have no log
+    assert f.n == 2 and f.slope == pytest.approx(-1.0)
+    f = fit_slope([4], [0.5])
+    assert math.isnan(f.slope) and not f.flagged
+    with pytest.raises(ValueError):
+        fit_slope([1, 2], [1.0])
+
+
+def test_parse_spp_points():
+    assert parse_spp_points("1,2,4, 8") == [1, 2, 4, 8]
+    for bad in ("", "0,1", "4,2", "1,1", "a,b"):
+        with pytest.raises(ValueError):
+            parse_spp_points(bad)
+
+
+def test_box_downsample_is_block_mean():
+    rng = np.random.default_rng(0)
+    big = rng.random((8, 12, 3))
+    small = box_downsample(big, 2, 3)
+    assert small.shape == (2, 3, 3)
+    assert small[1, 2] == pytest.approx(big[4:8, 8:12].mean(axis=(0, 1)))
+    assert box_downsample(big, 8, 12) is not None
+    with pytest.raises(ValueError, match="integer multiple"):
+        box_downsample(big, 3, 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Unbiasedness and the bias check
+# ---------------------------------------------------------------------------------------------
+
+
+def test_unbiased_relmse_times_spp_is_flat(box):
+    desc, _, ref = box
+    rep = convergence(desc, spp_points=PTS, reference=ref, seed=0)
+    assert [p["spp"] for p in rep["points"]] == PTS
+    prod = np.array([p["relmse_spp"] for p in rep["points"]])
+    assert np.allclose(prod, [p["relmse"] * p["spp"] for p in rep["points"]])
+    assert prod.max() / prod.min() <= FLAT_FACTOR, prod
+    assert SLOPE_RANGE[0] <= rep["slope"] <= SLOPE_RANGE[1], rep["slope"]
+    assert not rep["slope_flagged"]
+    secs = [p["seconds"] for p in rep["points"]]
+    assert all(b >= a for a, b in zip(secs, secs[1:], strict=False)) and secs[0] > 0
+    assert rep["reference"] == "<array>" and rep["reference_seed"] is None
+    text = format_report(rep)
+    assert "relMSE*spp" in text and "slope of log relMSE against log spp" in text
+
+
+def test_biased_estimators_are_flagged(box):
+    _, scene, ref = box
+    # One sample per pass: the pass increments are single samples, clamped one by one.
+    s = RenderSession(scene, spp=PTS[-1], key=0, spp_per_pass=1)
+    prev = np.zeros_like(ref, dtype=np.float64)
+    clamped = np.zeros_like(prev)
+    err_plain, err_clamped, err_offset = [], [], []
+    for n in range(1, PTS[-1] + 1):
+        s.step()
+        cur = s.image().astype(np.float64) * n
+        clamped += np.minimum(cur - prev, 1.0)  # a clamped estimator: biased, less variance
+        prev = cur
+        if n in PTS:
+            img = cur / n
+            err_plain.append(metrics.relmse(img, ref))
+            err_clamped.append(metrics.relmse(clamped / n, ref))
+            err_offset.append(metrics.relmse(img + 0.1 * ref.mean(), ref))
+    plain = fit_slope(PTS, err_plain)
+    assert not plain.flagged and SLOPE_RANGE[0] <= plain.slope <= SLOPE_RANGE[1], plain
+    for name, errs in (("clamped", err_clamped), ("offset", err_offset)):
+        f = fit_slope(PTS, errs)
+        assert f.flagged, (name, f)
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------------------
+
+
+def _run_cli(args, cwd):
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "jaxpt", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_cli_converge_json_and_table(tmp_path):
+    scene = tmp_path / "box.txt"
+    scene.write_text(box_scene(res=(8, 8), depth=3, spp=2))
+    r = _run_cli(["converge", str(scene), "--spp", "1,2,4", "--json", "--resolution", "16x16"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    for key in ("scene", "reference", "device", "compile_seconds", "slope", "points"):
+        assert key in rep
+    assert (rep["width"], rep["height"]) == (16, 16)
+    assert [p["spp"] for p in rep["points"]] == [1, 2, 4]
+    for p in rep["points"]:
+        assert set(p) >= {"spp", "seconds", "samples_per_second", "relmse", "rmse", "delta_e"}
+        assert p["relmse"] > 0 and p["samples_per_second"] > 0
+    assert rep["reference_spp"] == 64 and "16x the largest spp" in rep["reference"]
+
+    # The table, with --no-nee and a reference file at 4x the size (box-downsampled).
+    from jaxpt import write_image
+
+    big = np.repeat(np.repeat(np.asarray(render(build_scene(parse_scene(box_scene(res=(16, 16), depth=3))),
+                                                spp=8, key=5), np.float32), 2, 0), 2, 1)
+    write_image(tmp_path / "ref.exr", big)
+    r = _run_cli(["converge", str(scene), "--spp", "1,2", "--no-nee", "--resolution", "16x16", "-q"],
+                 tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    header = next(ln for ln in lines if ln.lstrip().startswith("spp"))
+    assert header.split() == ["spp", "seconds", "samples/s", "relMSE", "RMSE", "mean", "dE2000",
+                              "relMSE*spp"]
+    ref_line = next(ln for ln in lines if ln.startswith("reference: "))
+    assert "(16x the largest spp, seed" in ref_line
+    assert any(ln.startswith("slope of log relMSE against log spp") for ln in lines)
+    assert "nee off" in r.stdout
+
+    r = _run_cli(["converge", str(scene), "--spp", "1", "--resolution", "16x16", "--json",
+                  "--reference", "ref.exr"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert "box-downsampled 2x2 to 16x16" in rep["reference"] and rep["slope"] is None
+    assert rep["points"][0]["relmse"] > 0
+
+
+def test_cli_converge_bad_arguments(tmp_path):
+    from jaxpt import cli
+
+    scene = tmp_path / "box.txt"
+    scene.write_text(box_scene(res=(8, 8), depth=3, spp=2))
+    assert cli.main(["converge", str(scene), "--spp", "4,2"]) == cli.EXIT_USAGE
+    assert cli.main(["converge", str(scene), "--reference", str(tmp_path / "missing.exr")]) == cli.EXIT_USAGE
+
+
+def test_cli_delegates_bench_and_check(monkeypatch, capsys):
+    import types
+
+    from jaxpt import cli
+
+    seen = {}
+
+    def fake_main(argv):
+        seen["argv"] = argv
+        return 0
+
+    fake = types.ModuleType("jaxpt.check")
+    fake.main = fake_main
+    monkeypatch.setitem(sys.modules, "jaxpt.check", fake)
+    assert cli.main(["check", "--fast", "x", "--json"]) == 0
+    assert seen["argv"] == ["--fast", "x", "--json"]
+
+    monkeypatch.setitem(sys.modules, "jaxpt.bench", None)  # import fails as if it were missing
+    assert cli.main(["bench", "--help"]) == cli.EXIT_FAILURE
+    assert "the module jaxpt.bench is missing" in capsys.readouterr().err

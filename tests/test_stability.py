@@ -1,0 +1,22 @@
+"""The stability battery (jaxpt.check): one test per case. Each case states its expectation
+(see ``jaxpt check`` or docs/STABILITY.md); every image of every case must be finite and no
+sample may be dropped by the film guard (``nonfinite_samples == 0``).
+
+Statistical cases compare block means against a two-seed noise estimate: the ratio T must lie
+below the 99.9% quantile of F(n, n), n = number of blocks; mean checks allow 4 standard
+errors estimated from the pixels; zero-variance furnaces allow a relative 1e-5."""
+
+from __future__ import annotations
+
+import pytest
+
+from jaxpt.check import battery, run_case
+
+CASES = {c.name: c for c in battery()}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_stability_case(name):
+    r = run_case(CASES[name])
+    assert r["passed"], f"{name}: expected {r['expectation']}; measured {r['measured']}"
+    assert r["nonfinite_samples"] == 0
