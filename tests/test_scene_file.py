@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import pytest
@@ -400,14 +399,19 @@ def test_nonexistent_and_directory(tmp_path):
     assert str(ei.value).startswith(f"{tmp_path}: ") and "directory" in str(ei.value)
 
 
-@pytest.mark.skipif(sys.platform == "win32" or os.geteuid() == 0, reason="root can read anything")
-def test_unreadable_scene_file(tmp_path):
+def test_unreadable_scene_file(tmp_path, monkeypatch):
+    """A file that cannot be read (permission denied) is a SceneError naming the file. The
+    read is made to fail by patching, so the test also runs as root (who can read anything)."""
     p = tmp_path / "locked.txt"
     p.write_text(good())
-    p.chmod(0)
+
+    def denied(self):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(type(p), "read_bytes", denied)
     with pytest.raises(SceneError) as ei:
         load_scene(p)
-    assert str(ei.value).startswith(f"{p}: ")
+    assert str(ei.value).startswith(f"{p}: ") and "Permission denied" in str(ei.value)
 
 
 def test_mesh_is_a_directory_or_unreadable(tmp_path):

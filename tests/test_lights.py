@@ -1,0 +1,145 @@
+"""Light and BSDF sampling through the renderer's own kernels: cube emitters are sampled
+uniformly by area (chi-square over faces and over a grid on each face), sphere emitters over
+the visible cap (chi-square in the cap's (cos, phi) cells), the reported pdfs match the
+sampling densities, and BSDF sample weights equal eval/pdf."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from conftest import box_scene
+from jaxpt.build import build_scene
+from jaxpt.lights import light_pdf, sample_light
+from jaxpt.materials import eval_bsdf, sample_bsdf
+from jaxpt.scene_file import parse_scene
+from jaxpt.shapes import KIND_CUBE, nearest_hit, surface_point
+
+N = 200_000
+ALPHA = 1e-3
+
+
+def _uniforms(seed, n, k):
+    return jnp.asarray(np.random.default_rng(seed).random((n, k)), jnp.float32)
+
+
+def _chi2_p(counts, expected):
+    keep = expected >= 5
+    obs = np.append(counts[keep], counts[~keep].sum())
+    exp = np.append(expected[keep], expected[~keep].sum())
+    if exp[-1] == 0:
+        obs, exp = obs[:-1], exp[:-1]
+    return stats.chisquare(obs, exp * obs.sum() / exp.sum()).pvalue
+
+
+def _light_scene(light_obj):
+    mats = "\nMATERIAL 2\nRGB 1 1 1\nEMITTANCE 5\n"
+    text = box_scene(res=(4, 4), light=False, extra_materials=mats, extra_objects=light_obj)
+    return build_scene(parse_scene(text))
+
+
+def test_cube_emitter_area_sampling_is_uniform():
+    """A rotated, non-uniformly scaled emissive cube: the face picked is proportional to its
+    world area, and points are uniform on the face (8x8 grid per face in object space)."""
+    sc = _light_scene("\nOBJECT 6\ncube\nmaterial 2\nframe 0\nTRANS 0 5 0\nROTAT 20 30 40\n"
+                      "SCALE 3 1 0.5\n")
+    p = jnp.array([0.0, 5.0, 4.0])  # shading point; every face is sampled regardless of facing
+    u = _uniforms(0, N, 4)
+    ls = jax.vmap(lambda a: sample_light(sc, p, a[0], a[1], a[2:]))(u)
+    x = np.asarray(p)[None, :] + np.asarray(ls.wi, np.float64) * np.asarray(ls.dist, np.float64)[:, None]
+    m_inv = np.asarray(sc.cubes.to_object[int(sc.emitters.prim[0])], np.float64)
+    po = x @ m_inv[:, :3].T + m_inv[:, 3]
+    axis = np.argmax(np.abs(po), axis=1)
+    face = 2 * axis + (po[np.arange(N), axis] < 0)
+    s = np.array([3.0, 1.0, 0.5])
+    areas = np.array([s[1] * s[2], s[1] * s[2], s[0] * s[2], s[0] * s[2], s[0] * s[1], s[0] * s[1]])
+    counts = np.bincount(face, minlength=6)
+    assert _chi2_p(counts, areas / areas.sum() * N) > ALPHA
+    for f in range(6):
+        sel = face == f
+        a = f // 2
+        uv = po[sel][:, [(a + 1) % 3, (a + 2) % 3]] + 0.5
+        h, _, _ = np.histogram2d(uv[:, 0], uv[:, 1], bins=8, range=[[0, 1], [0, 1]])
+        assert _chi2_p(h.ravel(), np.full(64, sel.sum() / 64)) > ALPHA / 6
+
+
+def test_sphere_emitter_samples_the_visible_cap_uniformly():
+    """Directions to a spherical emitter are uniform over its cap: chi-square in 20 bins of
+    cos(theta) over [cos theta_max, 1] times 16 bins of phi; every direction hits the sphere;
+    the reported pdf is 1 / (2 pi (1 - cos theta_max))."""
+    sc = _light_scene("\nOBJECT 6\nsphere\nmaterial 2\nframe 0\nTRANS 1 6 -1\nROTAT 0 0 0\n"
+                      "SCALE 2 2 2\n")
+    p = jnp.array([0.0, 2.0, 3.0])
+    u = _uniforms(1, N, 4)
+    ls = jax.vmap(lambda a: sample_light(sc, p, a[0], a[1], a[2:]))(u)
+    c = np.array([1.0, 6.0, -1.0])
+    axis = (c - np.asarray(p)) / np.linalg.norm(c - np.asarray(p))
+    sin2max = 1.0 / np.sum((c - np.asarray(p)) ** 2)
+    cmax = np.sqrt(1 - sin2max)
+    w = np.asarray(ls.wi, np.float64)
+    cos_t = w @ axis
+    t1 = np.cross(axis, [0.0, 0.0, 1.0])
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(axis, t1)
+    phi = np.arctan2(w @ t2, w @ t1)
+    h, _, _ = np.histogram2d(cos_t, phi, bins=[20, 16], range=[[cmax, 1.0], [-np.pi, np.pi]])
+    assert _chi2_p(h.ravel(), np.full(h.size, N / h.size)) > ALPHA
+    assert np.all(np.asarray(ls.valid))
+    x = np.asarray(p) + w * np.asarray(ls.dist)[:, None]
+    np.testing.assert_allclose(np.linalg.norm(x - c, axis=1), 1.0, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(ls.pdf), 1 / (2 * np.pi * (1 - cmax)), rtol=1e-4)
+
+
+def test_light_pdf_at_bsdf_hits_equals_sampling_pdf():
+    """light_pdf (used for MIS at BSDF hits) returns the density sample_light reports for the
+    same point, for a cube emitter."""
+    sc = _light_scene("\nOBJECT 6\ncube\nmaterial 2\nframe 0\nTRANS 0 7 0\nROTAT 10 0 0\n"
+                      "SCALE 2 0.5 2\n")
+    p = jnp.array([0.3, 2.0, 0.5])
+    u = _uniforms(2, 2000, 4)
+    ls = jax.vmap(lambda a: sample_light(sc, p, a[0], a[1], a[2:]))(u)
+    hit = jax.vmap(lambda w: nearest_hit(sc, p, w))(ls.wi)
+    sp = jax.vmap(lambda h, w: surface_point(sc, h, p, w))(hit, ls.wi)
+    ok = np.asarray(ls.valid & (hit.kind == KIND_CUBE) & (hit.prim == ls.prim))
+    assert ok.mean() > 0.3
+    pdf = jax.vmap(lambda k, pr, w, t, n: light_pdf(sc, k, pr, p, w, t, n))(
+        hit.kind, hit.prim, ls.wi, hit.t, sp.n)
+    np.testing.assert_allclose(np.asarray(pdf)[ok], np.asarray(ls.pdf)[ok], rtol=2e-3)
+
+
+MIXED = {"diffuse+glossy": "RGB 0.6 0.4 0.2\nREFL 0.4\nSPECX 25\nSPECRGB 0.9 0.9 0.9",
+         "glossy": "RGB 0 0 0\nREFL 1\nSPECX 300\nSPECRGB 1 0.8 0.6",
+         "diffuse": "RGB 0.3 0.6 0.9"}
+
+
+@pytest.mark.parametrize("name", sorted(MIXED))
+def test_bsdf_weight_is_eval_over_pdf_and_integrates(name):
+    """For a mixed diffuse/Phong material: every sampled weight equals eval_bsdf/pdf at the
+    sampled direction; the mean weight (the albedo estimate) equals a quadrature of
+    f cos over the hemisphere within 4 standard errors."""
+    text = box_scene(res=(2, 2), extra_materials=f"\nMATERIAL 2\n{MIXED[name]}\n",
+                     extra_objects="\nOBJECT 7\nsphere\nmaterial 2\nframe 0\nTRANS 0 2 0\n")
+    sc = build_scene(parse_scene(text))
+    mats, feats = sc.materials, sc.features
+    n = jnp.array([0.0, 0.0, 1.0])
+    wo = jnp.array([0.5, 0.0, np.sqrt(0.75)], jnp.float32)
+    u = _uniforms(3, N, 4)
+    bs = jax.vmap(lambda a: sample_bsdf(feats, mats, jnp.int32(2), wo, n, a[0], a[1:3], a[3]))(u)
+    f_cos, pdf = jax.vmap(lambda w: eval_bsdf(feats, mats, jnp.int32(2), wo, w, n))(bs.wi)
+    ok = np.asarray(bs.valid)
+    np.testing.assert_allclose(np.asarray(bs.weight)[ok], (np.asarray(f_cos) / np.asarray(pdf)[:, None])[ok],
+                               rtol=1e-4, atol=1e-6)
+    w = np.where(ok[:, None], np.asarray(bs.weight), 0.0)
+    mc, se = w.mean(0), w.std(0) / np.sqrt(N)
+    # Quadrature of f cos over the upper hemisphere (fine grid in cos theta, phi).
+    ct = (np.arange(400) + 0.5) / 400
+    ph = (np.arange(400) + 0.5) / 400 * 2 * np.pi
+    ct, ph = np.meshgrid(ct, ph, indexing="ij")
+    st = np.sqrt(1 - ct**2)
+    dirs = jnp.asarray(np.stack([st * np.cos(ph), st * np.sin(ph), ct], -1).reshape(-1, 3), jnp.float32)
+    fq, _ = jax.vmap(lambda x: eval_bsdf(feats, mats, jnp.int32(2), wo, x, n))(dirs)
+    quad = np.asarray(fq, np.float64).sum(0) * (1 / 400) * (2 * np.pi / 400)
+    assert np.all(np.abs(mc - quad) < 4 * se + 2e-3 * quad + 1e-6), (mc, quad, se)
