@@ -31,8 +31,10 @@ def device_kind() -> str:
 
 
 def default_pool_size() -> int:
-    """Lanes in the path pool: ~64k on a CPU (fits the caches), 1M on an accelerator."""
-    return 1 << 16 if jax.devices()[0].platform == "cpu" else 1 << 20
+    """Lanes in the path pool: 8192 on a CPU (the pool's state stays in cache: 4096-8192 was
+    fastest on the 2-core test machine, 2x faster than 65536; docs/PERF.md), 1M on an
+    accelerator."""
+    return 1 << 13 if jax.devices()[0].platform == "cpu" else 1 << 20
 
 
 def default_spp_per_pass(n_cells: int, spp: int) -> int:
