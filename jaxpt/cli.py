@@ -7,6 +7,8 @@
     jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
                    [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
                    [--variant regen|mask] [--depth D] [--filter box|tent|gaussian]
+    jaxpt grad [SCENE] --wrt focal|fovy [--spp N] [--seed S] [--method exact|naive]
+               [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
     jaxpt bench ...     (delegates to jaxpt.bench; see ``jaxpt bench --help``)
     jaxpt check ...     (delegates to jaxpt.check; see ``jaxpt check --help``)
 
@@ -15,11 +17,13 @@ SCENE may be written ``scene=FILE`` (the seed program's form) and defaults to th
 seed's program did).
 
 Exit status:
-  0    done; the image(s) are written.
+  0    done; the image(s) are written (``grad``: the derivative and the primal, both .exr).
   1    an unexpected failure (a message on stderr; ``JAXPT_TRACEBACK=1`` shows the traceback).
   2    a rejected scene (the :class:`SceneError` text, ``FILE:LINE: ...``) or bad arguments;
        nothing is rendered or written. ``converge --plot`` without matplotlib installed is
-       reported here too, before anything is rendered.
+       reported here too, before anything is rendered, and so are ``grad --filter box`` with
+       ``--method exact`` (the exact derivative needs a smooth filter) and a ``grad --out``
+       that is not .exr (the derivative is signed).
   130  interrupted (Ctrl-C): the passes done so far are written as the image, and stderr says
        so; the status still tells scripts that the image has fewer samples than asked for.
        A second Ctrl-C stops at once without writing.
@@ -52,7 +56,7 @@ __all__ = ["main"]
 
 PROG = "jaxpt"
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-_COMMANDS = ("render", "info", "converge", "bench", "check")
+_COMMANDS = ("render", "info", "converge", "grad", "bench", "check")
 _DELEGATED = {"bench": "jaxpt.bench", "check": "jaxpt.check"}
 
 
@@ -162,6 +166,32 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
                    "(default per device)")
     c.add_argument("--quiet", "-q", action="store_true", help="no per-point progress on stderr")
+
+    g = sub.add_parser(
+        "grad", help="render the derivative of the image with respect to a camera parameter",
+        description="Render d image / d parameter (focus distance FOCAL, or FOVY in degrees) by "
+                    "forward-mode AD through the renderer and write it as a linear float .exr "
+                    "(signed), with the primal image beside it as NAME.primal.exr. The exact method "
+                    "moves film positions instead of rays, so the derivative includes visibility "
+                    "changes at silhouettes; it needs a smooth filter (tent or gaussian). The naive "
+                    "method differentiates each ray and misses them. See docs/GRADIENTS.md.")
+    g.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
+    g.add_argument("--wrt", choices=("focal", "fovy"), required=True,
+                   help="the camera parameter: focal (focus distance) or fovy (degrees)")
+    g.add_argument("--spp", type=_int_at_least(1), metavar="N",
+                   help="samples per pixel (replaces ITERATIONS)")
+    g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    g.add_argument("--method", choices=("exact", "naive"), default="exact",
+                   help="exact (film reparametrisation, default) or naive (per-ray)")
+    g.add_argument("--filter", choices=("tent", "gaussian", "box"), default="tent",
+                   help="pixel reconstruction filter (default tent; box has no exact derivative)")
+    g.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
+    g.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
+                   "(replaces DEPTH)")
+    g.add_argument("--out", metavar="D.exr", help="derivative image (.exr), relative to the current "
+                   "directory; the primal goes to D.primal.exr (default: STEM.d_WRT.exr from the "
+                   "scene's FILE)")
+    g.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
 
     for name, what in (("bench", "throughput and compile-time benchmarks (jaxpt.bench)"),
                        ("check", "correctness checks (jaxpt.check)")):
@@ -450,6 +480,125 @@ def _converge(args) -> int:
     return EXIT_OK
 
 
+class _CompileClock:
+    """Wall seconds JAX spends tracing, lowering and compiling while active: the union of the
+    intervals its monitoring events report (nested traces overlap; a union counts them once)."""
+
+    EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+              "/jax/core/compile/jaxpr_to_mlir_module_duration",
+              "/jax/core/compile/backend_compile_duration")
+
+    def __init__(self):
+        self.spans: list[tuple[float, float]] = []
+
+    def _listener(self, event, duration_secs, **kwargs):
+        if event in self.EVENTS:
+            end = time.perf_counter()
+            self.spans.append((end - duration_secs, end))
+
+    def __enter__(self):
+        import jax.monitoring
+
+        jax.monitoring.register_event_duration_secs_listener(self._listener)
+        return self
+
+    def __exit__(self, *exc):
+        import jax.monitoring
+
+        jax.monitoring.unregister_event_duration_listener(self._listener)
+        return False
+
+    @property
+    def seconds(self) -> float:
+        total, cur_start, cur_end = 0.0, None, None
+        for a, b in sorted(self.spans):
+            if cur_end is None or a > cur_end:
+                if cur_end is not None:
+                    total += cur_end - cur_start
+                cur_start, cur_end = a, b
+            else:
+                cur_end = max(cur_end, b)
+        if cur_end is not None:
+            total += cur_end - cur_start
+        return total
+
+
+def _grad_outputs(args, cam) -> tuple[Path, Path]:
+    if args.out is not None:
+        out = Path(args.out)
+    else:
+        stem = Path(cam.file)
+        out = stem.with_name(f"{stem.stem}.d_{args.wrt}.exr")
+    if out.suffix.lower() != ".exr":
+        raise UsageError(f"output {str(out)!r}: the derivative is signed and is written as linear "
+                         "float .exr only; give --out NAME.exr")
+    primal = out.with_name(f"{out.stem}.primal{out.suffix}")
+    for p in (out, primal):
+        if p.is_dir():
+            raise UsageError(f"output {str(p)!r} is a directory")
+    return out, primal
+
+
+def _grad(args) -> int:
+    import numpy as np
+
+    from .grad import camera_gradient
+
+    t_start = time.perf_counter()
+    scene_path, desc = _load(args.scene)
+    # --out names the derivative, not FILE: the default name comes from FILE.
+    desc = _with_overrides(desc, argparse.Namespace(**{**vars(args), "out": None}))
+    cam = desc.camera
+    out, primal_out = _grad_outputs(args, cam)
+    scene = build_scene(desc, frame=0)
+    if args.wrt == "focal" and not scene.features.thin_lens:
+        _note("warning: the camera has no thin lens (APERTURE or FOCAL is 0): the derivative "
+              "with respect to focal is zero")
+    t_render = time.perf_counter()
+    with _CompileClock() as clock:
+        try:
+            img, d_img = camera_gradient(scene, args.wrt, spp=cam.iterations, key=args.seed,
+                                         filter=args.filter, method=args.method, depth=cam.depth)
+        except ValueError as e:
+            if isinstance(e, SceneError):
+                raise
+            raise UsageError(str(e)) from None
+    total_render = time.perf_counter() - t_render
+    compile_s = min(clock.seconds, total_render)
+    written = write_image(out, d_img)
+    written_primal = write_image(primal_out, img)
+    nonfinite = int(np.count_nonzero(~np.isfinite(d_img)))
+    if args.json:
+        report = {
+            "scene": str(scene_path),
+            "wrt": args.wrt,
+            "method": args.method,
+            "filter": args.filter,
+            "spp": cam.iterations,
+            "width": cam.width,
+            "height": cam.height,
+            "depth": cam.depth,
+            "seed": args.seed,
+            "output": str(written),
+            "primal_output": str(written_primal),
+            "seconds": time.perf_counter() - t_start,
+            "compile_seconds": compile_s,
+            "render_seconds": total_render - compile_s,
+            "mean_derivative": float(np.mean(d_img, dtype=np.float64)),
+            "mean_abs_derivative": float(np.mean(np.abs(d_img), dtype=np.float64)),
+            "nonfinite_derivative_values": nonfinite,
+            "device": device_kind(),
+            "version": __version__,
+        }
+        print(json.dumps(report, indent=2), flush=True)
+    else:
+        unit = "per degree" if args.wrt == "fovy" else "per unit of focus distance"
+        print(f"wrote {written} (d image / d {args.wrt}, {args.method}, {unit}; mean "
+              f"{np.mean(d_img):.4g}, mean |d| {np.mean(np.abs(d_img)):.4g}) and {written_primal} "
+              f"({cam.width}x{cam.height}, {cam.iterations} spp, {total_render:.2f} s)", flush=True)
+    return EXIT_OK
+
+
 def _delegate(name: str, rest: list[str]) -> int:
     """``jaxpt bench ...`` / ``jaxpt check ...``: hand the remaining arguments to that module."""
     import importlib
@@ -490,7 +639,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if delegated:  # the rest of argv goes through unparsed
             return _delegate(argv[0], argv[1:])
-        return {"render": _render, "info": _info, "converge": _converge}[args.command](args)
+        return {"render": _render, "info": _info, "converge": _converge,
+                "grad": _grad}[args.command](args)
     except (SceneError, UsageError) as e:
         _note(f"error: {e}")
         return EXIT_USAGE
