@@ -19,12 +19,15 @@ from .vecmath import apply_affine, dot, length, normalize
 class LightSample(NamedTuple):
     """wi: unit direction to the light point; dist: distance to it; le: emitted radiance
     towards the shading point; pdf: solid-angle density including the emitter pick;
+    inv_pdf: its reciprocal, formed without dividing by the emitter's cosine (a grazing sample
+    has a huge pdf whose derivative overflows; 1/pdf stays smooth and goes to 0);
     valid: the sample can contribute; kind/prim: the emitter's primitive."""
 
     wi: jax.Array
     dist: jax.Array
     le: jax.Array
     pdf: jax.Array
+    inv_pdf: jax.Array
     valid: jax.Array
     kind: jax.Array
     prim: jax.Array
@@ -63,6 +66,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
     dist = jnp.ones((), dt)
     le = jnp.zeros(3, dt)
     pdf = jnp.zeros((), dt)
+    inv_pdf = jnp.zeros((), dt)
     valid = jnp.zeros((), bool)
     mats = scene.materials
 
@@ -81,12 +85,15 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         d = length(v)
         w = v / jnp.maximum(d, 1e-30)
         cos_l = -dot(n_l, w)
-        pdf_c = pmf * cubes.inv_area[cp] * d * d / jnp.maximum(cos_l, 1e-30)
+        g = pmf * cubes.inv_area[cp] * d * d
+        pdf_c = g / jnp.maximum(cos_l, 1e-30)
+        inv_c = jnp.maximum(cos_l, 0.0) / jnp.where(g > 0, g, 1.0)
         le_c = mats.emission(cubes.material[cp])
         ok = (cos_l > 0) & (d > 0)
         sel = kind == KIND_CUBE
         wi, dist = jnp.where(sel, w, wi), jnp.where(sel, d, dist)
         le, pdf = jnp.where(sel, le_c, le), jnp.where(sel, pdf_c, pdf)
+        inv_pdf = jnp.where(sel, inv_c, inv_pdf)
         valid = jnp.where(sel, ok, valid)
 
     if "sphere" in feats.emitters:
@@ -105,6 +112,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         sel = kind == KIND_SPHERE
         wi, dist = jnp.where(sel, w, wi), jnp.where(sel, t, dist)
         le, pdf = jnp.where(sel, le_s, le), jnp.where(sel, pdf_s, pdf)
+        inv_pdf = jnp.where(sel, 1.0 / jnp.where(pdf_s > 0, pdf_s, 1.0), inv_pdf)
         valid = jnp.where(sel, ok, valid)
 
     if "mesh" in feats.emitters:
@@ -120,16 +128,18 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
             d = length(v)
             w = v / jnp.maximum(d, 1e-30)
             cos_l = -dot(n_l, w)
-            pdf_m = pmf * ms.inv_area[tp] * d * d / jnp.maximum(cos_l, 1e-30)
+            g = pmf * ms.inv_area[tp] * d * d
+            pdf_m = g / jnp.maximum(cos_l, 1e-30)
             sel = kind == KIND_MESH
             wi, dist = jnp.where(sel, w, wi), jnp.where(sel, d, dist)
             le = jnp.where(sel, mats.emission(ms.material[tp]), le)
             pdf = jnp.where(sel, pdf_m, pdf)
+            inv_pdf = jnp.where(sel, jnp.maximum(cos_l, 0.0) / jnp.where(g > 0, g, 1.0), inv_pdf)
             valid = jnp.where(sel, (cos_l > 0) & (d > 0), valid)
 
     valid = valid & (pdf > 0) & jnp.all(jnp.isfinite(wi))
-    return LightSample(wi=wi, dist=dist, le=le, pdf=jnp.where(valid, pdf, 0.0), valid=valid,
-                       kind=kind, prim=prim)
+    return LightSample(wi=wi, dist=dist, le=le, pdf=jnp.where(valid, pdf, 0.0),
+                       inv_pdf=jnp.where(valid, inv_pdf, 0.0), valid=valid, kind=kind, prim=prim)
 
 
 def light_pdf(scene, kind, prim, o, d, t, n_hit):
@@ -161,10 +171,22 @@ def light_pdf(scene, kind, prim, o, d, t, n_hit):
     return pdf
 
 
+def power_heuristic_inv(inv_pa, pb):
+    """Power-heuristic weight of strategy a given 1/pa (no overflow as pa grows)."""
+    r = pb * inv_pa
+    cap = 1e15
+    r = jnp.where(r > cap, cap, r)
+    return 1.0 / (1.0 + r * r)
+
+
 def power_heuristic(pa, pb):
     """Power-heuristic MIS weight of strategy a (densities in the same measure)."""
-    # Written as 1 / (1 + (pb/pa)^2) so that huge densities (tiny emitters) cannot overflow.
+    # Written as 1 / (1 + (pb/pa)^2) so that huge densities (tiny emitters) cannot overflow,
+    # with the ratio capped by a select (not jnp.minimum, whose JVP multiplies an infinite
+    # tangent by 0): grazing hits on emitters give densities ~1/cos that overflow in float32.
     r = pb / jnp.where(pa > 0, pa, 1.0)
+    cap = 1e15
+    r = jnp.where(r > cap, cap, r)
     return jnp.where(pa > 0, 1.0 / (1.0 + r * r), 0.0)
 
 

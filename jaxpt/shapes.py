@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .vecmath import apply_affine, apply_linear, dot, normalize, safe_div
+from .vecmath import apply_affine, apply_linear, dot, finite_tangent, normalize, safe_div
 
 KIND_CUBE, KIND_SPHERE, KIND_MESH = 0, 1, 2
 _NAMES = {KIND_CUBE: "cube", KIND_SPHERE: "sphere"}
@@ -103,22 +103,15 @@ def nearest_hit(scene, o, d, tmin=0.0) -> Hit:
         prims.append(pm[None])
         b1, b2 = b1.astype(d.dtype), b2.astype(d.dtype)
     t_all = jnp.concatenate(ts)
-    # (min, argmin) in one variadic reduction: the distances are materialised once instead of
-    # being recomputed inside every consumer of an argmin/gather pair.
-    codes = jnp.arange(t_all.shape[0], dtype=jnp.int32)
-    t, i = jax.lax.reduce((t_all, codes), (jnp.asarray(jnp.inf, t_all.dtype), jnp.int32(2**30)),
-                          _min_with_index, (0,))
+    # (A variadic (min, argmin) lax.reduce measured within noise on the CPU and has no JVP
+    # rule for the integer operand, which forward-mode camera derivatives need.)
+    i = jnp.argmin(t_all).astype(jnp.int32)
+    t = finite_tangent(t_all[i])
     miss = ~jnp.isfinite(t)
     kind = jnp.where(miss, -1, jnp.concatenate(kinds)[i])
     is_mesh = kind == KIND_MESH
     return Hit(t=t, kind=kind, prim=jnp.where(miss, -1, jnp.concatenate(prims)[i]),
                b1=jnp.where(is_mesh, b1, 0.0), b2=jnp.where(is_mesh, b2, 0.0))
-
-
-def _min_with_index(a, b):
-    (ta, ia), (tb, ib) = a, b
-    take_b = (tb < ta) | ((tb == ta) & (ib < ia))
-    return jnp.where(take_b, tb, ta), jnp.where(take_b, ib, ia)
 
 
 class SurfacePoint(NamedTuple):

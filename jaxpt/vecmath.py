@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -42,3 +43,19 @@ def safe_div(a, b):
 
 def max3(v):
     return jnp.max(v, axis=-1)
+
+
+@jax.custom_jvp
+def finite_tangent(x):
+    """Identity whose derivative drops non-finite tangents (to 0).
+
+    The hit distance of a ray tangent to a sphere has an unbounded derivative with respect to
+    the ray (the naive camera derivative at silhouettes); left alone it turns into inf - inf
+    downstream. The exact camera derivative never differentiates rays, so it is unaffected."""
+    return x
+
+
+@finite_tangent.defjvp
+def _finite_tangent_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return x, jnp.where(jnp.isfinite(t), t, jnp.zeros_like(t))

@@ -19,7 +19,7 @@ import numpy as np
 from . import sampling
 from .camera import generate_ray
 from .film import FilmLayout, film_point
-from .lights import light_pdf, power_heuristic, sample_light
+from .lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
 from .materials import eval_bsdf, has_continuous, sample_bsdf
 from .shapes import nearest_hit, offset_origin, surface_point
 from .vecmath import dot
@@ -180,9 +180,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= ls.dist * (1 - 1e-4))
             cont = jax.vmap(lambda m_: has_continuous(feats, mats, m_))(mid)
             ok = going & ls.valid & visible & cont
-            w_l = power_heuristic(ls.pdf, p_b)
-            pdf_safe = jnp.where(ok, ls.pdf, 1.0)
-            L = L + jnp.where(ok[:, None], beta * f_cos * ls.le * (w_l / pdf_safe)[:, None], 0.0)
+            w_l = power_heuristic_inv(ls.inv_pdf, p_b)
+            L = L + jnp.where(ok[:, None], beta * f_cos * ls.le * (w_l * ls.inv_pdf)[:, None], 0.0)
 
         # Sample the BSDF for the next segment.
         u_lobe = rand(P_LOBE, 1)[:, 0]

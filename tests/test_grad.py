@@ -154,3 +154,16 @@ def test_reverse_mode_needs_scan_and_agrees_with_forward_mode():
     h = 0.01
     fd = (loss_w(rgb + h * e00, em) - loss_w(rgb - h * e00, em)) / (2 * h)
     np.testing.assert_allclose(g_rgb[0, 0], fd, rtol=2e-2)
+
+
+def test_naive_derivative_is_finite_with_grazing_light_samples():
+    """The per-ray derivative through next-event estimation stays finite: light samples at
+    grazing angles on the emitter (pdf ~ 1/cos) once produced NaN tangents; 1/pdf is now
+    formed without dividing by the cosine (regression test on the bundled DoF scene)."""
+    from jaxpt.bundled import bundled_scene
+    from jaxpt.scene_file import load_scene
+
+    desc = load_scene(bundled_scene("dof.txt"))
+    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=48, height=48))
+    img, d = camera_gradient(build_scene(desc), "focal", spp=8, key=1, method="naive")
+    assert np.all(np.isfinite(d)) and np.all(np.isfinite(img))
