@@ -164,6 +164,6 @@ def test_naive_derivative_is_finite_with_grazing_light_samples():
     from jaxpt.scene_file import load_scene
 
     desc = load_scene(bundled_scene("dof.txt"))
-    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=48, height=48))
-    img, d = camera_gradient(build_scene(desc), "focal", spp=8, key=1, method="naive")
+    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=96, height=96))
+    img, d = camera_gradient(build_scene(desc), "focal", spp=8, key=1, method="naive")  # had 27 NaN
     assert np.all(np.isfinite(d)) and np.all(np.isfinite(img))
