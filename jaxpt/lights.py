@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from . import sampling
 from .shapes import KIND_CUBE, KIND_MESH, KIND_SPHERE
-from .vecmath import apply_affine, dot, length, normalize
+from .vecmath import apply_affine, dot, length, matvec, normalize
 
 
 class LightSample(NamedTuple):
@@ -80,7 +80,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         other = jnp.where(ax == (axis + 1) % 3, u2[0] - 0.5, u2[1] - 0.5)
         po = jnp.where(ax == axis, sign, other)
         x = apply_affine(cubes.to_world[cp], po)
-        n_l = normalize(cubes.normal_mat[cp] @ jnp.where(ax == axis, jnp.sign(sign), 0.0))
+        n_l = normalize(matvec(cubes.normal_mat[cp], jnp.where(ax == axis, jnp.sign(sign), 0.0)))
         v = x - p
         d = length(v)
         w = v / jnp.maximum(d, 1e-30)

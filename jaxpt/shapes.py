@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .vecmath import apply_affine, apply_linear, dot, finite_tangent, normalize, safe_div
+from .vecmath import apply_affine, apply_linear, dot, finite_tangent, matvec, normalize, safe_div
 
 KIND_CUBE, KIND_SPHERE, KIND_MESH = 0, 1, 2
 _NAMES = {KIND_CUBE: "cube", KIND_SPHERE: "sphere"}
@@ -140,10 +140,10 @@ def _surface_of_kind(shapes, kind, prim, o, d, t):
         po = jnp.where(onehot, jnp.where(po[ax] >= 0, 0.5, -0.5), jnp.clip(po, -0.5, 0.5))
         n_obj = jnp.where(onehot, jnp.sign(po), 0.0)
     p = apply_affine(m_world, po)
-    n = normalize(shapes.normal_mat[prim] @ n_obj)
+    n = normalize(matvec(shapes.normal_mat[prim], n_obj))
     # Forward error bound of the affine map (pbrt-v4 Transform::ApplyPoint error).
     eps = jnp.asarray(jnp.finfo(p.dtype).eps, p.dtype) * _GAMMA_SCALE
-    err = eps * (jnp.abs(m_world[:, :3]) @ jnp.abs(po) + jnp.abs(m_world[:, 3]))
+    err = eps * (matvec(jnp.abs(m_world), jnp.abs(po)) + jnp.abs(m_world[:, 3]))
     return SurfacePoint(p=p, n=n, err=err, material=shapes.material[prim], ns=n)
 
 

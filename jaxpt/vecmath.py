@@ -26,13 +26,20 @@ def reflect(d, n):
     return d - 2.0 * dot(d, n) * n
 
 
+def matvec(m, v):
+    """(3,3+) matrix times (3,) vector, written as multiply-adds, never as a dot_general:
+    XLA on NVIDIA GPUs runs float32 dots in TF32 (10-bit mantissa) by default, which put
+    hit points ~1e-3 off and broke the image on an H100 (docs/PERF.md)."""
+    return m[:, 0] * v[0] + m[:, 1] * v[1] + m[:, 2] * v[2]
+
+
 def apply_affine(m, p):
     """(3,4) affine times point."""
-    return m[:, :3] @ p + m[:, 3]
+    return matvec(m, p) + m[:, 3]
 
 
 def apply_linear(m, v):
-    return m[:, :3] @ v
+    return matvec(m, v)
 
 
 def safe_div(a, b):
