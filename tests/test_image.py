@@ -66,8 +66,9 @@ def test_exr_separate_channels_and_half(tmp_path):
     np.testing.assert_array_equal(read_image(q), np.stack([y] * 3, -1))
 
 
-@pytest.mark.skipif(not REF_EXR.exists(), reason="reference image not available")
 def test_reads_reference_exr():
+    """An EXR written by another program (Mitsuba's reference, in ../shared/refs): shape, dtype,
+    and the mean its README states."""
     ref = read_image(REF_EXR)
     assert ref.shape == (800, 800, 3) and ref.dtype == np.float32
     np.testing.assert_allclose(ref.reshape(-1, 3).mean(0), [1.133, 1.066, 0.891], atol=2e-3)

@@ -6,6 +6,7 @@ All renders are small and seeded; every statistical check states its tolerance."
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -14,11 +15,13 @@ from scipy import stats
 
 from conftest import box_scene
 from jaxpt.build import build_scene
-from jaxpt.image import read_image
 from jaxpt.render import RenderSession, render
 from jaxpt.scene_file import load_scene, parse_scene
 
-REF = "/work/shared/refs/sampleScene.ref.exr"
+# The independent Mitsuba 3 reference (../shared/refs/sampleScene.ref.exr, 800x800, 4096 spp),
+# box-averaged 8x8 (exact for a box-filtered image) and committed so the tests need no
+# checkout beside this one.
+REF_100 = Path(__file__).resolve().parent / "data" / "sampleScene.ref.100x100.npy"
 
 
 def scene_of(text, **replace_cam):
@@ -91,15 +94,13 @@ def _two_seed_stat(make, ref_blocks, b):
 
 
 def seed_desc(res):
-    desc = load_scene("scenes/cornell.txt" if False else __import__("pathlib").Path(__file__)
-                      .resolve().parents[1] / "scenes" / "cornell.txt")
+    desc = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "cornell.txt")
     return dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=res, height=res))
 
 
 @pytest.fixture(scope="module")
 def reference_100():
-    ref = read_image(REF)
-    return ref.reshape(100, 8, 100, 8, 3).mean(axis=(1, 3))
+    return np.load(REF_100)
 
 
 def test_seed_scene_matches_independent_reference(reference_100):
