@@ -7,7 +7,6 @@ scene against the same scene with glass, mirror, glossy spheres and a thin lens.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
@@ -42,7 +41,8 @@ WALLS = [("0 0 2.5", "10.2 0.1 15.2"), ("0 10 2.5", "10.2 0.1 15.2"), ("-5 5 2.5
 def scene_text(res, full):
     objs = ""
     for i, (t, s) in enumerate(WALLS):
-        objs += f"\nOBJECT {i}\ncube\nmaterial {1 if i == 6 else 0}\nframe 0\nTRANS {t}\nROTAT 0 0 0\nSCALE {s}\n"
+        m = 1 if i == 6 else 0
+        objs += f"\nOBJECT {i}\ncube\nmaterial {m}\nframe 0\nTRANS {t}\nROTAT 0 0 0\nSCALE {s}\n"
     mats = ""
     if full:
         mats = "\nMATERIAL 2\nREFR 1\nREFRIOR 1.5\n\nMATERIAL 3\nREFL 1\n\nMATERIAL 4\nREFL 1\nSPECX 50\n"

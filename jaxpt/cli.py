@@ -3,6 +3,8 @@
     jaxpt render [SCENE] [--spp N] [--depth D] [--resolution WxH] [--frame K | --all-frames]
                  [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
                  [--pool-size N] [--variant regen|mask] [--json] [--quiet]
+                 [--devices N|all] [--reduction psum|ordered] [--spp-per-pass K]
+                 [--coordinator HOST:PORT --num-processes N --process-id I]
     jaxpt info [SCENE] [--json]
     jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
                    [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
@@ -128,6 +130,26 @@ def _parser() -> argparse.ArgumentParser:
                    help="path pool strategy (default regen)")
     r.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no summary line")
+    r.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
+                   help="samples per pixel per pass, per device (default from the image size, device "
+                        "and device count)")
+    dist = r.add_argument_group("several devices and hosts (docs/DISTRIBUTED.md)")
+    dist.add_argument("--devices", type=_devices, metavar="N|all",
+                      help="split the samples across N devices (or all), one image reduction per pass; "
+                           "default: one device (all of them when several processes run)")
+    dist.add_argument("--reduction", choices=("psum", "ordered"), default="psum",
+                      help="how the devices' images are summed each pass: psum (all-reduce, default) "
+                           "or ordered (gathered and added in device order: bit-identical to one "
+                           "device with the same --spp-per-pass)")
+    dist.add_argument("--coordinator", metavar="HOST:PORT",
+                      help="multi-host: address of process 0's coordinator (initialises "
+                           "jax.distributed; else JAX_COORDINATOR_ADDRESS)")
+    dist.add_argument("--num-processes", type=_int_at_least(1), metavar="N",
+                      help="multi-host: number of processes (else JAX_NUM_PROCESSES or cluster "
+                           "auto-detection)")
+    dist.add_argument("--process-id", type=_int_at_least(0), metavar="I",
+                      help="multi-host: this process's index, 0..N-1 (else JAX_PROCESS_ID or cluster "
+                           "auto-detection); process 0 writes the image and prints")
 
     i = sub.add_parser("info", help="describe a scene: objects, materials, lights, frames, features")
     i.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
@@ -198,6 +220,18 @@ def _parser() -> argparse.ArgumentParser:
         d = sub.add_parser(name, help=what, add_help=False)
         d.add_argument("rest", nargs=argparse.REMAINDER)
     return p
+
+
+def _devices(text: str):
+    if text.strip().lower() == "all":
+        return "all"
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a device count or 'all', found {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a device count >= 1 or 'all', found {v}")
+    return v
 
 
 def _spp_points(text: str) -> list[int]:
@@ -294,8 +328,38 @@ def _note(msg: str) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
+def _init_devices(args):
+    """Start jax.distributed when asked to (flags or environment), then pick the devices:
+    ``None`` for the plain single-device path."""
+    from . import distributed
+
+    if args.process_id is not None and args.num_processes is not None and \
+            args.process_id >= args.num_processes:
+        raise UsageError(f"--process-id {args.process_id}: expected 0..{args.num_processes - 1} "
+                         f"for --num-processes {args.num_processes}")
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except ValueError as e:
+        raise UsageError(f"jax.distributed: {e}") from None
+    import jax
+
+    devices = args.devices
+    if devices is None and jax.process_count() > 1:
+        devices = "all"
+    try:
+        return distributed.resolve_devices(devices)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
 def _render(args) -> int:
     t_start = time.perf_counter()
+    device_list = _init_devices(args)
+    import jax
+
+    writer = jax.process_index() == 0  # multi-host: process 0 writes and prints
+    if not writer:
+        args.quiet, args.json = True, False
     scene_path, desc = _load(args.scene)
     desc = _with_overrides(desc, args)
     cam = desc.camera
@@ -312,6 +376,7 @@ def _render(args) -> int:
         if out.is_dir():
             raise UsageError(f"output {str(out)!r} is a directory")
         outputs.append(out)
+    n_dev = 1 if device_list is None else len(device_list)
 
     show = not args.quiet and sys.stderr.isatty()
     pixels = cam.width * cam.height
@@ -320,8 +385,11 @@ def _render(args) -> int:
     for f, scene, out in zip(frames, scenes, outputs, strict=True):
         session = RenderSession(scene, spp=cam.iterations, key=args.seed, depth=cam.depth,
                                 filter=args.filter, nee=args.nee, pool_size=args.pool_size,
-                                variant=args.variant)
+                                variant=args.variant, spp_per_pass=args.spp_per_pass,
+                                devices=device_list, reduction=args.reduction)
         label = f"frame {f}" if args.all_frames else "render"
+        if n_dev > 1:
+            label += f" ({n_dev} devices)"
         with _StopAfterPass() as stop:
             try:
                 session.compile()
@@ -343,15 +411,19 @@ def _render(args) -> int:
         if interrupted and session.spp_done == 0:
             _note("interrupted before the first pass finished; nothing written")
             return EXIT_INTERRUPTED
-        written = write_image(out, session.image())
+        image = session.image()  # every process: its copy of the replicated image
+        written = write_image(out, image) if writer else out
         if interrupted:
             _note(f"interrupted: wrote {written} with {session.spp_done} of {session.spp} spp")
         runs.append(dict(frame=f, output=str(written), spp=session.spp_done,
                          compile_seconds=session.compile_seconds or 0.0,
                          render_seconds=session.render_seconds, nonfinite_samples=session.nonfinite_samples,
-                         segments=session.segments, features=session.features, pool_size=session.cfg.pool))
+                         segments=session.segments, features=session.features, pool_size=session.cfg.pool,
+                         spp_per_pass=getattr(session.cfg, "k", None),
+                         spp_per_device=list(getattr(session, "device_spp", [session.spp_done]))))
         if not args.quiet and not args.json:
-            print(f"wrote {written} ({cam.width}x{cam.height}, {session.spp_done} spp, "
+            on = f", {n_dev} devices" if n_dev > 1 else ""
+            print(f"wrote {written} ({cam.width}x{cam.height}, {session.spp_done} spp{on}, "
                   f"{session.render_seconds:.2f} s)", flush=True)
         if interrupted:
             break
@@ -378,6 +450,11 @@ def _render(args) -> int:
             "segments_per_second": segments / render_s if render_s > 0 else None,
             "segments": segments,
             "device": device_kind(),
+            "devices": n_dev,
+            "processes": jax.process_count(),
+            "reduction": args.reduction if n_dev > 1 else None,
+            "spp_per_pass": runs[0]["spp_per_pass"],
+            "spp_per_device": runs[0]["spp_per_device"] if one else None,
             "features": sorted(set().union(*(r["features"] for r in runs))),
             "nonfinite_samples": sum(r["nonfinite_samples"] for r in runs),
             "variant": args.variant,
@@ -388,7 +465,8 @@ def _render(args) -> int:
             "version": __version__,
         }
         if not one:
-            report["per_frame"] = [{k: v for k, v in r.items() if k not in ("features", "pool_size")}
+            report["per_frame"] = [{k: v for k, v in r.items()
+                                    if k not in ("features", "pool_size", "spp_per_pass")}
                                   for r in runs]
         print(json.dumps(report, indent=2), flush=True)
     return EXIT_INTERRUPTED if interrupted else EXIT_OK

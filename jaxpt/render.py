@@ -141,19 +141,35 @@ class RenderSession:
       nee: next-event estimation with MIS (False: plain path tracing).
       pool_size: lanes in the path pool (default per device).
       variant: 'regen' (path regeneration, default) or 'mask' (refill only when all are done).
-      spp_per_pass: samples per cell per pass (default from the image size).
+      spp_per_pass: samples per cell per pass (default from the image size; with ``devices``,
+        per device, chosen so the last pass leaves few devices idle).
+      devices: ``None`` (one device, the default path), ``"all"``, a count (the first N of
+        ``jax.devices()``) or a sequence of devices: each pass runs one sub-pass of
+        ``spp_per_pass`` samples per cell on every device and sums the images once (the same
+        samples and random numbers as one device; see ``jaxpt.distributed``).
+      reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
+        then add in device order: bit-identical to ``distributed.partitioned_reference``).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
-                 spp_per_pass: int | None = None):
+                 spp_per_pass: int | None = None, devices=None, reduction: str = "psum"):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
         cam = scene.camera
         layout = FilmLayout(cam.width, cam.height, check_filter(filter))
-        k = spp_per_pass or default_spp_per_pass(layout.n_cells, spp)
+        device_list = None
+        if devices is not None:
+            from . import distributed
+
+            if reduction not in distributed.REDUCTIONS:
+                raise ValueError(f"unknown reduction {reduction!r}; expected one of {distributed.REDUCTIONS}")
+            device_list = distributed.resolve_devices(devices)
+            k = spp_per_pass or distributed.balanced_spp_per_pass(layout.n_cells, spp, len(device_list))
+        else:
+            k = spp_per_pass or default_spp_per_pass(layout.n_cells, spp)
         pool = int(pool_size or default_pool_size())
         pool = max(1, min(pool, k * layout.n_cells))
         depth = scene.depth if depth is None else int(depth)
@@ -170,8 +186,30 @@ class RenderSession:
         self.render_seconds = 0.0
         self.compile_seconds = None
         self._pass_index = 0
-        self._total = jnp.zeros((cam.height, cam.width, 3), scene.camera.eye.dtype)
         self._compiled = None
+        self.device_list = device_list
+        self.reduction = reduction
+        self._sharded = None
+        if device_list is None:
+            self._total = jnp.zeros((cam.height, cam.width, 3), scene.camera.eye.dtype)
+        else:
+            from . import distributed
+
+            self._sharded = distributed.sharded_state(scene, self.cfg, self.seed, self.spp, device_list,
+                                                      reduction)
+            self._total = distributed.zeros_replicated((cam.height, cam.width, 3),
+                                                       np.dtype(scene.camera.eye.dtype),
+                                                       self._sharded.mesh)
+
+    @property
+    def n_devices(self) -> int:
+        """Devices the passes run on (1 for the default single-device path)."""
+        return 1 if self.device_list is None else len(self.device_list)
+
+    @property
+    def device_spp(self) -> list[int]:
+        """Samples per pixel done by each device (they add up to ``spp_done``)."""
+        return [self.spp_done] if self._sharded is None else list(self._sharded.device_spp)
 
     @property
     def features(self) -> tuple[str, ...]:
@@ -186,6 +224,9 @@ class RenderSession:
         return self.spp_done >= self.spp
 
     def _args(self, k_valid):
+        if self._sharded is not None:
+            q, kv = self._sharded.pass_args(self._pass_index)
+            return (self._sharded.scene, self._total, self._sharded.seed, q, kv)
         return (self.scene, self._total, np.uint32(self.seed), np.int32(self._pass_index),
                 np.int32(k_valid))
 
@@ -193,7 +234,10 @@ class RenderSession:
         """Compile the pass program (once); returns the seconds it took."""
         if self._compiled is None:
             t0 = time.perf_counter()
-            self._compiled = _pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile()
+            if self._sharded is not None:
+                self._compiled = self._sharded.step_fn.lower(*self._args(self.cfg.k)).compile()
+            else:
+                self._compiled = _pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile()
             self.compile_seconds = time.perf_counter() - t0
         return self.compile_seconds
 
@@ -202,7 +246,11 @@ class RenderSession:
         if self.done:
             raise RuntimeError("all samples are done")
         self.compile()
-        k_valid = min(self.cfg.k, self.spp - self.spp_done)
+        if self._sharded is not None:
+            entries = self._sharded.plan[self._pass_index]
+            k_valid = sum(kv for _, kv in entries)
+        else:
+            k_valid = min(self.cfg.k, self.spp - self.spp_done)
         t0 = time.perf_counter()
         total, nonfinite, segments = self._compiled(*self._args(k_valid))
         total.block_until_ready()
@@ -210,6 +258,12 @@ class RenderSession:
         self._total = total
         self._pass_index += 1
         self.spp_done += k_valid
+        if self._sharded is not None:
+            from .distributed import host_value
+
+            for d, (_, kv) in enumerate(entries):
+                self._sharded.device_spp[d] += kv
+            nonfinite, segments = host_value(nonfinite), host_value(segments)
         nf = int(nonfinite)
         self.nonfinite_samples += nf
         self.segments += int(segments)
@@ -225,12 +279,15 @@ class RenderSession:
         """The current estimate, (H, W, 3) float32 linear radiance (zeros before any pass)."""
         if self.spp_done == 0:
             return np.zeros(self._total.shape, np.float32)
+        if self._sharded is not None:  # replicated: this host's copy
+            return np.asarray(self._total.addressable_data(0) / self.spp_done, np.float32)
         return np.asarray(self._total / self.spp_done, np.float32)
 
 
 def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
            pool_size: int | None = None, nee: bool = True, variant: str = "regen",
-           spp_per_pass: int | None = None, gradient: str = "exact", loop: str = "while"):
+           spp_per_pass: int | None = None, gradient: str = "exact", loop: str = "while",
+           devices=None, reduction: str = "psum"):
     """Render one built frame. Returns (H, W, 3) float32 linear radiance.
 
     See :class:`RenderSession` for most arguments. Differentiable: when ``scene`` holds
@@ -245,15 +302,22 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
       loop: ``"while"`` (path regeneration; forward-mode AD only) or ``"scan"`` (a bounded
         ``lax.scan`` over DEPTH, one pool per pass; reverse-mode AD works, memory grows with
         DEPTH x pixels x spp_per_pass).
+      devices: ``None`` (one device), ``"all"``, a count or a sequence of devices: samples split
+        across them, one image reduction per pass (primal renders with ``loop="while"`` only).
+      reduction: with ``devices``, ``"psum"`` or ``"ordered"`` (see :class:`RenderSession`).
     """
     if gradient not in GRADIENTS:
         raise ValueError(f"unknown gradient {gradient!r}; expected one of {GRADIENTS}")
     if loop not in ("while", "scan"):
         raise ValueError(f"unknown loop {loop!r}; expected 'while' or 'scan'")
     traced = _is_traced(scene)
+    if devices is not None and (traced or loop != "while"):
+        raise ValueError("devices= renders the primal image with loop='while' only; differentiate "
+                         "a single-device render (devices=None)")
     if not traced and loop == "while":
         s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
-                          pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass)
+                          pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass,
+                          devices=devices, reduction=reduction)
         for _ in s.passes():
             pass
         return s.image()

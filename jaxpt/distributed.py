@@ -1,0 +1,308 @@
+"""Rendering on several devices (and several hosts): samples split by pass, one image reduction
+per pass. See docs/DISTRIBUTED.md.
+
+The partition. A single-device render runs passes ``q = 0, 1, 2, ...``; pass ``q`` traces the
+global sample indices ``s = q*k + j`` (``0 <= j < k_valid(q)``, ``k_valid(q) = clip(spp - q*k, 0,
+k)``) of every film cell. With ``D`` devices, *global* pass ``g`` runs the sub-passes ``q = g*D + d``
+at once, device ``d`` taking sub-pass ``q``; then the ``D`` partial images are summed (``psum``)
+into the running image, which every device holds. Random numbers are keyed by (cell, s, bounce,
+purpose), so device ``d`` draws exactly the numbers the single-device render draws for those
+samples: the estimator is the single-device one with the same ``k``, and the set of samples is
+``{0, ..., spp-1}`` in every cell, each sample traced once, whatever ``D``.
+
+What is bit-identical (same scene, seed, spp, ``spp_per_pass`` k and backend; checked on CPU by
+tests/test_distributed.py):
+
+* every sample's radiance, the per-pass ``nonfinite`` and ``segments`` totals and each device's
+  partial image, to the single-device pass of the same index q;
+* with ``reduction="ordered"`` (all-gather, then the parts added to the running image one by one
+  in device order), the D-device image to the plain single-device render with the same k
+  (``devices=None, spp_per_pass=k``): the additions happen in the same order;
+* with ``reduction="psum"`` (the default), the D-device image to :func:`partitioned_reference`
+  (one device: each global pass's partial images summed in device order, then added to the
+  running image) wherever the all-reduce sums in device order, as XLA's CPU all-reduce does;
+  NCCL's ring order is fixed for a given machine but not device order. Against the plain
+  single-device render it differs only by float re-association of whole-pass images
+  (~1e-7 relative);
+* ``devices=1`` to ``devices=None`` (both reductions).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+try:  # jax >= 0.6 has jax.shard_map; earlier versions only the experimental one
+    from jax import shard_map as _shard_map
+except ImportError:  # pragma: no cover - depends on the installed jax
+    from jax.experimental.shard_map import shard_map as _shard_map
+
+AXIS = "devices"
+REDUCTIONS = ("psum", "ordered")
+
+
+def _check_kwarg() -> str:
+    params = inspect.signature(_shard_map).parameters
+    return "check_vma" if "check_vma" in params else "check_rep"
+
+
+def shard_map(f, mesh: Mesh, in_specs, out_specs):
+    """``shard_map`` with replication checking off, on old and new jax alike."""
+    return _shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, **{_check_kwarg(): False})
+
+
+# ---------------------------------------------------------------------------------------------
+# Processes and devices
+# ---------------------------------------------------------------------------------------------
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None,
+               process_id: int | None = None) -> bool:
+    """Start ``jax.distributed`` for a multi-host render, before any other JAX work.
+
+    Arguments left ``None`` come from the environment: ``JAX_COORDINATOR_ADDRESS`` (read by
+    JAX itself), ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` (read here), else JAX's cluster
+    auto-detection (SLURM, Open MPI, ...). Nothing is done (returns False) when no coordinator,
+    process count or process id is given either way; returns True once initialised."""
+    env = os.environ
+    if num_processes is None and env.get("JAX_NUM_PROCESSES"):
+        num_processes = int(env["JAX_NUM_PROCESSES"])
+    if process_id is None and env.get("JAX_PROCESS_ID"):
+        process_id = int(env["JAX_PROCESS_ID"])
+    wanted = (coordinator, num_processes, process_id) != (None, None, None) or bool(
+        env.get("JAX_COORDINATOR_ADDRESS"))
+    if not wanted:
+        return False
+    if num_processes is not None and num_processes < 1:
+        raise ValueError(f"num_processes must be >= 1, got {num_processes}")
+    if process_id is not None and num_processes is not None and not 0 <= process_id < num_processes:
+        raise ValueError(f"process_id must be in [0, {num_processes}), got {process_id}")
+    if getattr(jax.distributed, "is_initialized", lambda: False)():
+        return True
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                               process_id=process_id)
+    return True
+
+
+def resolve_devices(devices) -> list | None:
+    """``None`` (the plain single-device path), ``"all"``, a count (the first N of
+    ``jax.devices()``, every process's) or a sequence of devices -> a list of devices."""
+    if devices is None:
+        return None
+    avail = jax.devices()
+    if isinstance(devices, str):
+        if devices != "all":
+            raise ValueError(f"devices must be None, 'all', a count or a sequence of devices, "
+                             f"got {devices!r}")
+        out = list(avail)
+    elif isinstance(devices, (int, np.integer)) and not isinstance(devices, bool):
+        n = int(devices)
+        if not 1 <= n <= len(avail):
+            raise ValueError(f"devices={n}: {len(avail)} device(s) available "
+                             f"({avail[0].platform}); expected 1..{len(avail)}")
+        out = list(avail[:n])
+    elif isinstance(devices, Sequence) or hasattr(devices, "__iter__"):
+        out = list(devices)
+        if not out:
+            raise ValueError("devices: an empty sequence")
+        if len({d.id for d in out}) != len(out):
+            raise ValueError("devices: a device is listed twice")
+    else:
+        raise ValueError(f"devices must be None, 'all', a count or a sequence of devices, got {devices!r}")
+    if jax.process_count() > 1:
+        owners = {d.process_index for d in out}
+        if owners != set(range(jax.process_count())):
+            raise ValueError(f"devices: every process must own at least one of the devices "
+                             f"(processes {sorted(owners)} of {jax.process_count()} do); use 'all'")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The partition
+# ---------------------------------------------------------------------------------------------
+
+
+def sub_pass_valid(spp: int, k: int, q: int) -> int:
+    """Samples per cell of single-device pass ``q`` (0 once all ``spp`` are handed out)."""
+    return max(0, min(k, spp - q * k))
+
+
+def num_global_passes(spp: int, k: int, n_devices: int) -> int:
+    return math.ceil(math.ceil(spp / k) / n_devices)
+
+
+def plan(spp: int, k: int, n_devices: int) -> list[list[tuple[int, int]]]:
+    """Per global pass, per device: (sub-pass index q, samples per cell k_valid)."""
+    return [[(g * n_devices + d, sub_pass_valid(spp, k, g * n_devices + d)) for d in range(n_devices)]
+            for g in range(num_global_passes(spp, k, n_devices))]
+
+
+def balanced_spp_per_pass(n_cells: int, spp: int, n_devices: int) -> int:
+    """Samples per cell per pass for ``n_devices``: near the single-device default for
+    ``ceil(spp / n_devices)`` samples, chosen among [k0/2, 2 k0] to leave the fewest device
+    slots idle in the last global pass (ties: the k closest to k0)."""
+    from .render import default_spp_per_pass
+
+    per = math.ceil(spp / n_devices)
+    k0 = default_spp_per_pass(n_cells, per)
+    lo, hi = max(1, math.ceil(k0 / 2)), max(1, min(2 * k0, 256, per))
+
+    def cost(k):
+        slots = num_global_passes(spp, k, n_devices) * k * n_devices  # incl. idle ones
+        return (slots, abs(math.log(k / k0)))
+
+    return min(range(lo, max(lo, hi) + 1), key=cost)
+
+
+# ---------------------------------------------------------------------------------------------
+# The sharded pass
+# ---------------------------------------------------------------------------------------------
+
+
+def make_mesh(devices: list) -> Mesh:
+    return Mesh(np.array(devices, dtype=object), (AXIS,))
+
+
+def global_array(x, sharding: NamedSharding):
+    """A global array from a host value every process holds in full (works multi-host)."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def replicate(tree, mesh: Mesh):
+    rep = NamedSharding(mesh, PartitionSpec())
+    return jax.tree_util.tree_map(lambda a: global_array(a, rep), tree)
+
+
+def _accumulate(total, part, reduction: str, n: int):
+    """``total`` plus every device's ``part``: one all-reduce (``psum``), or (``ordered``) an
+    all-gather and the parts added to ``total`` one by one in device order, exactly as the
+    single-device render adds its passes."""
+    if reduction == "psum":
+        return total + jax.lax.psum(part, AXIS)
+    g = jax.lax.all_gather(part, AXIS)  # (n, H, W, 3) on every device
+    acc = total
+    for i in range(n):
+        acc = acc + g[i]
+    return acc
+
+
+def make_step(cfg, mesh: Mesh, reduction: str = "psum"):
+    """The jitted global pass: (scene, total, seed, q[D], k_valid[D]) -> (total', nonfinite,
+    segments); ``total`` is donated and, like scene and seed, replicated on the mesh."""
+    from .render import _pass_body
+
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"unknown reduction {reduction!r}; expected one of {REDUCTIONS}")
+    n = mesh.devices.size
+
+    def local(scene, total, seed, q, kv):
+        part, nonfinite, segments = _pass_body(scene, jnp.zeros_like(total), seed, q[0], kv[0], cfg)
+        return (_accumulate(total, part, reduction, n), jax.lax.psum(nonfinite, AXIS),
+                jax.lax.psum(segments, AXIS))
+
+    rep, sh = PartitionSpec(), PartitionSpec(AXIS)
+    f = shard_map(local, mesh, in_specs=(rep, rep, rep, sh, sh), out_specs=(rep, rep, rep))
+    return jax.jit(f, donate_argnums=(1,))
+
+
+def host_value(x) -> np.ndarray:
+    """A replicated global array's value on this host (one addressable copy)."""
+    return np.asarray(x.addressable_data(0)) if hasattr(x, "addressable_data") else np.asarray(x)
+
+
+@dataclass
+class ShardedState:
+    """The multi-device part of a RenderSession."""
+
+    devices: list
+    mesh: Mesh
+    reduction: str
+    step_fn: object
+    scene: object  # replicated on the mesh
+    seed: object
+    plan: list  # per global pass: [(q, k_valid)] per device
+    device_spp: list  # samples per cell done, per device
+
+    def pass_args(self, g: int):
+        entries = self.plan[g]
+        sh = NamedSharding(self.mesh, PartitionSpec(AXIS))
+        q = global_array(np.array([e[0] for e in entries], np.int32), sh)
+        kv = global_array(np.array([e[1] for e in entries], np.int32), sh)
+        return q, kv
+
+
+def sharded_state(scene, cfg, seed: int, spp: int, devices: list, reduction: str) -> ShardedState:
+    mesh = make_mesh(devices)
+    rep = NamedSharding(mesh, PartitionSpec())
+    return ShardedState(devices=devices, mesh=mesh, reduction=reduction,
+                        step_fn=make_step(cfg, mesh, reduction), scene=replicate(scene, mesh),
+                        seed=global_array(np.uint32(seed), rep), plan=plan(spp, cfg.k, len(devices)),
+                        device_spp=[0] * len(devices))
+
+
+def zeros_replicated(shape, dtype, mesh: Mesh):
+    return global_array(np.zeros(shape, dtype), NamedSharding(mesh, PartitionSpec()))
+
+
+# ---------------------------------------------------------------------------------------------
+# References and measurements
+# ---------------------------------------------------------------------------------------------
+
+
+def partitioned_reference(scene, *, spp: int, n_devices: int, spp_per_pass: int, key=0,
+                          depth: int | None = None, filter: str = "box", nee: bool = True,
+                          pool_size: int | None = None, variant: str = "regen"):
+    """On one device, what an ``n_devices`` render computes: for every global pass, the
+    devices' sub-passes one after another, their partial images added in device order, then
+    added to the running sum. Returns (image, nonfinite, segments)."""
+    from .render import RenderSession, _pass_step_traced
+
+    s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
+                      pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass)
+    total = jnp.zeros_like(s._total)
+    nonfinite = segments = 0
+    for entries in plan(spp, s.cfg.k, n_devices):
+        acc = None
+        for q, kv in entries:
+            part, nf, seg = _pass_step_traced(scene, jnp.zeros_like(total), np.uint32(s.seed), np.int32(q),
+                                              np.int32(kv), cfg=s.cfg)
+            acc = part if acc is None else acc + part
+            nonfinite += int(nf)
+            segments += int(seg)
+        total = total + acc
+    return np.asarray(total / spp, np.float32), nonfinite, segments
+
+
+def time_reduction(devices: list, shape, dtype=np.float32, reduction: str = "psum",
+                   repeats: int = 20) -> float:
+    """Seconds of one image reduction (as a pass does it) on ``devices``, median of ``repeats``
+    after a warm-up: an upper bound on what each pass spends in the reduction (inside a pass
+    it is fused with the accumulation and may overlap nothing else)."""
+    import time
+
+    mesh = make_mesh(devices)
+    n = len(devices)
+    rep = PartitionSpec()
+
+    def local(x):
+        return _accumulate(x, x, reduction, n)
+
+    f = jax.jit(shard_map(local, mesh, in_specs=(rep,), out_specs=rep))
+    x = zeros_replicated(shape, dtype, mesh)
+    f(x).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        x = f(x)
+        x.block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
