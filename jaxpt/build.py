@@ -8,7 +8,7 @@ import numpy as np
 
 from .description import SceneDesc, TransformDesc
 from .errors import SceneError
-from .scene import Camera, Emitters, Features, Materials, Meshes, Scene, Shapes
+from .scene import Camera, Emitters, Features, Materials, Media, Meshes, Scene, Shapes
 
 _CUBE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
                          dtype=np.float64)
@@ -83,11 +83,9 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
         return jnp.asarray(np.asarray(x, dtype=dt))
 
     mats = desc.materials
-    for i, m in enumerate(mats):
-        if m.scatter == 1.0:
-            raise SceneError(f"MATERIAL {i}: SCATTER 1 (participating media) is not implemented yet",
-                             desc.source, m.line)
-    w = np.array([m.lobe_weights for m in mats], np.float64).reshape(-1, 3)
+    # An index-matched medium boundary (SCATTER 1, REFR 0) has no lobes: rays pass straight.
+    w = np.array([(0.0, 0.0, 0.0) if _matched(m) else m.lobe_weights for m in mats],
+                 np.float64).reshape(-1, 3)
     specex = np.array([m.specex for m in mats], np.float64)
     materials = Materials(
         rgb=arr([m.rgb for m in mats]), specex=arr(specex), specrgb=arr([m.specrgb for m in mats]),
@@ -99,15 +97,23 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
     # Transforms and emitter power per object, grouped by kind.
     groups: dict[str, list] = {"cube": [], "sphere": []}
     mesh_parts = []
+    solids = []  # every object as a closed solid, for medium containment
     for i, o in enumerate(desc.objects):
         if o.kind == "mesh":
-            mesh_parts.append(_mesh_part(desc, i, o, frame))
+            mp = _mesh_part(desc, i, o, frame)
+            mesh_parts.append(mp)
+            t = mp["tris"]
+            vol = abs(float(np.sum(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2]))))) / 6
+            solids.append(dict(index=i, kind="mesh", tris=t, material=o.material, volume=vol,
+                               centre=t.reshape(-1, 3).mean(axis=0)))
             continue
         m = object_to_world(o.frame(frame))
         lin = m[:, :3]
         if abs(np.linalg.det(lin)) < 1e-300:
             raise SceneError(f"OBJECT {i}: transform is singular", desc.source, o.frame(frame).line)
         mat = mats[o.material]
+        solids.append(dict(index=i, kind=o.kind, m=m, material=o.material,
+                           volume=abs(np.linalg.det(lin)) * (1.0 if o.kind == "cube" else math.pi / 6)))
         if o.kind == "cube":
             faces = _cube_face_areas(lin)
             area = float(faces.sum())
@@ -120,7 +126,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
                                  "(light sampling of ellipsoids is not implemented)",
                                  desc.source, o.frame(frame).line)
         power = mat.emittance * _luminance(mat.rgb) * area if mat.is_emitter else 0.0
-        groups[o.kind].append(dict(m=m, mat=o.material, faces=faces, area=area, power=power))
+        groups[o.kind].append(dict(index=i, m=m, mat=o.material, faces=faces, area=area, power=power))
 
     total_power = sum(g["power"] for k in groups for g in groups[k])
     total_power += sum(float(mp["power"].sum()) for mp in mesh_parts)
@@ -139,7 +145,11 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
             inv_area=arr([1.0 / g["area"] for g in items]),
         )
 
-    meshes, mesh_rows = _build_meshes(mesh_parts, total_power, arr)
+    has_media = any(mats[o.material].scatter == 1.0 for o in desc.objects)
+    outer = _outer_media(desc, solids) if has_media else {}
+    for mp, so in zip(mesh_parts, [x for x in solids if x["kind"] == "mesh"], strict=True):
+        mp["outer"] = outer.get(so["index"], -1)
+    meshes, mesh_rows, mesh_outer = _build_meshes(mesh_parts, total_power, arr)
     emitters = None
     emit_kinds = []
     rows = []
@@ -177,7 +187,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
     used = {o.material for o in desc.objects}
     lobes = set()
     for i in used:
-        wd, wm, wg = mats[i].lobe_weights
+        wd, wm, wg = w[i]
         if wd > 0:
             lobes.add("diffuse")
         if wm > 0:
@@ -201,10 +211,75 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
     features = Features(
         kinds=tuple(kinds),
         lobes=tuple(sorted(lobes)), emitters=tuple(emit_kinds),
-        thin_lens=cam.aperture > 0 and cam.focal > 0,
+        thin_lens=cam.aperture > 0 and cam.focal > 0, media=has_media,
     )
+    media = None
+    if has_media:
+        by_kind = {k: [outer.get(g["index"], -1) for g in groups[k]] for k in groups}
+        n_matched = sum(1 for o in desc.objects if _matched(mats[o.material]))
+        media = Media(
+            sigma_a=arr([m.abscoeff if m.scatter == 1.0 else (0.0, 0.0, 0.0) for m in mats]),
+            sigma_s=arr([m.rsctcoeff if m.scatter == 1.0 else 0.0 for m in mats]),
+            is_medium=arr([m.scatter == 1.0 for m in mats], bool),
+            matched=arr([_matched(m) for m in mats], bool),
+            camera=arr(_innermost(solids, np.asarray(cf.eye, np.float64), mats), np.int32),
+            outer_cube=arr(by_kind["cube"], np.int32) if groups["cube"] else None,
+            outer_sphere=arr(by_kind["sphere"], np.int32) if groups["sphere"] else None,
+            outer_mesh=arr(mesh_outer, np.int32) if meshes is not None else None,
+            # A convex boundary is crossed at most twice; meshes may need more (capped).
+            shadow_steps=min(2 * n_matched, 16) + 1)
     return Scene(camera=camera, materials=materials, cubes=shapes["cube"], spheres=shapes["sphere"],
-                 meshes=meshes, emitters=emitters, features=features, depth=cam.depth)
+                 meshes=meshes, emitters=emitters, features=features, depth=cam.depth, media=media)
+
+
+def _matched(m) -> bool:
+    """SCATTER 1 with REFR 0: an index-matched medium boundary."""
+    return m.scatter == 1.0 and m.refr == 0.0
+
+
+def _contains(solid, p) -> bool:
+    """Whether world point ``p`` is inside the closed solid (unit shape in object space; a
+    mesh by the parity of its crossings along a fixed ray)."""
+    if solid["kind"] != "mesh":
+        po = _invert(solid["m"]) @ np.append(p, 1.0)
+        return bool(np.all(np.abs(po) < 0.5)) if solid["kind"] == "cube" else bool(po @ po < 0.25)
+    t = solid["tris"]
+    d = np.array([0.5773, 0.5774, 0.5776])
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    pv = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, pv)
+    ok = np.abs(det) > 1e-300
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = p - t[:, 0]
+    u = np.einsum("ij,ij->i", s, pv) * inv
+    qv = np.cross(s, e1)
+    v = (qv @ d) * inv
+    tt = np.einsum("ij,ij->i", e2, qv) * inv
+    hits = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (tt > 0)
+    return bool(hits.sum() % 2 == 1)
+
+
+def _innermost(solids, p, mats, exclude=None, min_volume=0.0) -> int:
+    """Material id of the smallest SCATTER 1 solid containing ``p`` (other than ``exclude``,
+    larger than ``min_volume``), or -1."""
+    best, vol = -1, math.inf
+    for s in solids:
+        if s["index"] == exclude or mats[s["material"]].scatter != 1.0 or s["volume"] <= min_volume:
+            continue
+        if s["volume"] < vol and _contains(s, p):
+            best, vol = s["material"], s["volume"]
+    return best
+
+
+def _outer_media(desc, solids) -> dict:
+    """Object index -> the medium outside it: the innermost larger SCATTER 1 solid that
+    contains the object's centre (its translation; a mesh's mean vertex)."""
+    mats = desc.materials
+    out = {}
+    for s in solids:
+        c = s["centre"] if s["kind"] == "mesh" else s["m"][:, 3]
+        out[s["index"]] = _innermost(solids, c, mats, exclude=s["index"], min_volume=s["volume"])
+    return out
 
 
 _MESH_CACHE: dict = {}
@@ -255,9 +330,9 @@ def _mesh_part(desc: SceneDesc, index: int, o, frame: int) -> dict:
 
 def _build_meshes(parts, total_power, arr):
     """One BVH over every mesh triangle of the frame. Returns (Meshes | None, emitter rows
-    (triangle index in BVH order, power) | None)."""
+    (triangle index in BVH order, power) | None, outer medium per triangle in BVH order)."""
     if not parts:
-        return None, None
+        return None, None, None
     from .bvh import device_bvh
     from .bvh_build import build_bvh
 
@@ -268,7 +343,7 @@ def _build_meshes(parts, total_power, arr):
         warnings.warn(f"{int((~keep).sum())} mesh triangles have zero area after transforming; dropped",
                       stacklevel=3)
         parts = [dict(p, tris=p["tris"][p["area"] > 0], area=p["area"][p["area"] > 0],
-                      power=p["power"][p["area"] > 0],
+                      power=p["power"][p["area"] > 0], outer=p.get("outer", -1),
                       normals=None if p["normals"] is None else p["normals"][p["area"] > 0])
                  for p in parts]
     tris = np.concatenate([p["tris"] for p in parts])
@@ -290,7 +365,8 @@ def _build_meshes(parts, total_power, arr):
                     inv_area=arr(1.0 / area[order]))
     emissive = np.nonzero(power[order] > 0)[0]
     rows = (emissive.astype(np.int32), power[order][emissive]) if len(emissive) else None
-    return meshes, rows
+    outer = np.concatenate([np.full(len(p["tris"]), p.get("outer", -1), np.int32) for p in parts])
+    return meshes, rows, outer[order]
 
 
 def _unit_normals(tris):

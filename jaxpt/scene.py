@@ -31,19 +31,23 @@ class Features:
 
     kinds: primitive kinds present ("cube", "sphere", "mesh"). lobes: material lobes present
     ("diffuse", "mirror", "glossy", "glass"). emitters: emitter kinds ("cube", "sphere", "mesh").
-    thin_lens: APERTURE > 0 and FOCAL > 0.
+    thin_lens: APERTURE > 0 and FOCAL > 0. media: some object has a ``SCATTER 1`` material
+    (only then is the medium code of ``jaxpt.media`` traced).
     """
 
     kinds: tuple[str, ...] = ()
     lobes: tuple[str, ...] = ()
     emitters: tuple[str, ...] = ()
     thin_lens: bool = False
+    media: bool = False
 
     def names(self) -> tuple[str, ...]:
         out = [f"shape:{k}" for k in self.kinds] + [f"lobe:{lobe}" for lobe in self.lobes]
         out += [f"emitter:{e}" for e in self.emitters]
         if self.thin_lens:
             out.append("thin_lens")
+        if self.media:
+            out.append("media")
         return tuple(sorted(out))
 
 
@@ -137,9 +141,34 @@ class Emitters:
 
 
 @pytree_dataclass
+class Media:
+    """Homogeneous media of ``SCATTER 1`` materials and where each boundary leads (M materials).
+
+    sigma_a (M,3) absorption, sigma_s (M,) scattering per unit length (0 where SCATTER is 0);
+    is_medium (M,) SCATTER 1; matched (M,) SCATTER 1 with REFR 0: an index-matched, otherwise
+    invisible boundary; camera () int32 medium (material id, -1 none) the eye is in;
+    outer_cube / outer_sphere / outer_mesh (N,) int32 per primitive (mesh: per triangle, BVH
+    order; None when absent): the medium a ray is in after leaving that primitive's inside.
+    shadow_steps (static): surfaces a shadow ray may pass through (index-matched boundaries)
+    plus one.
+    """
+
+    sigma_a: jax.Array
+    sigma_s: jax.Array
+    is_medium: jax.Array
+    matched: jax.Array
+    camera: jax.Array
+    outer_cube: jax.Array | None
+    outer_sphere: jax.Array | None
+    outer_mesh: jax.Array | None
+    shadow_steps: int = static_field(default=1)
+
+
+@pytree_dataclass
 class Scene:
     """One built frame: what the kernels see. ``cubes``/``spheres``/``emitters`` are None
-    when absent; ``depth`` is the default DEPTH of the file (static)."""
+    when absent; ``depth`` is the default DEPTH of the file (static); ``media`` is None unless
+    ``features.media``."""
 
     camera: Camera
     materials: Materials
@@ -149,3 +178,4 @@ class Scene:
     emitters: Emitters | None
     features: Features = static_field()
     depth: int = static_field(default=8)
+    media: Media | None = None

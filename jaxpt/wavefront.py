@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import media as medium_k
 from . import sampling
 from .camera import generate_ray
 from .film import FilmLayout, film_point
@@ -28,6 +29,7 @@ VARIANTS = ("regen", "mask")
 
 # Random-number purposes (the last word of the key).
 P_JITTER, P_LENS, P_LOBE, P_DIR, P_FRESNEL, P_PICK, P_FACE, P_LIGHT, P_RR = range(9)
+P_MCHAN, P_MDIST, P_PHASE = 9, 10, 11  # media: channel pick, free path, phase direction
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,8 @@ class PoolState(NamedTuple):
     buffer: jax.Array  # (k*n_cells, 3) radiance of finished samples
     nonfinite: jax.Array  # () samples dropped by the film guard
     segments: jax.Array  # () path segments traced (for statistics)
+    medium: jax.Array | None = None  # (P,) material id of the medium the ray is in, -1 none
+    v_prev: jax.Array | None = None  # (P,3) last scattering vertex (MIS across matched boundaries)
 
 
 def _keys(cfg: PassConfig, sid, pass_index):
@@ -110,6 +114,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     mats = scene.materials
     do_nee = cfg.nee and scene.emitters is not None
     nee_lobes = ("diffuse" in feats.lobes) or ("glossy" in feats.lobes)
+    med = feats.media
+    media = scene.media
     seed = jnp.asarray(seed, jnp.uint32)
 
     cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
@@ -140,6 +146,9 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         delta_prev = jnp.where(give, True, st.delta_prev)
         eta2 = jnp.where(give, 1.0, st.eta2)
         active = sid >= 0
+        if med:
+            medium = jnp.where(give, media.camera, st.medium)
+            v_prev = jnp.where(g3, co, st.v_prev)
 
         # Intersect.
         hit = hit_fn(o, d)
@@ -149,39 +158,74 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         wo = -d
         mid = sp.material
         front = dot(wo, sp.n) > 0
-
-        # Emission, MIS-weighted against light sampling when NEE could have found it.
-        le = jnp.where((front & ~miss)[:, None], mats.emission(mid), 0.0)
-        if do_nee:
-            p_light = jax.vmap(lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_))(
-                hit.kind, hit.prim, o, d, jnp.where(miss, 1.0, hit.t), sp.n)
-            w_e = jnp.where(delta_prev, 1.0, power_heuristic(pdf_prev, p_light))
-            le = le * w_e[:, None]
-        L = L + jnp.where(active[:, None], beta * le, 0.0)
-        end = miss | (bounce >= cfg.depth)
-        going = active & ~end
-
-        # Next-event estimation.
         base = lane_keys(sid, bounce)
 
         def rand(purpose, n):
             return draw(base, purpose, n).astype(dt)
 
-        if do_nee and nee_lobes:
+        if med:
+            # Free flight through the lane's medium up to the surface (or a scattering event).
+            with jax.named_scope("medium"):
+                scat, t_s, w_ff = jax.vmap(
+                    lambda m_, b_, t_, a, b: medium_k.free_flight(media, m_, b_, t_, a, b))(
+                    medium, beta, hit.t, rand(P_MCHAN, 1)[:, 0], rand(P_MDIST, 1)[:, 0])
+                scat = scat & active
+                beta = jnp.where(active[:, None], beta * w_ff, beta)
+                x_s = o + t_s[:, None] * d
+
+        # Emission, MIS-weighted against light sampling when NEE could have found it.
+        le = jnp.where((front & ~miss)[:, None], mats.emission(mid), 0.0)
+        if do_nee:
+            if med:  # densities from the last scattering vertex (matched boundaries are skipped)
+                with jax.named_scope("medium"):
+                    o_l = v_prev
+                    t_l = jnp.where(miss, 1.0, jnp.sqrt(jnp.sum((sp.p - v_prev) ** 2, axis=-1)))
+            else:
+                o_l, t_l = o, jnp.where(miss, 1.0, hit.t)
+            p_light = jax.vmap(lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_))(
+                hit.kind, hit.prim, o_l, d, t_l, sp.n)
+            w_e = jnp.where(delta_prev, 1.0, power_heuristic(pdf_prev, p_light))
+            le = le * w_e[:, None]
+        if med:
+            le = jnp.where(scat[:, None], 0.0, le)
+        L = L + jnp.where(active[:, None], beta * le, 0.0)
+        end = (miss & ~scat) if med else miss
+        end = end | (bounce >= cfg.depth)
+        going = active & ~end
+
+        # Next-event estimation.
+        if do_nee and (nee_lobes or med):
             u_pick = rand(P_PICK, 1)[:, 0]
             u_face = rand(P_FACE, 1)[:, 0]
             u_l = rand(P_LIGHT, 2)
-            ls = jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c))(sp.p, u_pick, u_face, u_l)
-            f_cos, p_b = jax.vmap(
-                lambda m_, wo_, wi_, n_, ns_: eval_bsdf(feats, mats, m_, wo_, wi_, n_, ns_))(
-                mid, wo, ls.wi, sp.n, sp.ns)
+            p_v = jnp.where(scat[:, None], x_s, sp.p) if med else sp.p
+            ls = jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c))(p_v, u_pick, u_face, u_l)
+            if nee_lobes:
+                f_cos, p_b = jax.vmap(
+                    lambda m_, wo_, wi_, n_, ns_: eval_bsdf(feats, mats, m_, wo_, wi_, n_, ns_))(
+                    mid, wo, ls.wi, sp.n, sp.ns)
+                cont = jax.vmap(lambda m_: has_continuous(feats, mats, m_))(mid)
+            else:
+                f_cos, p_b = jnp.zeros((P, 3), dt), jnp.zeros((P,), dt)
+                cont = jnp.zeros((P,), bool)
             so = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, ls.wi)
-            sh = hit_fn(so, ls.wi)
-            visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= ls.dist * (1 - 1e-4))
-            cont = jax.vmap(lambda m_: has_continuous(feats, mats, m_))(mid)
+            if med:
+                with jax.named_scope("medium"):
+                    # Phase function at scattering points; transmittance along the shadow ray.
+                    f_cos = jnp.where(scat[:, None], medium_k.INV_4PI, f_cos)
+                    p_b = jnp.where(scat, medium_k.INV_4PI, p_b)
+                    cont = cont | scat
+                    so = jnp.where(scat[:, None], x_s, so)
+                    tr = jax.vmap(lambda o_, w_, d_, k_, p_, m_: medium_k.shadow_transmittance(
+                        scene, o_, w_, d_, k_, p_, m_))(so, ls.wi, ls.dist, ls.kind, ls.prim, medium)
+                    visible = jnp.any(tr > 0, axis=-1)
+            else:
+                sh = hit_fn(so, ls.wi)
+                visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= ls.dist * (1 - 1e-4))
+                tr = 1.0
             ok = going & ls.valid & visible & cont
             w_l = power_heuristic_inv(ls.inv_pdf, p_b)
-            L = L + jnp.where(ok[:, None], beta * f_cos * ls.le * (w_l * ls.inv_pdf)[:, None], 0.0)
+            L = L + jnp.where(ok[:, None], beta * f_cos * tr * ls.le * (w_l * ls.inv_pdf)[:, None], 0.0)
 
         # Sample the BSDF for the next segment.
         u_lobe = rand(P_LOBE, 1)[:, 0]
@@ -190,24 +234,49 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         bs = jax.vmap(
             lambda m_, wo_, n_, a, b, c, ns_: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c, ns_))(
             mid, wo, sp.n, u_lobe, u_dir, u_fr, sp.ns)
-        beta = beta * bs.weight
-        eta2 = eta2 * bs.eta2
-        end = end | ~bs.valid | jnp.all(beta <= 0, axis=-1)
+        wi, weight, valid, b_eta2 = bs.wi, bs.weight, bs.valid, bs.eta2
+        pdf_new, delta_new = bs.pdf, bs.delta
+        if med:
+            with jax.named_scope("medium"):
+                # Isotropic phase at scattering points; straight on through matched boundaries
+                # (not a scattering vertex: the MIS state of the last vertex is kept).
+                wi_iso = jax.vmap(sampling.uniform_sphere)(rand(P_PHASE, 2)).astype(dt)
+                matched = media.matched[mid] & ~scat
+                skip = scat | matched
+                wi = jnp.where(scat[:, None], wi_iso, jnp.where(matched[:, None], d, wi))
+                weight = jnp.where(skip[:, None], 1.0, weight)
+                valid = skip | valid
+                b_eta2 = jnp.where(skip, 1.0, b_eta2)
+                pdf_new = jnp.where(scat, medium_k.INV_4PI, jnp.where(matched, pdf_prev, pdf_new))
+                delta_new = jnp.where(scat, False, jnp.where(matched, delta_prev, delta_new))
+                trans = ~scat & (dot(wi, sp.n) * dot(wo, sp.n) < 0)
+                m_cross = jax.vmap(lambda k_, p_, mt, n_, w_, m_: medium_k.crossed(
+                    media, k_, p_, mt, n_, w_, m_))(hit.kind, hit.prim, mid, sp.n, wi, medium)
+                medium = jnp.where(going & trans, m_cross, medium)
+                v_next = jnp.where(scat[:, None], x_s, jnp.where(matched[:, None], v_prev, sp.p))
+                v_prev = jnp.where(going[:, None], v_next, v_prev)
+        beta = beta * weight
+        eta2 = eta2 * b_eta2
+        end = end | ~valid | jnp.all(beta <= 0, axis=-1)
 
         # Russian roulette, unbiased: survivors are reweighted by 1/p.
         p_cont = jnp.clip(jnp.max(beta, axis=-1) * eta2, 0.0, 1.0)
         u_rr = rand(P_RR, 1)[:, 0]
         roulette = bounce >= cfg.rr_start
+        if med:  # not at a matched boundary: no scattering vertex (optional, stays unbiased)
+            roulette = roulette & ~matched
         kill = roulette & (u_rr >= p_cont)
         survive = (roulette & ~kill)[:, None]
         beta = jnp.where(survive, beta / jnp.where(p_cont > 0, p_cont, 1.0)[:, None], beta)
         end = end | kill
 
-        o_next = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, bs.wi)
+        o_next = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, wi)
+        if med:
+            o_next = jnp.where(scat[:, None], x_s, o_next)
         o = jnp.where(going[:, None], o_next, o)
-        d = jnp.where(going[:, None], bs.wi, d)
-        pdf_prev = jnp.where(going, bs.pdf, pdf_prev)
-        delta_prev = jnp.where(going, bs.delta, delta_prev)
+        d = jnp.where(going[:, None], wi, d)
+        pdf_prev = jnp.where(going, pdf_new, pdf_prev)
+        delta_prev = jnp.where(going, delta_new, delta_prev)
 
         # Film guard and write-out of finished paths.
         term = active & end
@@ -221,7 +290,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         sid = jnp.where(term, -1, sid)
         segments = st.segments + jnp.sum(active, dtype=jnp.int32)
         return PoolState(next_id, sid, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
-                         nonfinite, segments)
+                         nonfinite, segments, medium if med else None, v_prev if med else None)
 
     def cond(st: PoolState):
         return (st.next_id < n_total) | jnp.any(st.sid >= 0)
@@ -232,7 +301,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         bounce=jnp.zeros((P,), jnp.int32), pdf_prev=jnp.zeros((P,), dt),
         delta_prev=jnp.ones((P,), bool), eta2=jnp.ones((P,), dt),
         buffer=jnp.zeros((0 if scan else n_buf, 3), dt),
-        nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32))
+        nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32),
+        medium=jnp.full((P,), -1, jnp.int32) if med else None, v_prev=z3 if med else None)
     if cfg.depth <= 0:
         final = init
     elif scan:

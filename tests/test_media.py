@@ -206,13 +206,27 @@ def _block_stat(a1, a2, b1, b2, blk):
     return float(np.sum(d**2) / np.sum(noise)), d.size
 
 
-def test_nee_and_plain_pt_agree_in_medium_scene():
-    """scenes/medium.txt (milky glass sphere, smoky index-matched block, Cornell box) at
-    12x12, DEPTH 8: NEE on and off converge to the same image. Block statistic over 3x3-pixel
-    blocks (48 block-channels): below the 99.9% quantile of F(48, 48) (~2.5)."""
+def _smoke_box():
+    cube = ("\nOBJECT 7\ncube\nmaterial 2\nframe 0\nTRANS 0 4 0\nROTAT 0 20 0\nSCALE 5 5 5\n")
+    return scene_of(box_scene(res=(12, 12), spp=4, depth=8, extra_materials=medium_mat(2, "0.1 0.2 0.3", 0.6),
+                              extra_objects=cube))
+
+
+def _medium_txt():
     desc = load_scene(__import__("pathlib").Path(__file__).resolve().parents[1] / "scenes" / "medium.txt")
-    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=12, height=12, depth=8))
-    sc = build_scene(desc)
+    return build_scene(dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=12, height=12,
+                                                                              depth=8)))
+
+
+@pytest.mark.parametrize("make", [_smoke_box, _medium_txt], ids=["smoke_box", "medium_txt"])
+def test_nee_and_plain_pt_agree_in_medium_scene(make):
+    """NEE on and off converge to the same image, DEPTH 8, 12x12: a lit box holding a large
+    chromatic smoky index-matched cube (optical size ~3.5; shadow rays from scattering points
+    and from the floor pass its boundary with their transmittance), and scenes/medium.txt
+    (milky glass sphere, smoky block). Block statistic over 3x3-pixel blocks (48
+    block-channels): below the 99.9% quantile of F(48, 48) (~2.5). (Dropping the shadow-ray
+    transmittance makes the smoke box fail.)"""
+    sc = make()
     nee = [render(sc, spp=96, key=s, nee=True) for s in (1, 2)]
     pt = [render(sc, spp=96, key=s, nee=False) for s in (3, 4)]
     for x in nee + pt:
