@@ -1,6 +1,6 @@
 """The stability battery: extreme scales, grazing rays, cameras inside things, extreme
-dielectrics and glossy lobes, tiny bright emitters, deep paths, extreme cameras, float32
-against float64, and finiteness of every image.
+dielectrics and glossy lobes, tiny bright emitters, deep paths, extreme cameras, meshes,
+participating media, float32 against float64, and finiteness of every image.
 
 Each :class:`Case` is data (name, what it exposes, the expectation in words) plus a function
 ``fn(probe) -> (measured, passed, details)``. ``probe.render`` renders and records every
@@ -729,6 +729,182 @@ def _one_pixel(probe):
             dev < 5 * se + 1e-4, dict(one=float(ones.mean()), full=float(fulls.mean()), se=se))
 
 
+# --- participating media ----------------------------------------------------------------------
+
+BLACK_MIRROR_WALL = "RGB 1 1 1\nEMITTANCE 1\nREFL 1\nSPECRGB 0 0 0"  # radiance 1, reflects nothing
+
+
+def _medium(absorb=(0.0, 0.0, 0.0), scatter=0.0, refr=0.0, ior=1.0) -> str:
+    return (f"RGB 0 0 0\nREFR {float(refr)!r}\nREFRIOR {float(ior)!r}\nSCATTER 1\nABSCOEFF {_v(absorb)}\n"
+            f"RSCTCOEFF {float(scatter)!r}")
+
+
+def _black_furnace(mats, objs, **cam) -> str:
+    """Closed box of black-mirror walls (material 0: radiance 1 from every direction, nothing
+    reflected, so a path ends at its first wall); extras from 1."""
+    walls = [("cube", 0, t, s) for t, s in _WALLS]
+    return scene_text([BLACK_MIRROR_WALL, *mats], walls + list(objs), **cam)
+
+
+def _session_render(probe, desc, *, spp, key, depth=None, nee=True, dtype=np.float32):
+    """Render through a RenderSession (for its segment count), recorded by ``probe``."""
+    import jax
+
+    from .build import build_scene
+    from .render import RenderSession
+
+    ctx = jax.enable_x64(True) if np.dtype(dtype) == np.float64 else _null()
+    t0 = time.perf_counter()
+    with ctx:
+        s = RenderSession(build_scene(desc, dtype=dtype), spp=spp, key=key, depth=depth, nee=nee)
+        for _ in s.passes():
+            pass
+        img = np.asarray(s.image())
+    secs = time.perf_counter() - t0
+    probe.images += 1
+    probe.nonfinite += int(s.nonfinite_samples)
+    probe.bad_images += int(not np.all(np.isfinite(img)))
+    return img, int(s.segments), secs
+
+
+MEDIA_CAM = dict(sigma=(0.1, 0.5, 2.0), radius=1.5)
+
+
+def _media_camera_desc():
+    # The eye at the centre of an absorbing index-matched sphere: every camera ray crosses
+    # exactly one radius of medium, then meets a wall of radiance 1.
+    r = MEDIA_CAM["radius"]
+    return parse(_black_furnace([_medium(MEDIA_CAM["sigma"])], [("sphere", 1, (0, 5, 0), (2 * r,) * 3)],
+                                res=(8, 8), spp=4, depth=4, eye=(0, 5, 0)))
+
+
+def _media_camera(probe):
+    d = _media_camera_desc()
+    expected = np.exp(-np.array(MEDIA_CAM["sigma"]) * MEDIA_CAM["radius"])
+    worst = 0.0
+    for nee in (True, False):
+        img = probe.render(d, spp=4, key=1, nee=nee)
+        worst = max(worst, float(np.max(np.abs(img - expected) / expected)))
+    return (f"every pixel vs exp(-sigma_a r) = {_v(np.round(expected, 5))}: worst rel dev {worst:.2g} "
+            f"(tol 1e-4; eye in no medium would give 1)", worst < 1e-4,
+            dict(worst_rel_dev=worst, expected=json.dumps(expected.tolist())))
+
+
+MEDIA_THICK = dict(sigma_s=500.0, sigma_a=0.5, radius=1.0, res=(8, 8), spp=8, depth=64)
+
+
+def _media_thick_desc():
+    # sigma_s * diameter = 1e3, albedo 500 / 500.5 = 0.999, index-matched, in the lit box.
+    m = MEDIA_THICK
+    return parse(lit_box([_medium((m["sigma_a"],) * 3, m["sigma_s"])],
+                         [("sphere", 4, (0, 5, 2), (2 * m["radius"],) * 3)], res=m["res"], spp=m["spp"],
+                         depth=m["depth"]))
+
+
+def _media_thick(probe):
+    m = MEDIA_THICK
+    img, seg, secs = _session_render(probe, _media_thick_desc(), spp=m["spp"], key=1)
+    n = m["res"][0] * m["res"][1] * m["spp"]
+    cap = n * m["depth"]
+    ok = seg <= cap and secs < 60 and float(img.mean()) > 0
+    return (f"segments {seg} <= {cap} (samples x DEPTH): {seg <= cap}; {seg / n:.1f} segments/path; "
+            f"{secs:.2f} s (incl. compile, bound 60 s); image mean {img.mean():.4g}", ok,
+            dict(segments=seg, cap=cap, seconds=secs, mean=float(img.mean())))
+
+
+MEDIA_ABSORB = dict(sigma_a=1e4, centre=(0.0, 5.0, 2.0), radius=1.5, res=(10, 10), fovy=30.0, eye=(0, 5, 9.5))
+
+
+def _media_absorber_desc():
+    m = MEDIA_ABSORB
+    return parse(lit_box([_medium((m["sigma_a"],) * 3)], [("sphere", 4, m["centre"], (2 * m["radius"],) * 3)],
+                         res=m["res"], spp=8, depth=8, fovy=m["fovy"], eye=m["eye"]))
+
+
+def _disk_pixels():
+    """Pixels whose whole footprint (a 5x5 grid of film points, corners included) sees the
+    sphere of MEDIA_ABSORB (box camera: VIEW -z, UP +y)."""
+    m = MEDIA_ABSORB
+    w, h = m["res"]
+    ty = math.tan(math.radians(m["fovy"]))
+    tx = ty * w / h
+    c = np.array(m["centre"]) - np.array(m["eye"], float)
+    g = np.linspace(0.0, 1.0, 5)
+    mask = np.zeros((h, w), bool)
+    for py in range(h):
+        for px in range(w):
+            sx = -1 + 2 * (px + g[None, :]) / w
+            sy = 1 - 2 * (py + g[:, None]) / h
+            d = np.stack(np.broadcast_arrays(sx * tx, sy * ty, -1.0), -1)
+            d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+            b = d @ c
+            mask[py, px] = bool(np.all(b * b - (c @ c - m["radius"] ** 2) > 0))
+    return mask
+
+
+def _media_absorber(probe):
+    d = _media_absorber_desc()
+    mask = _disk_pixels()
+    worst, means = 0.0, []
+    for nee in (True, False):
+        img = probe.render(d, spp=8, key=1, nee=nee)
+        worst = max(worst, float(np.max(img[mask])))
+        means.append(float(img[~mask].mean()))
+    ok = worst == 0.0 and min(means) > 0
+    return (f"{int(mask.sum())} pixels seen through the sphere: max {worst:.3g} (must be 0); "
+            f"mean elsewhere {means[0]:.4g} (NEE) / {means[1]:.4g} (no NEE)", ok,
+            dict(disk_pixels=int(mask.sum()), disk_max=worst, mean_outside=means[0]))
+
+
+def _media_empty_desc(with_obj: bool, lit: bool = True):
+    objs = [("sphere", 4 if lit else 1, (0, 3, 0), (3, 3, 3))] if with_obj else []
+    mats = [_medium()] if with_obj else []
+    if lit:
+        return parse(lit_box(mats, objs, res=(16, 16), spp=16, depth=64))
+    return parse(_black_furnace(mats, objs, res=(16, 16), spp=2, depth=3, eye=(0, 5, 9.5)))
+
+
+def _media_empty(probe):
+    # Noiseless part: in the black-mirror furnace every sample is exactly 1 if the path
+    # reaches a wall; through the sphere that takes 3 segments (enter, leave, wall).
+    f = probe.render(_media_empty_desc(True, lit=False), spp=2, key=1, depth=3, nee=False)
+    fdev = float(np.max(np.abs(f - 1.0)))
+    meas, ok, det = compare_renders(probe, _media_empty_desc(True), _media_empty_desc(False), spp=16)
+    a = probe.render(_media_empty_desc(True), spp=16, key=1)
+    b = probe.render(_media_empty_desc(False), spp=16, key=1)
+    same = float(np.max(np.abs(a - b)))
+    return (f"furnace (DEPTH 3): max |pixel - 1| {fdev:.2g} (tol 1e-6); lit box DEPTH 64 vs no sphere: "
+            f"{meas}; same-seed max diff {same:.3g} (random streams shift: statistical, not exact)",
+            ok and fdev < 1e-6, dict(det, furnace_dev=fdev, same_seed_max_diff=same))
+
+
+def _media_cases() -> list[Case]:
+    C = Case
+    return [
+        C("media_camera_inside", "media",
+          "camera inside a medium: the eye's medium (Media.camera), exact transmittance of a pure "
+          "absorber, chromatic coefficients",
+          "eye at the centre of an absorbing index-matched sphere (r 1.5, sigma_a 0.1 0.5 2) in a "
+          "black-mirror furnace (L=1): every pixel exp(-sigma_a r) (rel 1e-4, NEE on and off)",
+          _media_camera, f64=_spec(_media_camera_desc, 4)),
+        C("media_thick_scatter", "media",
+          "optically thick scatterer (sigma_s * size = 1e3, albedo 0.999, index-matched): "
+          "thousands of events wanted, DEPTH caps the walk; weight overflow",
+          "lit box, DEPTH 64: finite, no dropped samples, segments <= samples x DEPTH, < 60 s",
+          _media_thick, f64=_spec(_media_thick_desc, MEDIA_THICK["spp"])),
+        C("media_dense_absorber", "media",
+          "sigma_a = 1e4: transmittance underflow (exp(-3e4)), 0 * inf in weights",
+          "index-matched sphere in the lit box: pixels seen through it exactly 0 (NEE on and off); "
+          "rest finite and lit", _media_absorber, f64=_spec(_media_absorber_desc, 8)),
+        C("media_empty_invisible", "media",
+          "SCATTER 1 with zero coefficients, index-matched: boundary crossings (counted against "
+          "DEPTH), shadow rays through the boundary, zero extinction in the free-flight weights",
+          "black-mirror furnace DEPTH 3: every pixel exactly 1 (1e-6); lit box DEPTH 64: "
+          "= box without the sphere (block T < F.999)",
+          _media_empty, f64=_spec(lambda: _media_empty_desc(True), 16)),
+    ]
+
+
 # --- float32 against float64 -------------------------------------------------------------------
 
 def _f64_case(make):
@@ -853,6 +1029,7 @@ def _cases() -> list[Case]:
           quick=False, f64=_spec(lambda: fur(res=(4000, 16)), 2, 3, False)),
     ]
     cases += _mesh_cases()
+    cases += _media_cases()
     out = list(cases)
     for c in cases:
         if c.f64 is not None:
@@ -865,12 +1042,7 @@ def _cases() -> list[Case]:
 
 _QUICK_F64 = ("scale_1e4", "grazing_camera_furnace", "tir_depth_512", "tiny_bright_emitter")
 
-PENDING = [
-    ("inside_medium", "camera inside a scattering medium",
-     "SCATTER 1 raises SceneError: participating media are not implemented yet"),
-    ("media_*", "dense/thin media, sigma_s = 0, chromatic sigma_t, index-matched boundary",
-     "SCATTER 1 raises SceneError: participating media are not implemented yet"),
-]
+PENDING: list = []  # (name, what it exposes, why not in the battery yet)
 
 
 def _obj_text(verts, faces) -> str:

@@ -53,6 +53,20 @@ def cap_sin2(p, c, r):
     return jnp.where(d2 > r * r, (r * r) / jnp.maximum(d2, 1e-30), 1.0)
 
 
+def _area_terms(x, n_l, p, area_density):
+    """Direction, distance, emitter cosine, solid-angle pdf and 1/pdf of an emitter point x
+    (normal n_l) sampled with ``area_density`` (pick probability / area) from p. 1/pdf is
+    formed without dividing by the cosine, so grazing samples keep finite derivatives."""
+    v = x - p
+    d = length(v)
+    w = v / jnp.maximum(d, 1e-30)
+    cos_l = -dot(n_l, w)
+    g = area_density * d * d
+    pdf = g / jnp.maximum(cos_l, 1e-30)
+    inv_pdf = jnp.maximum(cos_l, 0.0) / jnp.where(g > 0, g, 1.0)
+    return w, d, cos_l, pdf, inv_pdf
+
+
 def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
     """Sample an emitter point as seen from world point ``p``."""
     em = scene.emitters
@@ -81,13 +95,7 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
         po = jnp.where(ax == axis, sign, other)
         x = apply_affine(cubes.to_world[cp], po)
         n_l = normalize(matvec(cubes.normal_mat[cp], jnp.where(ax == axis, jnp.sign(sign), 0.0)))
-        v = x - p
-        d = length(v)
-        w = v / jnp.maximum(d, 1e-30)
-        cos_l = -dot(n_l, w)
-        g = pmf * cubes.inv_area[cp] * d * d
-        pdf_c = g / jnp.maximum(cos_l, 1e-30)
-        inv_c = jnp.maximum(cos_l, 0.0) / jnp.where(g > 0, g, 1.0)
+        w, d, cos_l, pdf_c, inv_c = _area_terms(x, n_l, p, pmf * cubes.inv_area[cp])
         le_c = mats.emission(cubes.material[cp])
         ok = (cos_l > 0) & (d > 0)
         sel = kind == KIND_CUBE
@@ -124,17 +132,12 @@ def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
             b0, b1 = b0.astype(dt), b1.astype(dt)
             x = b0 * v0 + b1 * v1 + (1.0 - b0 - b1) * v2
             n_l = normalize(jnp.cross(v1 - v0, v2 - v0))
-            v = x - p
-            d = length(v)
-            w = v / jnp.maximum(d, 1e-30)
-            cos_l = -dot(n_l, w)
-            g = pmf * ms.inv_area[tp] * d * d
-            pdf_m = g / jnp.maximum(cos_l, 1e-30)
+            w, d, cos_l, pdf_m, inv_m = _area_terms(x, n_l, p, pmf * ms.inv_area[tp])
             sel = kind == KIND_MESH
             wi, dist = jnp.where(sel, w, wi), jnp.where(sel, d, dist)
             le = jnp.where(sel, mats.emission(ms.material[tp]), le)
             pdf = jnp.where(sel, pdf_m, pdf)
-            inv_pdf = jnp.where(sel, jnp.maximum(cos_l, 0.0) / jnp.where(g > 0, g, 1.0), inv_pdf)
+            inv_pdf = jnp.where(sel, inv_m, inv_pdf)
             valid = jnp.where(sel, (cos_l > 0) & (d > 0), valid)
 
     valid = valid & (pdf > 0) & jnp.all(jnp.isfinite(wi))
