@@ -812,7 +812,7 @@ def _media_thick(probe):
             dict(segments=seg, cap=cap, seconds=secs, mean=float(img.mean())))
 
 
-MEDIA_ABSORB = dict(sigma_a=1e4, centre=(0.0, 5.0, 2.0), radius=1.5, res=(10, 10), fovy=30.0, eye=(0, 5, 9.5))
+MEDIA_ABSORB = dict(sigma_a=1e4, centre=(0.0, 5.0, 0.0), radius=2.5, res=(10, 10), fovy=30.0, eye=(0, 5, 9.5))
 
 
 def _media_absorber_desc():
@@ -893,7 +893,7 @@ def _media_cases() -> list[Case]:
           "lit box, DEPTH 64: finite, no dropped samples, segments <= samples x DEPTH, < 60 s",
           _media_thick, f64=_spec(_media_thick_desc, MEDIA_THICK["spp"])),
         C("media_dense_absorber", "media",
-          "sigma_a = 1e4: transmittance underflow (exp(-3e4)), 0 * inf in weights",
+          "sigma_a = 1e4: transmittance underflow (exp(-5e4)), 0 * inf in weights",
           "index-matched sphere in the lit box: pixels seen through it exactly 0 (NEE on and off); "
           "rest finite and lit", _media_absorber, f64=_spec(_media_absorber_desc, 8)),
         C("media_empty_invisible", "media",
@@ -919,7 +919,8 @@ def _f64_case(make):
         n = d.shape[0] * d.shape[1]
         scale = max(float(np.max(np.abs(c))), 1e-30)
         rel = float(np.max(np.abs(a - c))) / scale
-        if float(np.sum(noise)) == 0:
+        # Zero variance: seeds differ by rounding only (e.g. a pure absorber seen from inside it).
+        if float(np.max(np.abs(a - b))) <= 1e-5 * scale:
             return f"zero-variance image: max rel diff {rel:.2g} (tol 1e-4)", rel < 1e-4, dict(rel=rel)
         t = float(np.sum(d ** 2) / np.sum(noise))
         lim = f_limit(n)
