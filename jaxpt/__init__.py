@@ -18,10 +18,12 @@ from importlib import metadata as _metadata
 from .build import build_scene
 from .description import CameraDesc, CameraFrame, MaterialDesc, ObjectDesc, SceneDesc, TransformDesc
 from .errors import SceneError
+from .grad import camera_gradient, focus_gradient, fovy_gradient
 from .image import read_image, write_image
 from .render import RenderSession, render
 from .scene import Features, Scene
 from .scene_file import load_scene, parse_scene
+from . import metrics  # noqa: E402  (jaxpt.metrics: relmse, rmse, mean_delta_e, block_mean_error)
 
 try:
     __version__ = _metadata.version("jaxpt")
@@ -41,6 +43,10 @@ __all__ = [
     "TransformDesc",
     "__version__",
     "build_scene",
+    "camera_gradient",
+    "focus_gradient",
+    "fovy_gradient",
+    "metrics",
     "load_scene",
     "parse_scene",
     "read_image",
