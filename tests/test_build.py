@@ -1,0 +1,95 @@
+"""The build step: transforms put the unit primitives where the format says, normals follow
+the inverse transpose, frames share one compilation, and Features name what is used."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from conftest import box_scene
+from jaxpt.build import build_scene
+from jaxpt.render import RenderSession
+from jaxpt.scene_file import parse_scene
+from jaxpt.shapes import nearest_hit, surface_point
+
+
+def _rot(axis, deg):
+    a = math.radians(deg)
+    c, s = math.cos(a), math.sin(a)
+    return {0: np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+            1: np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            2: np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def _one_object(kind, trans, rotat, scale):
+    obj = f"\nOBJECT 7\n{kind}\nmaterial 0\nframe 0\nTRANS {trans}\nROTAT {rotat}\nSCALE {scale}\n"
+    return build_scene(parse_scene(box_scene(res=(4, 4), extra_objects=obj)))
+
+
+def test_cube_corners_follow_T_Rx_Ry_Rz_S():
+    """The unit cube's corners (+-0.5) land at T * Rx * Ry * Rz * S applied to them."""
+    sc = _one_object("cube", "1 2 3", "10 20 30", "2 3 4")
+    m = np.asarray(sc.cubes.to_world[-1], np.float64)
+    expect = _rot(0, 10) @ _rot(1, 20) @ _rot(2, 30) @ np.diag([2.0, 3.0, 4.0])
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    np.testing.assert_allclose(corners @ m[:, :3].T + m[:, 3], corners @ expect.T + [1, 2, 3], atol=1e-5)
+    inv = np.asarray(sc.cubes.to_object[-1], np.float64)
+    np.testing.assert_allclose(inv[:, :3] @ m[:, :3], np.eye(3), atol=1e-5)
+
+
+def test_normals_under_non_uniform_scale_are_the_ellipsoid_gradient():
+    """A sphere scaled (1, 2, 3) is the ellipsoid x^2/0.25 + y^2/1 + z^2/2.25 = 1 (shifted):
+    at ray hits the renderer's unit normal equals the normalised gradient of that quadric."""
+    sc = _one_object("sphere", "0 5 0", "0 0 0", "1 2 3")
+    rng = np.random.default_rng(0)
+    o = jnp.asarray(np.tile([0.0, 5.0, 0.0], (256, 1)), jnp.float32)  # from the centre, outwards
+    d = rng.normal(size=(256, 3))
+    d = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), jnp.float32)
+    hit = jax.vmap(lambda a, b: nearest_hit(sc, a, b))(o, d)
+    sp = jax.vmap(lambda h, a, b: surface_point(sc, h, a, b))(hit, o, d)
+    assert np.all(np.asarray(hit.kind) == 1)
+    p = np.asarray(sp.p, np.float64) - [0, 5, 0]
+    semi = np.array([0.5, 1.0, 1.5])
+    np.testing.assert_allclose(np.sum((p / semi) ** 2, axis=1), 1.0, rtol=1e-4)
+    g = p / semi**2
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(sp.n, np.float64), g, atol=1e-4)
+
+
+def test_frames_share_one_compilation_and_differ():
+    """Frames of an animated object are array leaves: one traced program for all frames, and
+    the arrays follow each frame's TRANS."""
+    obj = ("\nOBJECT 7\nsphere\nmaterial 0\nframe 0\nTRANS -2 2 0\nROTAT 0 0 0\nSCALE 2 2 2\n"
+           "frame 1\nTRANS 2 2 0\nROTAT 0 0 0\nSCALE 2 2 2\n")
+    desc = parse_scene(box_scene(res=(4, 4), extra_objects=obj))
+    f0, f1 = build_scene(desc, 0), build_scene(desc, 1)
+    assert jax.tree_util.tree_structure(f0) == jax.tree_util.tree_structure(f1)
+    assert float(f0.spheres.to_world[0, 0, 3]) == -2.0 and float(f1.spheres.to_world[0, 0, 3]) == 2.0
+    s0, s1 = RenderSession(f0, spp=1, key=3), RenderSession(f1, spp=1, key=3)
+    assert s0.cfg == s1.cfg
+    s0.compile()
+    # Frame 0's compiled executable accepts frame 1's arrays (same shapes, same statics) ...
+    img1, _, _ = s0._compiled(*s1._args(1))
+    # ... and gives frame 1's image, not frame 0's (the running sum is donated: fresh sessions).
+    s1 = RenderSession(f1, spp=1, key=3)
+    s1.step()
+    np.testing.assert_array_equal(np.asarray(img1), np.asarray(s1._total))
+    s0 = RenderSession(f0, spp=1, key=3)
+    s0.step()
+    assert not np.array_equal(np.asarray(s0._total), np.asarray(s1._total))
+
+
+def test_features_name_what_the_scene_uses():
+    mats = "\nMATERIAL 2\nREFR 1\nREFRIOR 1.5\n\nMATERIAL 3\nREFL 1\nSPECX 10\n"
+    objs = ("\nOBJECT 7\nsphere\nmaterial 2\nframe 0\nTRANS 0 2 0\n"
+            "\nOBJECT 8\nsphere\nmaterial 3\nframe 0\nTRANS 2 2 0\n")
+    sc = build_scene(parse_scene(box_scene(res=(4, 4), extra_materials=mats, extra_objects=objs,
+                                           camera_extra="FOCAL 5\nAPERTURE 0.1\n")))
+    f = sc.features
+    assert f.kinds == ("cube", "sphere") and f.emitters == ("cube",) and f.thin_lens
+    assert set(f.lobes) == {"diffuse", "glass", "glossy"}
+    plain = build_scene(parse_scene(box_scene(res=(4, 4)))).features
+    assert plain.lobes == ("diffuse",) and not plain.thin_lens and plain.kinds == ("cube",)
