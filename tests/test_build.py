@@ -64,7 +64,7 @@ def test_frames_share_one_compilation_and_differ():
     the arrays follow each frame's TRANS."""
     obj = ("\nOBJECT 7\nsphere\nmaterial 0\nframe 0\nTRANS -2 2 0\nROTAT 0 0 0\nSCALE 2 2 2\n"
            "frame 1\nTRANS 2 2 0\nROTAT 0 0 0\nSCALE 2 2 2\n")
-    desc = parse_scene(box_scene(res=(4, 4), extra_objects=obj))
+    desc = parse_scene(box_scene(res=(16, 16), extra_objects=obj))
     f0, f1 = build_scene(desc, 0), build_scene(desc, 1)
     assert jax.tree_util.tree_structure(f0) == jax.tree_util.tree_structure(f1)
     assert float(f0.spheres.to_world[0, 0, 3]) == -2.0 and float(f1.spheres.to_world[0, 0, 3]) == 2.0
