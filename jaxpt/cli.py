@@ -2,13 +2,13 @@
 
     jaxpt render [SCENE] [--spp N] [--depth D] [--resolution WxH] [--frame K | --all-frames]
                  [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
-                 [--pool-size N] [--variant regen|mask] [--json] [--quiet]
+                 [--pool-size N] [--variant regen|mask|compact|sort] [--json] [--quiet]
                  [--devices N|all] [--reduction psum|ordered] [--spp-per-pass K]
                  [--coordinator HOST:PORT --num-processes N --process-id I]
     jaxpt info [SCENE] [--json]
     jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
                    [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
-                   [--variant regen|mask] [--depth D] [--filter box|tent|gaussian]
+                   [--variant regen|mask|compact|sort] [--depth D] [--filter box|tent|gaussian]
     jaxpt grad [SCENE] --wrt focal|fovy [--spp N] [--seed S] [--method exact|naive]
                [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
     jaxpt bench ...     (delegates to jaxpt.bench; see ``jaxpt bench --help``)
@@ -126,7 +126,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="no next-event estimation (plain path tracing)")
     r.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
                    "(default per device)")
-    r.add_argument("--variant", choices=("regen", "mask"), default="regen",
+    r.add_argument("--variant", choices=("regen", "mask", "compact", "sort"), default="regen",
                    help="path pool strategy (default regen)")
     r.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no summary line")
@@ -181,7 +181,7 @@ def _parser() -> argparse.ArgumentParser:
                    "(replaces DEPTH)")
     c.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
                    help="pixel reconstruction filter (default box)")
-    c.add_argument("--variant", choices=("regen", "mask"), default="regen",
+    c.add_argument("--variant", choices=("regen", "mask", "compact", "sort"), default="regen",
                    help="path pool strategy (default regen)")
     c.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
                    help="samples per pixel per pass (default from the image size and device)")

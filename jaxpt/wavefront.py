@@ -25,7 +25,14 @@ from .materials import eval_bsdf, has_continuous, sample_bsdf
 from .shapes import nearest_hit, offset_origin, surface_point
 from .vecmath import dot
 
-VARIANTS = ("regen", "mask")
+VARIANTS = ("regen", "mask", "compact", "sort")
+# regen: free lanes get fresh samples every iteration (default). mask: the pool is refilled
+# only when every lane is done. compact: as mask, plus a cumsum-based stable partition that
+# moves live lanes to the front each iteration (the seed's stream compaction; with fixed
+# shapes it only reorders). sort: as regen, plus lanes sorted by ray-direction octant each
+# iteration (coherence). All four give the same image bit for bit (keys follow samples).
+_LANE_FIELDS = ("sid", "o", "d", "beta", "L", "bounce", "pdf_prev", "delta_prev", "eta2", "medium",
+                "v_prev")
 
 # Random-number purposes (the last word of the key).
 P_JITTER, P_LENS, P_LOBE, P_DIR, P_FRESNEL, P_PICK, P_FACE, P_LIGHT, P_RR = range(9)
@@ -65,6 +72,23 @@ class PoolState(NamedTuple):
     segments: jax.Array  # () path segments traced (for statistics)
     medium: jax.Array | None = None  # (P,) material id of the medium the ray is in, -1 none
     v_prev: jax.Array | None = None  # (P,3) last scattering vertex (MIS across matched boundaries)
+
+
+def _permute_lanes(st: PoolState, variant: str) -> PoolState:
+    """Reorder the lanes of the pool: live lanes first (compact) or by direction octant (sort)."""
+    free = st.sid < 0
+    n = free.shape[0]
+    if variant == "compact":
+        live = ~free
+        n_live = jnp.sum(live, dtype=jnp.int32)
+        dest = jnp.where(live, jnp.cumsum(live, dtype=jnp.int32) - 1,
+                         n_live + jnp.cumsum(free, dtype=jnp.int32) - 1)
+        perm = jnp.zeros(n, jnp.int32).at[dest].set(jnp.arange(n, dtype=jnp.int32))
+    else:
+        octant = jnp.sum((st.d > 0).astype(jnp.int32) * jnp.array([[1, 2, 4]], jnp.int32), axis=-1)
+        perm = jnp.argsort(jnp.where(free, 8, octant)).astype(jnp.int32)
+    moved = {f: getattr(st, f)[perm] for f in _LANE_FIELDS if getattr(st, f) is not None}
+    return st._replace(**moved)
 
 
 def _keys(cfg: PassConfig, sid, pass_index):
@@ -127,9 +151,12 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         return lane_hash(seed, cell, s, bounce)
 
     def body(st: PoolState) -> PoolState:
+        if cfg.variant in ("compact", "sort") and not scan:
+            st = _permute_lanes(st, cfg.variant)
         # Generate camera rays for free lanes (regeneration), or refill all at once (masking).
         free = st.sid < 0
-        want = free if (cfg.variant == "regen" and not scan) else free & jnp.all(free)
+        regen = cfg.variant in ("regen", "sort") and not scan
+        want = free if regen else free & jnp.all(free)
         rank = jnp.cumsum(want, dtype=jnp.int32) - 1
         new_id = st.next_id + rank
         give = want & (new_id < n_total)

@@ -146,6 +146,8 @@ def test_determinism_pool_size_and_variant():
     c = render(sc, spp=6, key=7, pool_size=4096, variant="mask")
     d = render(sc, spp=6, key=8, pool_size=4096)
     assert np.array_equal(a, b) and np.array_equal(a, c)
+    for variant in ("compact", "sort"):
+        assert np.array_equal(a, render(sc, spp=6, key=7, pool_size=1000, variant=variant)), variant
     assert not np.array_equal(a, d)
     # A different pass split only reorders float sums.
     e = render(sc, spp=6, key=7, spp_per_pass=4)
