@@ -62,9 +62,14 @@ def _area_terms(x, n_l, p, area_density):
     w = v / jnp.maximum(d, 1e-30)
     cos_l = -dot(n_l, w)
     g = area_density * d * d
-    pdf = g / jnp.maximum(cos_l, 1e-30)
     inv_pdf = jnp.maximum(cos_l, 0.0) / jnp.where(g > 0, g, 1.0)
-    return w, d, cos_l, pdf, inv_pdf
+    return w, d, cos_l, _area_pdf(area_density, d, cos_l), inv_pdf
+
+
+def _area_pdf(area_density, dist, cos_l):
+    """Solid-angle density of a point sampled with ``area_density`` at distance ``dist``
+    whose normal makes cosine ``cos_l`` with the direction."""
+    return area_density * dist * dist / jnp.maximum(cos_l, 1e-30)
 
 
 def sample_light(scene, p, u_pick, u_face, u2) -> LightSample:
@@ -154,8 +159,7 @@ def light_pdf(scene, kind, prim, o, d, t, n_hit):
     if "cube" in feats.emitters:
         cubes = scene.cubes
         cp = jnp.clip(prim, 0, cubes.material.shape[0] - 1)
-        cos_l = jnp.abs(dot(n_hit, d))
-        p_c = cubes.emit_pmf[cp] * cubes.inv_area[cp] * t * t / jnp.maximum(cos_l, 1e-30)
+        p_c = _area_pdf(cubes.emit_pmf[cp] * cubes.inv_area[cp], t, jnp.abs(dot(n_hit, d)))
         pdf = jnp.where(kind == KIND_CUBE, p_c, pdf)
     if "sphere" in feats.emitters:
         sph = scene.spheres
@@ -168,8 +172,7 @@ def light_pdf(scene, kind, prim, o, d, t, n_hit):
     if "mesh" in feats.emitters:
         ms = scene.meshes
         tp = jnp.clip(prim, 0, ms.material.shape[0] - 1)
-        cos_l = jnp.abs(dot(n_hit, d))
-        p_m = ms.emit_pmf[tp] * ms.inv_area[tp] * t * t / jnp.maximum(cos_l, 1e-30)
+        p_m = _area_pdf(ms.emit_pmf[tp] * ms.inv_area[tp], t, jnp.abs(dot(n_hit, d)))
         pdf = jnp.where(kind == KIND_MESH, p_m, pdf)
     return pdf
 

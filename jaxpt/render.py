@@ -21,7 +21,7 @@ from . import sampling
 from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
 from .camera import exact_film_positions
-from .wavefront import P_LENS, VARIANTS, PassConfig, _keys, draw, jitter_of, lane_hash, run_pass
+from .wavefront import VARIANTS, PassConfig, _keys, camera_uniforms, run_pass
 
 
 def device_kind() -> str:
@@ -62,7 +62,8 @@ def _pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
     sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
     cell, s = _keys(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
-    jit = jax.vmap(lambda c, ss: jitter_of(seed, c, ss))(cell, s).astype(dt)
+    jit, u_lens = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss))(cell, s)
+    jit, u_lens = jit.astype(dt), u_lens.astype(dt)
     weight = None
     ray_scene = scene
     if cfg.gradient == "exact":
@@ -72,7 +73,6 @@ def _pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
         ray_cam = dataclasses.replace(cam, focus_distance=jax.lax.stop_gradient(cam.focus_distance),
                                       fovy=jax.lax.stop_gradient(cam.fovy))
         ray_scene = dataclasses.replace(scene, camera=ray_cam)
-        u_lens = jax.vmap(lambda c, ss: draw(lane_hash(seed, c, ss, 0), P_LENS, 2))(cell, s).astype(dt)
         jit, weight = jax.vmap(lambda c, j, u: exact_film_positions(
             cam, lay, c, j, u, scene.features.thin_lens))(cell, jit, u_lens)
         weight = weight.reshape(cfg.k, lay.cells_h, lay.cells_w)

@@ -110,18 +110,20 @@ def draw(base, purpose: int, n: int):
     return sampling.uniform_from_u32(sampling.mix32(base[..., None] ^ words))
 
 
-def jitter_of(seed, cell, s):
-    return draw(lane_hash(seed, cell, s, 0), P_JITTER, 2)
+def camera_uniforms(seed, cell, s):
+    """(in-cell jitter (2,), lens uniforms (2,)) of a sample, from one key of its bounce 0.
+    The resolve recomputes them (film positions) instead of storing them per sample."""
+    base = lane_hash(seed, cell, s, 0)
+    return draw(base, P_JITTER, 2), draw(base, P_LENS, 2)
 
 
 def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     """Camera ray of one pass sample."""
     cell, s = _keys(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
-    jit = jitter_of(seed, cell, s).astype(dt)
-    x, y = film_point(cfg.layout, cell, jit)
-    u_lens = draw(lane_hash(seed, cell, s, 0), P_LENS, 2).astype(dt)
-    return generate_ray(scene.camera, x, y, u_lens, scene.features.thin_lens)
+    jit, u_lens = camera_uniforms(seed, cell, s)
+    x, y = film_point(cfg.layout, cell, jit.astype(dt))
+    return generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
 
 
 def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
