@@ -3,7 +3,15 @@
 Renders the seed scene (800x800, depth 8) and optionally other scenes, for each compaction
 variant and NEE on/off, and prints samples/s, path segments/s, compile seconds, peak device
 memory and the seconds to reach a relMSE target against a reference image. When ``mitsuba``
-is importable, Mitsuba 3 renders the same scenes in the same run (``examples/compare_mitsuba``).
+is importable, Mitsuba 3 renders the same scenes in the same process (``cuda_ad_rgb`` on a
+GPU, ``llvm_ad_rgb`` on a CPU; :mod:`jaxpt.peer_mitsuba`) and the jaxpt/Mitsuba ratios are
+printed: samples/s (above 1 is jaxpt faster) and seconds to the relMSE target (below 1 is
+jaxpt faster).
+
+The physical bound: each path segment must read and write the per-lane state of the pool once
+(``lane_bytes``: origin, direction, throughput, radiance and the counters, as stored), and each
+finished sample writes its radiance once; ``bytes_per_segment * segments/s`` is the bandwidth
+that traffic alone needs, reported against a measured device copy (read + write) bandwidth.
 """
 
 from __future__ import annotations
@@ -34,6 +42,44 @@ def _peak_bytes() -> int | None:
     if stats and "peak_bytes_in_use" in stats:
         return int(stats["peak_bytes_in_use"])
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def lane_bytes(scene) -> int:
+    """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``)."""
+    f = 4 if scene.camera.eye.dtype == np.float32 else 8
+    # sid, bounce (int32); o, d, beta, L (3 floats each); pdf_prev, eta2; delta_prev (bool)
+    n = 4 + 4 + 12 * f + 2 * f + 1
+    if scene.features.media:
+        n += 4 + 3 * f  # medium id, last scattering vertex
+    return n
+
+
+def copy_bandwidth(n_bytes: int = 1 << 28, repeats: int = 5) -> float:
+    """Device copy bandwidth in bytes/s (bytes read plus bytes written) of ``x + 1`` on a
+    float32 array of ``n_bytes``, best of ``repeats`` after one warm-up."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    f = jax.jit(lambda x: x + 1.0)
+    x = jnp.zeros(n_bytes // 4, jnp.float32)
+    f(x).block_until_ready()
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f(x).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n_bytes / best
+
+
+def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
+    """The state traffic a run needed per second, against the device's copy bandwidth."""
+    per_seg = 2 * lane_b + 12 / run["segments_per_sample"]
+    need = per_seg * run["segments_per_second"]
+    return {"lane_bytes": lane_b, "bytes_per_segment": round(per_seg, 2),
+            "state_bytes_per_second": need, "copy_bytes_per_second": copy_bps,
+            "fraction_of_copy_bandwidth": need / copy_bps}
 
 
 def downsample_to(ref: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -94,34 +140,59 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default="regen,mask")
     p.add_argument("--nee", default="on,off")
     p.add_argument("--pool-sizes", default=None, help="comma list of pool sizes to sweep")
-    p.add_argument("--reference", default=None, help="reference EXR for time-to-relMSE")
+    p.add_argument("--reference", default=None, help="reference image (.exr or .npy) for "
+                   "time-to-relMSE; box-downsampled to the resolution (first scene only)")
     p.add_argument("--target", type=float, default=1e-2)
     p.add_argument("--max-seconds", type=float, default=120.0)
+    p.add_argument("--mitsuba", choices=("auto", "on", "off"), default="auto",
+                   help="run Mitsuba 3 on the same scenes (auto: when importable)")
+    p.add_argument("--mi-variant", default=None,
+                   help="Mitsuba variant (default: cuda_ad_rgb on a GPU, llvm_ad_rgb on a CPU)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
     import dataclasses
 
+    from . import peer_mitsuba
     from .image import read_image
 
     w, h = (int(x) for x in a.resolution.lower().split("x"))
-    on_cpu = device_kind() == "cpu"
+    device = device_kind()
+    on_cpu = device == "cpu"
     spp = a.spp or (4 if on_cpu else 256)
     scenes = a.scenes or [str(bundled_scene())]
-    out = {"device": device_kind(), "default_pool": default_pool_size(), "runs": []}
-    for path in scenes:
+    use_mi = a.mitsuba == "on" or (a.mitsuba == "auto" and peer_mitsuba.mitsuba_available())
+    if a.mitsuba == "on" and not peer_mitsuba.mitsuba_available():
+        print("jaxpt bench: --mitsuba on, but mitsuba is not importable (pip install mitsuba)",
+              file=sys.stderr)
+        return 2
+    copy_bps = copy_bandwidth()
+    out = {"device": device, "default_pool": default_pool_size(), "copy_bytes_per_second": copy_bps,
+           "runs": []}
+    print(f"device={device} copy_bandwidth={copy_bps / 1e9:.1f} GB/s", file=sys.stderr, flush=True)
+    mi_variant = None
+    if use_mi:
+        mi_variant, notes = peer_mitsuba.pick_variant(a.mi_variant or peer_mitsuba.default_variant(device))
+        out["mitsuba"] = {"variant": mi_variant, "notes": notes, "runs": []}
+        if mi_variant == "scalar_rgb":  # a fallback: its timings say nothing of Mitsuba's speed
+            print(f"mitsuba: {notes[0]}; no Mitsuba timings", file=sys.stderr)
+            use_mi = False
+    for si, path in enumerate(scenes):
         desc = load_scene(path)
         desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=w, height=h))
         scene = build_scene(desc)
+        lane_b = lane_bytes(scene)
         pools = [int(x) for x in a.pool_sizes.split(",")] if a.pool_sizes else [None]
         for variant in a.variants.split(","):
             for nee in a.nee.split(","):
                 for pool in pools:
                     r = throughput(scene, spp=spp, nee=nee == "on", variant=variant, pool_size=pool)
                     r["scene"] = path
+                    r["bandwidth"] = bandwidth_bound(r, lane_b, copy_bps)
                     out["runs"].append(r)
                     _log(r)
-        if a.reference:
+        ref = None
+        if a.reference and si == 0:
             raw = np.load(a.reference) if a.reference.endswith(".npy") else read_image(a.reference)
             ref = downsample_to(raw, h, w)
             for nee in a.nee.split(","):
@@ -130,15 +201,69 @@ def main(argv=None) -> int:
                 r.update(scene=path, nee=nee == "on")
                 out.setdefault("time_to_error", []).append(r)
                 _log(r)
+        if use_mi:
+            out["mitsuba"]["runs"].append(_mitsuba_runs(peer_mitsuba, desc, path, out, ref, spp, a))
+    if use_mi:
+        out["ratios"] = ratios(out)
+        for r in out["ratios"]:
+            _log(r)
     if a.json:
         print(json.dumps(out, indent=1))
     return 0
 
 
+def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
+    """Mitsuba's throughput (and time to error when there is a reference) on one scene."""
+    w, h = desc.camera.width, desc.camera.height
+    rec = {"scene": path}
+    try:
+        mi_scene, notes = peer.load_peer_scene(desc, out["mitsuba"]["variant"])
+    except ValueError as e:  # e.g. media, which the translation does not cover
+        rec["skipped"] = str(e)
+        print(f"mitsuba: {path}: skipped: {e}", file=sys.stderr)
+        return rec
+    rec["notes"] = notes
+    rec.update(peer.peer_throughput(mi_scene, width=w, height=h, spp=spp))
+    _log({"renderer": "mitsuba", **rec})
+    if ref is not None:
+        # The same increment as jaxpt's passes, so both are checked as often.
+        inc = next((r["spp_per_pass"] for r in out["runs"] if r["scene"] == path), 1)
+        t = peer.peer_time_to_error(mi_scene, ref, increment=inc, target=a.target,
+                                    max_seconds=a.max_seconds)
+        rec["time_to_error"] = {**t, "increment": inc}
+        _log({"renderer": "mitsuba", **t})
+    return rec
+
+
+def ratios(out: dict) -> list[dict]:
+    """jaxpt/Mitsuba per scene: samples/s of jaxpt's fastest NEE run (> 1: jaxpt faster) and
+    seconds to the relMSE target (< 1: jaxpt faster)."""
+    res = []
+    for m in out["mitsuba"]["runs"]:
+        if "samples_per_second" not in m:
+            continue
+        ours = [r for r in out["runs"] if r["scene"] == m["scene"] and r["nee"]]
+        if not ours:
+            continue
+        best = max(ours, key=lambda r: r["samples_per_second"])
+        row = {"scene": m["scene"], "variant": best["variant"],
+               "samples_per_second_ratio": best["samples_per_second"] / m["samples_per_second"]}
+        tte = [t for t in out.get("time_to_error", []) if t["scene"] == m["scene"] and t["nee"]]
+        mt = m.get("time_to_error", {})
+        if tte and tte[0]["seconds"] and mt.get("seconds"):
+            row["seconds_to_target_ratio"] = tte[0]["seconds"] / mt["seconds"]
+        res.append(row)
+    return res
+
+
 def _log(r):
-    keys = ("variant", "nee", "pool_size", "spp", "compile_seconds", "samples_per_second",
-            "segments_per_second", "peak_bytes", "seconds", "relmse")
-    print("  ".join(f"{k}={_fmt(r[k])}" for k in keys if k in r), file=sys.stderr, flush=True)
+    keys = ("renderer", "scene", "variant", "nee", "pool_size", "spp", "compile_seconds",
+            "samples_per_second", "segments_per_second", "peak_bytes", "seconds", "relmse",
+            "samples_per_second_ratio", "seconds_to_target_ratio")
+    line = "  ".join(f"{k}={_fmt(r[k])}" for k in keys if k in r)
+    if "bandwidth" in r:
+        line += f"  state_traffic={r['bandwidth']['fraction_of_copy_bandwidth']:.2%}_of_copy_bandwidth"
+    print(line, file=sys.stderr, flush=True)
 
 
 def _fmt(v):

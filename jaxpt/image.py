@@ -136,6 +136,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
     ``.exr`` is read as stored (RGB, separate R/G/B or Y channels; half or float). Other
     formats (``.png``, 8 or 16 bit) are taken as sRGB-encoded and decoded; alpha is dropped.
+    ``.npy`` is a linear (H, W, 3) array as ``numpy.save`` wrote it (needs no image library).
 
     Returns:
         float32 array of shape (H, W, 3).
@@ -143,6 +144,11 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     p = Path(path)
     if p.suffix.lower() == _EXR:
         return _read_exr(p)
+    if p.suffix.lower() == ".npy":
+        arr = np.load(p, allow_pickle=False)
+        if arr.ndim != 3 or arr.shape[2] < 3:
+            raise ValueError(f"{p}: expected an (H, W, 3) array, got shape {arr.shape}")
+        return np.ascontiguousarray(arr[..., :3], dtype=np.float32)
     import colour
     import imageio.v3 as iio
 
