@@ -33,10 +33,12 @@ if [ "$part" = 1 ]; then
     run timeout 150 python3 examples/compare_mitsuba.py scenes/cornell.txt --reference $ref \
         --resolution 800x800 --spp 1,2,4,8,16,32,64,128,256,512,1024 --mi-variant cuda_ad_rgb \
         --json >"$out/mitsuba_cuda.json"
-    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 \
+    run timeout 150 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+        --nee on,off --reference $ref --max-seconds 30 --mitsuba auto --json >"$out/bench_vs_mitsuba.json"
+    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
         --variants regen,mask,compact,sort --nee on,off --json >"$out/bench_variants.json"
     run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
-        --nee on --pool-sizes 262144,1048576,4194304 --reference $ref --max-seconds 30 \
+        --nee on --pool-sizes 131072,262144,524288,1048576,4194304 --mitsuba off \
         --json >"$out/bench_pools.json"
     run timeout 60 python3 -m jaxpt.cli render --spp 1024 --resolution 800x800 --quiet --json \
         --out /tmp/seed1024.exr >>"$log"

@@ -1,0 +1,182 @@
+"""jaxpt bench: the state-traffic bound, the jaxpt/Mitsuba ratios, the JSON report, and the
+translation of our scene format into a Mitsuba scene dict (plain Python: Mitsuba need not be
+installed for these tests)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from jaxpt import bench, peer_mitsuba
+from jaxpt.build import build_scene
+from jaxpt.bundled import bundled_scene
+from jaxpt.render import RenderSession, _pass_body
+from jaxpt.scene_file import load_scene, parse_scene
+
+SCENES = bundled_scene().parent
+
+
+def _small(path, res=8):
+    desc = load_scene(path)
+    return dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=res, height=res))
+
+
+def _while_eqns(jaxpr):
+    for e in jaxpr.eqns:
+        if e.primitive.name == "while":
+            yield e
+            continue
+        for v in e.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from _while_eqns(inner)
+
+
+def _carried_lane_bytes(scene, pool):
+    """Bytes per lane of the while loop's carry, read from the traced program itself."""
+    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4)
+    assert s.cfg.pool == pool
+    jaxpr = jax.make_jaxpr(lambda *a: _pass_body(*a, cfg=s.cfg))(*s._args(4))
+    loops = list(_while_eqns(jaxpr.jaxpr))
+    assert len(loops) == 1
+    avals = [v.aval for v in loops[0].outvars]
+    return sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in avals if a.shape and a.shape[0] == pool)
+
+
+@pytest.mark.parametrize("name", ["cornell.txt", "medium.txt"])
+def test_lane_bytes_is_what_the_loop_carries(name):
+    scene = build_scene(_small(SCENES / name))
+    pool = 96  # differs from the pass buffer's length (k * cells = 256 at 8x8, 4 spp)
+    assert bench.lane_bytes(scene) == _carried_lane_bytes(scene, pool)
+
+
+def test_bandwidth_bound_arithmetic():
+    run = {"segments_per_sample": 4.0, "segments_per_second": 1e9}
+    b = bench.bandwidth_bound(run, 65, 2e12)
+    assert b["bytes_per_segment"] == pytest.approx(2 * 65 + 3.0)
+    assert b["state_bytes_per_second"] == pytest.approx(133e9)
+    assert b["fraction_of_copy_bandwidth"] == pytest.approx(133e9 / 2e12)
+
+
+def test_ratios_pick_the_fastest_nee_run_and_the_nee_time_to_error():
+    out = {
+        "runs": [
+            {"scene": "a", "nee": True, "variant": "regen", "samples_per_second": 300.0},
+            {"scene": "a", "nee": True, "variant": "mask", "samples_per_second": 100.0},
+            {"scene": "a", "nee": False, "variant": "regen", "samples_per_second": 900.0},
+        ],
+        "time_to_error": [{"scene": "a", "nee": False, "seconds": 1.0},
+                          {"scene": "a", "nee": True, "seconds": 6.0}],
+        "mitsuba": {"runs": [{"scene": "a", "samples_per_second": 600.0,
+                              "time_to_error": {"seconds": 2.0}},
+                             {"scene": "b", "skipped": "media"}]},
+    }
+    (r,) = bench.ratios(out)
+    assert r["variant"] == "regen"
+    assert r["samples_per_second_ratio"] == pytest.approx(0.5)
+    assert r["seconds_to_target_ratio"] == pytest.approx(3.0)
+
+
+def test_bench_json_report(capsys):
+    rc = bench.main(["--resolution", "16x16", "--spp", "2", "--variants", "regen", "--nee", "on",
+                     "--mitsuba", "off", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    (r,) = out["runs"]
+    assert r["spp"] == 2 and r["nee"] is True and r["samples_per_second"] > 0
+    assert 3.0 <= r["segments_per_sample"] <= 8.0  # the seed scene at depth 8
+    bw = r["bandwidth"]
+    assert bw["lane_bytes"] == 65
+    assert 0 < bw["fraction_of_copy_bandwidth"] < 1
+    assert out["copy_bytes_per_second"] > 1e8
+    assert "mitsuba" not in out
+
+
+# ---------------------------------------------------------------------------------------------
+# The Mitsuba translation (dicts only)
+# ---------------------------------------------------------------------------------------------
+
+def test_cornell_translates_to_the_same_scene():
+    desc = load_scene(bundled_scene())
+    d, notes = peer_mitsuba.scene_dict(desc)
+    assert notes == []  # all diffuse: nothing approximated
+    shapes = {k: v for k, v in d.items() if k.startswith("object_")}
+    assert len(shapes) == len(desc.objects)
+    cam = desc.camera
+    assert d["sensor"]["fov"] == pytest.approx(2 * cam.fovy) and d["sensor"]["fov_axis"] == "y"
+    assert d["sensor"]["film"]["width"] == cam.width and d["sensor"]["film"]["height"] == cam.height
+    assert d["integrator"] == {"type": "path", "max_depth": cam.depth}
+    emitters = [(i, v) for i, v in enumerate(shapes.values()) if "emitter" in v]
+    assert emitters
+    for i, v in emitters:
+        m = desc.materials[desc.objects[i].material]
+        assert v["emitter"]["radiance"]["value"] == pytest.approx([m.emittance * c for c in m.rgb])
+    for i, v in enumerate(shapes.values()):
+        if v["type"] == "cube":  # Mitsuba's cube spans [-1, 1]: half our unit cube's scale
+            ours = np.asarray(peer_mitsuba.object_to_world(desc.objects[i].frame(0)))
+            theirs = np.asarray(v["to_world"])
+            assert np.allclose(theirs[:3, :3], 0.5 * ours[:, :3])
+            assert np.allclose(theirs[:3, 3], ours[:, 3])
+
+
+def test_translation_of_lobes_and_lens():
+    text = """
+MATERIAL 0
+RGB 0.5 0.5 0.5
+SPECEX 20
+SPECRGB 1 1 1
+REFL 1
+MATERIAL 1
+RGB 1 1 1
+REFR 1
+REFRIOR 1.5
+CAMERA
+RES 4 4
+FOVY 30
+ITERATIONS 1
+DEPTH 5
+FILE x.png
+APERTURE 0.2
+FOCAL 7
+frame 0
+EYE 0 0 5
+VIEW 0 0 -1
+UP 0 1 0
+OBJECT 0
+sphere
+material 0
+frame 0
+TRANS 0 0 0
+ROTAT 0 0 0
+SCALE 2 2 2
+OBJECT 1
+sphere
+material 1
+frame 0
+TRANS 1 0 0
+ROTAT 0 0 0
+SCALE 1 1 1
+"""
+    desc = parse_scene(text)
+    d, notes = peer_mitsuba.scene_dict(desc)
+    assert d["sensor"]["type"] == "thinlens"
+    assert d["sensor"]["aperture_radius"] == pytest.approx(0.2)
+    assert d["sensor"]["focus_distance"] == pytest.approx(7)
+    glossy = d["object_0"]["bsdf"]
+    assert glossy["bsdf"]["type"] == "roughconductor"
+    assert glossy["bsdf"]["alpha"] == pytest.approx(math.sqrt(2 / 82))
+    assert any("Beckmann" in n for n in notes)
+    assert d["object_0"]["radius"] == pytest.approx(1.0)  # SCALE 2 of a diameter-1 sphere
+    assert d["object_1"]["bsdf"]["type"] == "dielectric"
+    assert d["object_1"]["bsdf"]["int_ior"] == pytest.approx(1.5)
+
+
+def test_media_are_refused_by_the_translation():
+    with pytest.raises(ValueError, match="SCATTER 1"):
+        peer_mitsuba.scene_dict(load_scene(SCENES / "medium.txt"))
