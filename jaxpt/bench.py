@@ -90,21 +90,23 @@ def downsample_to(ref: np.ndarray, h: int, w: int) -> np.ndarray:
     return ref.reshape(h, fy, w, fx, 3).mean(axis=(1, 3))
 
 
-def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0):
+def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None):
     """One timed render; returns a dict of measurements (compile excluded from rates)."""
     s = RenderSession(scene, spp=spp, key=seed, nee=nee, variant=variant, pool_size=pool_size,
-                      filter=filter)
+                      filter=filter, devices=devices)
     compile_s = s.compile()
     s.step()  # warm-up pass: first execution pays allocation
-    warm = s.render_seconds
+    warm, warm_spp = s.render_seconds, s.spp_done
     for _ in s.passes():
         pass
     n_pix = scene.camera.width * scene.camera.height
-    timed_spp = s.spp_done - s.cfg.k if s.spp_done > s.cfg.k else s.spp_done
-    secs = s.render_seconds - warm if s.spp_done > s.cfg.k else s.render_seconds
+    more = s.spp_done > warm_spp  # time only the passes after the warm-up, when there are any
+    timed_spp = s.spp_done - warm_spp if more else s.spp_done
+    secs = s.render_seconds - warm if more else s.render_seconds
     return {
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
-        "spp_per_pass": s.cfg.k, "compile_seconds": round(compile_s, 3),
+        "devices": s.n_devices,
+        "spp_per_pass": s.cfg.k, "spp_per_step": warm_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
         "segments_per_sample": s.segments / (n_pix * s.spp_done),
@@ -115,10 +117,11 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
-                  seed=1, spp_per_pass=None):
+                  seed=1, spp_per_pass=None, devices=None):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target."""
     big = 1 << 20
-    s = RenderSession(scene, spp=big, key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass)
+    s = RenderSession(scene, spp=big, key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass,
+                      devices=devices)
     s.compile()
     trace = []
     while s.render_seconds < max_seconds:
@@ -148,12 +151,22 @@ def main(argv=None) -> int:
                    help="run Mitsuba 3 on the same scenes (auto: when importable)")
     p.add_argument("--mi-variant", default=None,
                    help="Mitsuba variant (default: cuda_ad_rgb on a GPU, llvm_ad_rgb on a CPU)")
+    p.add_argument("--devices", default=None, metavar="N|all|one",
+                   help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
     import dataclasses
 
-    from . import peer_mitsuba
+    from . import distributed, peer_mitsuba
+
+    distributed.use_cpu_cores()  # as the command line does (a no-op once JAX has started)
+    if a.devices is None:
+        devices = distributed.default_devices()
+    elif a.devices == "one":
+        devices = None
+    else:
+        devices = a.devices if a.devices == "all" else int(a.devices)
     from .image import read_image
 
     w, h = (int(x) for x in a.resolution.lower().split("x"))
@@ -186,7 +199,8 @@ def main(argv=None) -> int:
         for variant in a.variants.split(","):
             for nee in a.nee.split(","):
                 for pool in pools:
-                    r = throughput(scene, spp=spp, nee=nee == "on", variant=variant, pool_size=pool)
+                    r = throughput(scene, spp=spp, nee=nee == "on", variant=variant, pool_size=pool,
+                                   devices=devices)
                     r["scene"] = path
                     r["bandwidth"] = bandwidth_bound(r, lane_b, copy_bps)
                     out["runs"].append(r)
@@ -197,7 +211,7 @@ def main(argv=None) -> int:
             ref = downsample_to(raw, h, w)
             for nee in a.nee.split(","):
                 r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
-                                  max_seconds=a.max_seconds)
+                                  max_seconds=a.max_seconds, devices=devices)
                 r.update(scene=path, nee=nee == "on")
                 out.setdefault("time_to_error", []).append(r)
                 _log(r)
@@ -227,7 +241,7 @@ def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
     _log({"renderer": "mitsuba", **rec})
     if ref is not None:
         # The same increment as jaxpt's passes, so both are checked as often.
-        inc = next((r["spp_per_pass"] for r in out["runs"] if r["scene"] == path), 1)
+        inc = next((r["spp_per_step"] for r in out["runs"] if r["scene"] == path), 1)
         t = peer.peer_time_to_error(mi_scene, ref, increment=inc, target=a.target,
                                     max_seconds=a.max_seconds)
         rec["time_to_error"] = {**t, "increment": inc}
@@ -257,7 +271,7 @@ def ratios(out: dict) -> list[dict]:
 
 
 def _log(r):
-    keys = ("renderer", "scene", "variant", "nee", "pool_size", "spp", "compile_seconds",
+    keys = ("renderer", "scene", "variant", "nee", "devices", "pool_size", "spp", "compile_seconds",
             "samples_per_second", "segments_per_second", "peak_bytes", "seconds", "relmse",
             "samples_per_second_ratio", "seconds_to_target_ratio")
     line = "  ".join(f"{k}={_fmt(r[k])}" for k in keys if k in r)

@@ -136,7 +136,8 @@ def _parser() -> argparse.ArgumentParser:
     dist = r.add_argument_group("several devices and hosts (docs/DISTRIBUTED.md)")
     dist.add_argument("--devices", type=_devices, metavar="N|all",
                       help="split the samples across N devices (or all), one image reduction per pass; "
-                           "default: one device (all of them when several processes run)")
+                           "default: all devices when several processes run; on a CPU, one device per core "
+                           "(JAXPT_CPU_DEVICES=1: one device); else one device")
     dist.add_argument("--reduction", choices=("psum", "ordered"), default="psum",
                       help="how the devices' images are summed each pass: psum (all-reduce, default) "
                            "or ordered (gathered and added in device order: bit-identical to one "
@@ -341,11 +342,7 @@ def _init_devices(args):
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     except ValueError as e:
         raise UsageError(f"jax.distributed: {e}") from None
-    import jax
-
-    devices = args.devices
-    if devices is None and jax.process_count() > 1:
-        devices = "all"
+    devices = args.devices if args.devices is not None else distributed.default_devices()
     try:
         return distributed.resolve_devices(devices)
     except ValueError as e:
@@ -707,6 +704,9 @@ def _normalise_argv(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (see the module docstring)."""
     argv = _normalise_argv(list(sys.argv[1:] if argv is None else argv))
+    from .distributed import use_cpu_cores
+
+    use_cpu_cores()  # one CPU device per core, while JAX has not started (see --devices)
     delegated = argv[0] in _DELEGATED
     if not delegated:
         parser = _parser()

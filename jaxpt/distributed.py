@@ -92,6 +92,45 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     return True
 
 
+def use_cpu_cores(n: int | None = None) -> int:
+    """Give JAX one CPU device per core (``n``, default ``os.cpu_count()``).
+
+    XLA runs one program on one core, so a CPU render on one device leaves the other cores
+    idle; with one device per core, ``devices="all"`` runs one pool per core (one image
+    reduction per pass). Only possible before JAX starts its backends, and left alone when the
+    user chose a count (``XLA_FLAGS=--xla_force_host_platform_device_count``,
+    ``JAX_NUM_CPU_DEVICES``) or when ``JAXPT_CPU_DEVICES`` says otherwise (``1``: one device).
+    The command line calls this first thing. Returns the count asked for, 0 when nothing changed.
+    """
+    env = os.environ.get("JAXPT_CPU_DEVICES")
+    if n is None:
+        n = int(env) if env else (os.cpu_count() or 1)
+    if n <= 1 or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") \
+            or os.environ.get("JAX_NUM_CPU_DEVICES"):
+        return 0
+    try:
+        jax.config.update("jax_num_cpu_devices", int(n))
+    except (RuntimeError, AttributeError):  # backends already started, or an older JAX
+        return 0
+    global _CORES_SPLIT
+    _CORES_SPLIT = True
+    return int(n)
+
+
+_CORES_SPLIT = False  # use_cpu_cores split the CPU into one device per core
+
+
+def default_devices():
+    """What a command-line render uses without ``--devices``: every device when several
+    processes run or when :func:`use_cpu_cores` split the CPU into one device per core, else
+    the single-device path (``None``; also when the user forced a host device count)."""
+    if jax.process_count() > 1:
+        return "all"
+    if _CORES_SPLIT and jax.default_backend() == "cpu" and jax.local_device_count() > 1:
+        return "all"
+    return None
+
+
 def resolve_devices(devices) -> list | None:
     """``None`` (the plain single-device path), ``"all"``, a count (the first N of
     ``jax.devices()``, every process's) or a sequence of devices -> a list of devices."""

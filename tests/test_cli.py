@@ -109,6 +109,30 @@ def test_render_json_scene_form_and_bmp_to_png(tmp_path):
     assert np.isfinite(img).all() and img.mean() > 0.01
 
 
+def test_cpu_render_uses_one_device_per_core(tmp_path, monkeypatch):
+    """XLA runs one program on one core: the CLI gives JAX one CPU device per core and renders
+    one pool per device; JAXPT_CPU_DEVICES=1 (or a host device count the user forced) keeps one
+    device. The image is the same to float re-association (each sample's radiance is identical;
+    only the order of the sums differs)."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=4))
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    reps, imgs = {}, {}
+    for n in ("3", "1"):
+        monkeypatch.setenv("JAXPT_CPU_DEVICES", n)
+        r = run_cli("render", "box.txt", "--json", "--quiet", "--out", f"b{n}.exr", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        reps[n], imgs[n] = json.loads(r.stdout), read_image(tmp_path / f"b{n}.exr")
+    assert reps["3"]["devices"] == 3 and sum(reps["3"]["spp_per_device"]) == 4
+    assert reps["1"]["devices"] == 1
+    np.testing.assert_allclose(imgs["3"], imgs["1"], rtol=1e-5, atol=1e-6)
+    monkeypatch.delenv("JAXPT_CPU_DEVICES")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    r = run_cli("render", "box.txt", "--json", "--quiet", "--out", "f.exr", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["devices"] == 1
+
+
 def test_all_frames_exr(tmp_path):
     (tmp_path / "anim.txt").write_text(box_scene("ignored.png", moving_sphere=True))
     r = run_cli("render", "anim.txt", "--all-frames", "--out", "anim.exr", "--filter", "tent", cwd=tmp_path)
