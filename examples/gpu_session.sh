@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # The GPU measurements of docs/PERF.md and docs/CONVERGENCE.md in one device call.
 #
-#   bash examples/gpu_session.sh PART OUTDIR
+#   bash examples/gpu_session.sh PART OUTDIR        (PART: 1, 2, 3 or all)
 #
-# PART 1: correctness across pool sizes, the four pool variants with NEE on and off, a pool sweep,
-#         seconds to relMSE 1e-2, a 1024 spp render, and the convergence study of the seed scene
-#         for jaxpt and for Mitsuba 3 cuda_ad_rgb side by side.
-# PART 2: the focus-derivative cost, the mesh series and the medium against SCATTER 0.
+# PART 1: correctness across pool sizes, jaxpt against Mitsuba 3 cuda_ad_rgb in one process
+#         (samples/s and seconds to relMSE 1e-2), the four pool variants with NEE on and off,
+#         a pool sweep and a 1024 spp render.
+# PART 2: the mesh series, the focus-derivative cost and the medium against SCATTER 0.
+# PART 3: the convergence study of the seed scene, jaxpt (NEE on and off) and Mitsuba.
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
 # .whl (see docs/PERF.md, "How the GPU figures are made").
@@ -28,31 +29,34 @@ run() { echo "### $*" | tee -a "$log"; local t0=$SECONDS; "$@" 2>>"$log"; echo "
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv >>"$log" 2>&1
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >>"$log" 2>&1
 
-if [ "$part" = 1 ]; then
-    run timeout 120 python3 examples/gpu_check.py $ref >>"$log"
-    run timeout 150 python3 examples/compare_mitsuba.py scenes/cornell.txt --reference $ref \
-        --resolution 800x800 --spp 1,2,4,8,16,32,64,128,256,512,1024 --mi-variant cuda_ad_rgb \
-        --json >"$out/mitsuba_cuda.json"
-    run timeout 150 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
-        --nee on,off --reference $ref --max-seconds 30 --mitsuba auto --json >"$out/bench_vs_mitsuba.json"
-    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
-        --variants regen,mask,compact,sort --nee on,off --json >"$out/bench_variants.json"
-    run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
-        --nee on --pool-sizes 131072,262144,524288,1048576,4194304 --mitsuba off \
+# PART all: everything, in priority order, each step under its own time limit (one call).
+want() { [ "$part" = all ] || [ "$part" = "$1" ]; }
+if want 1; then
+    run timeout 90 python3 examples/gpu_check.py $ref >>"$log"
+    run timeout 120 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+        --nee on,off --reference $ref --max-seconds 20 --mitsuba auto --json >"$out/bench_vs_mitsuba.json"
+    run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
+        --variants mask,compact,sort --nee on,off --json >"$out/bench_variants.json"
+    run timeout 60 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+        --nee on --pool-sizes 131072,262144,524288,4194304 --mitsuba off \
         --json >"$out/bench_pools.json"
-    run timeout 60 python3 -m jaxpt.cli render --spp 1024 --resolution 800x800 --quiet --json \
+    run timeout 40 python3 -m jaxpt.cli render --spp 1024 --resolution 800x800 --quiet --json \
         --out /tmp/seed1024.exr >>"$log"
-    run timeout 100 python3 -m jaxpt.cli converge --reference $ref --resolution 800x800 \
-        --spp 1,2,4,8,16,32,64,128,256,512,1024 --json >"$out/converge_nee.json"
-    run timeout 100 python3 -m jaxpt.cli converge --reference $ref --resolution 800x800 \
-        --spp 1,2,4,8,16,32,64,128,256,512,1024 --no-nee --json >"$out/converge_nonee.json"
 fi
-
-if [ "$part" = 2 ]; then
-    run timeout 150 python3 examples/bench_grad.py --resolution 256 --spp 64 >>"$log"
-    run timeout 240 python3 examples/bench_mesh.py --resolution 200 --spp 16 --max-subdiv 8 >>"$log"
+if want 2; then
+    run timeout 100 python3 examples/bench_mesh.py --resolution 200 --spp 16 --max-subdiv 8 >>"$log"
+    run timeout 50 python3 examples/bench_grad.py --resolution 256 --spp 64 >>"$log"
     sed -e 's/^SCATTER[[:space:]]*1/SCATTER     0/' scenes/medium.txt >/tmp/medium_noscatter.txt
-    run timeout 120 python3 -m jaxpt.bench --scenes scenes/medium.txt /tmp/medium_noscatter.txt \
+    run timeout 50 python3 -m jaxpt.bench --scenes scenes/medium.txt /tmp/medium_noscatter.txt \
         --resolution 400x400 --spp 64 --variants regen --nee on --json >"$out/bench_medium.json"
+fi
+if want 3; then
+    pts=1,2,4,8,16,32,64,128,256,512
+    run timeout 40 python3 -m jaxpt.cli converge --reference $ref --resolution 800x800 \
+        --spp $pts --json >"$out/converge_nee.json"
+    run timeout 40 python3 -m jaxpt.cli converge --reference $ref --resolution 800x800 \
+        --spp $pts --no-nee --json >"$out/converge_nonee.json"
+    run timeout 60 python3 examples/compare_mitsuba.py scenes/cornell.txt --reference $ref \
+        --resolution 800x800 --spp $pts --mi-variant cuda_ad_rgb --json >"$out/mitsuba_cuda.json"
 fi
 exit 0
