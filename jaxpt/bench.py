@@ -90,10 +90,11 @@ def downsample_to(ref: np.ndarray, h: int, w: int) -> np.ndarray:
     return ref.reshape(h, fy, w, fx, 3).mean(axis=(1, 3))
 
 
-def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None):
+def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
+               rng="hash"):
     """One timed render; returns a dict of measurements (compile excluded from rates)."""
     s = RenderSession(scene, spp=spp, key=seed, nee=nee, variant=variant, pool_size=pool_size,
-                      filter=filter, devices=devices)
+                      filter=filter, devices=devices, rng=rng)
     compile_s = s.compile()
     s.step()  # warm-up pass: first execution pays allocation
     warm, warm_spp = s.render_seconds, s.spp_done
@@ -105,7 +106,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     secs = s.render_seconds - warm if more else s.render_seconds
     return {
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
-        "devices": s.n_devices,
+        "devices": s.n_devices, "rng": rng,
         "spp_per_pass": s.cfg.k, "spp_per_step": warm_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
@@ -151,6 +152,8 @@ def main(argv=None) -> int:
                    help="run Mitsuba 3 on the same scenes (auto: when importable)")
     p.add_argument("--mi-variant", default=None,
                    help="Mitsuba variant (default: cuda_ad_rgb on a GPU, llvm_ad_rgb on a CPU)")
+    p.add_argument("--rng", default="hash", help="comma list of random number generators: hash "
+                   "(the default counter hash), threefry (JAX's, for comparison)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--json", action="store_true")
@@ -199,12 +202,13 @@ def main(argv=None) -> int:
         for variant in a.variants.split(","):
             for nee in a.nee.split(","):
                 for pool in pools:
-                    r = throughput(scene, spp=spp, nee=nee == "on", variant=variant, pool_size=pool,
-                                   devices=devices)
-                    r["scene"] = path
-                    r["bandwidth"] = bandwidth_bound(r, lane_b, copy_bps)
-                    out["runs"].append(r)
-                    _log(r)
+                    for rng in a.rng.split(","):
+                        r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
+                                       pool_size=pool, devices=devices, rng=rng)
+                        r["scene"] = path
+                        r["bandwidth"] = bandwidth_bound(r, lane_b, copy_bps)
+                        out["runs"].append(r)
+                        _log(r)
         ref = None
         if a.reference and si == 0:
             raw = np.load(a.reference) if a.reference.endswith(".npy") else read_image(a.reference)
@@ -271,7 +275,7 @@ def ratios(out: dict) -> list[dict]:
 
 
 def _log(r):
-    keys = ("renderer", "scene", "variant", "nee", "devices", "pool_size", "spp", "compile_seconds",
+    keys = ("renderer", "scene", "variant", "nee", "rng", "devices", "pool_size", "spp", "compile_seconds",
             "samples_per_second", "segments_per_second", "peak_bytes", "seconds", "relmse",
             "samples_per_second_ratio", "seconds_to_target_ratio")
     line = "  ".join(f"{k}={_fmt(r[k])}" for k in keys if k in r)

@@ -21,7 +21,7 @@ from . import sampling
 from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
 from .camera import exact_film_positions
-from .wavefront import VARIANTS, PassConfig, _keys, camera_uniforms, run_pass
+from .wavefront import RNGS, VARIANTS, PassConfig, _keys, camera_uniforms, run_pass
 
 
 def device_kind() -> str:
@@ -62,7 +62,7 @@ def _pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
     sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
     cell, s = _keys(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
-    jit, u_lens = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss))(cell, s)
+    jit, u_lens = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss, cfg.rng))(cell, s)
     jit, u_lens = jit.astype(dt), u_lens.astype(dt)
     weight = None
     ray_scene = scene
@@ -153,11 +153,14 @@ class RenderSession:
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
-                 spp_per_pass: int | None = None, devices=None, reduction: str = "psum"):
+                 spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
+                 rng: str = "hash"):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+        if rng not in RNGS:
+            raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
         cam = scene.camera
         layout = FilmLayout(cam.width, cam.height, check_filter(filter))
         device_list = None
@@ -179,7 +182,7 @@ class RenderSession:
         self.spp = int(spp)
         self.seed = seed_from_key(key)
         self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
-                              variant=variant)
+                              variant=variant, rng=rng)
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0

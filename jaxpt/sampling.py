@@ -17,6 +17,7 @@ for ``i = 0 .. n-1``. ``purpose`` must be below 64.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -318,6 +319,25 @@ def hash_u32(*words):
     for w in words:
         h = mix32(h ^ _u32(w))
     return h
+
+
+def threefry_chain(*words):
+    """The same chain as :func:`hash_u32` with JAX's threefry2x32 in place of ``triple32``:
+    ``k = key(word0); k = fold_in(k, w)`` for the other words, then 32 random bits. Words
+    broadcast against each other. For measuring the counter hash's cost (``rng="threefry"``);
+    the renderer's default is :func:`hash_u32`."""
+    ws = jnp.broadcast_arrays(*(_u32(w) for w in words))
+    shape = ws[0].shape
+    flat = [w.reshape(-1) for w in ws]
+
+    def one(*ws1):
+        k = jax.random.PRNGKey(0)
+        k = jax.random.fold_in(k, ws1[0])
+        for w in ws1[1:]:
+            k = jax.random.fold_in(k, w)
+        return jax.random.bits(k, (), jnp.uint32)
+
+    return jax.vmap(one)(*flat).reshape(shape)
 
 
 def uniform_from_u32(h):

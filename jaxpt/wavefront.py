@@ -52,6 +52,7 @@ class PassConfig:
     rr_start: int = 3  # Russian roulette from this many segments on
     loop: str = "while"  # "while" (regeneration, forward-mode AD) or "scan" (bounded, reverse-mode AD)
     gradient: str = "none"  # camera derivative: "none", "exact" (film reparametrisation), "naive"
+    rng: str = "hash"  # "hash" (triple32 counter hash) or "threefry" (JAX's, for comparison)
 
 
 class PoolState(NamedTuple):
@@ -99,29 +100,36 @@ def _keys(cfg: PassConfig, sid, pass_index):
     return cell, pass_index * cfg.k + j
 
 
-def lane_hash(seed, cell, s, bounce):
+RNGS = ("hash", "threefry")
+
+
+def lane_hash(seed, cell, s, bounce, rng: str = "hash"):
     """Per-(sample, bounce) key; every random number of that vertex derives from it."""
+    if rng == "threefry":
+        return sampling.threefry_chain(seed, cell, s, bounce)
     return sampling.hash_u32(seed, cell, s, bounce)
 
 
-def draw(base, purpose: int, n: int):
+def draw(base, purpose: int, n: int, rng: str = "hash"):
     """``n`` uniforms for one purpose from a lane key (one mix each). Shapes: base (...,)."""
     words = np.array([(purpose << 8) | i for i in range(n)], np.uint32).reshape((1,) * base.ndim + (n,))
+    if rng == "threefry":
+        return sampling.uniform_from_u32(sampling.threefry_chain(base[..., None], words))
     return sampling.uniform_from_u32(sampling.mix32(base[..., None] ^ words))
 
 
-def camera_uniforms(seed, cell, s):
+def camera_uniforms(seed, cell, s, rng: str = "hash"):
     """(in-cell jitter (2,), lens uniforms (2,)) of a sample, from one key of its bounce 0.
     The resolve recomputes them (film positions) instead of storing them per sample."""
-    base = lane_hash(seed, cell, s, 0)
-    return draw(base, P_JITTER, 2), draw(base, P_LENS, 2)
+    base = lane_hash(seed, cell, s, 0, rng)
+    return draw(base, P_JITTER, 2, rng), draw(base, P_LENS, 2, rng)
 
 
 def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     """Camera ray of one pass sample."""
     cell, s = _keys(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
-    jit, u_lens = camera_uniforms(seed, cell, s)
+    jit, u_lens = camera_uniforms(seed, cell, s, cfg.rng)
     x, y = film_point(cfg.layout, cell, jit.astype(dt))
     return generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
 
@@ -150,7 +158,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
     def lane_keys(sid, bounce):
         cell, s = _keys(cfg, jnp.maximum(sid, 0), pass_index)
-        return lane_hash(seed, cell, s, bounce)
+        return lane_hash(seed, cell, s, bounce, cfg.rng)
 
     def body(st: PoolState) -> PoolState:
         if cfg.variant in ("compact", "sort") and not scan:
@@ -190,7 +198,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         base = lane_keys(sid, bounce)
 
         def rand(purpose, n):
-            return draw(base, purpose, n).astype(dt)
+            return draw(base, purpose, n, cfg.rng).astype(dt)
 
         if med:
             # Free flight through the lane's medium up to the surface (or a scattering event).

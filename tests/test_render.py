@@ -267,3 +267,24 @@ def test_float64_mode_matches_float32():
     img32 = render(scene_of(box_scene(res=(8, 8), spp=2)), spp=2, key=4)
     assert img64.dtype == np.float32  # images are returned as float32
     np.testing.assert_allclose(img32, img64, rtol=2e-3, atol=2e-3)
+
+
+def test_threefry_rng_renders_the_same_image_within_noise():
+    """rng="threefry" (the generator the counter hash is measured against in docs/PERF.md)
+    draws other numbers, so the image differs, but only by noise: the two means agree within
+    4 standard errors of the per-pixel difference (the image's structure cancels in it)."""
+    from jaxpt.render import RenderSession
+
+    scene = build_scene(parse_scene(box_scene(res=(16, 16), spp=1)))
+    imgs = {}
+    for rng in ("hash", "threefry"):
+        s = RenderSession(scene, spp=64, key=3, rng=rng)
+        for _ in s.passes():
+            pass
+        imgs[rng] = s.image().astype(np.float64)
+    d = (imgs["hash"] - imgs["threefry"]).mean(axis=-1)
+    assert np.abs(d).max() > 0
+    se = d.std() / np.sqrt(d.size)
+    assert abs(d.mean()) < 4 * se, (d.mean(), se)
+    with pytest.raises(ValueError, match="unknown rng"):
+        RenderSession(scene, spp=1, rng="mt19937")

@@ -452,3 +452,18 @@ def test_rng_x64_mode_same_values():
     u = S.rand(1, 2, 3, 4, 5, 6)
     h = S.hash_u32(np.uint32(0xFFFFFFFF), jnp.arange(3), 7)
     assert out.stdout.strip() == f"{np.asarray(u).tolist()!r} {np.asarray(h).tolist()!r}"
+
+
+def test_threefry_chain_uniform_and_keyed_like_the_hash():
+    """The benchmark's comparison generator (``rng="threefry"``): uniform, deterministic,
+    different for neighbouring keys, and broadcasting like ``hash_u32``."""
+    cells = jnp.arange(1 << 14, dtype=jnp.uint32)
+    x = np.asarray(S.uniform_from_u32(S.threefry_chain(7, cells, 3, 2)), np.float64)
+    assert x.min() >= 0.0 and x.max() < 1.0
+    h = np.bincount(np.minimum((x * 128).astype(np.int64), 127), minlength=128)
+    assert chi2_pvalue(h, np.full(128, x.size / 128.0)) > ALPHA
+    y = np.asarray(S.uniform_from_u32(S.threefry_chain(7, cells, 3, 3)), np.float64)
+    assert _corr(x, y) < 0.03 and np.mean(x == y) < 1e-3
+    again = S.threefry_chain(7, cells[:5], 3, 2)
+    np.testing.assert_array_equal(np.asarray(again), np.asarray(S.threefry_chain(7, cells, 3, 2))[:5])
+    assert S.threefry_chain(jnp.zeros((4, 1), jnp.uint32), jnp.arange(3, dtype=jnp.uint32)).shape == (4, 3)
