@@ -41,7 +41,7 @@ if want 1; then
         --nee on --pool-sizes 131072,262144,524288,4194304 --mitsuba off \
         --json >"$out/bench_pools.json"
     run timeout 40 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
-        --nee on --rng threefry --mitsuba off --json >"$out/bench_threefry.json"
+        --nee on --rng threefry --mitsuba off >>"$log"
     run timeout 40 python3 -m jaxpt.cli render --spp 1024 --resolution 800x800 --quiet --json \
         --out /tmp/seed1024.exr >>"$log"
 fi
