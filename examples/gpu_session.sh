@@ -7,7 +7,7 @@
 #         (samples/s and seconds to relMSE 1e-2), the four pool variants with NEE on and off,
 #         a pool sweep and a 1024 spp render.
 # PART 2: the mesh series, the focus-derivative cost and the medium against SCATTER 0.
-# PART 3: the convergence study of the seed scene, jaxpt (NEE on and off) and Mitsuba.
+# PART 3: the convergence study of the seed scene: jaxpt's variants, NEE off, and Mitsuba.
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
 # .whl (see docs/PERF.md, "How the GPU figures are made").
@@ -53,12 +53,7 @@ if want 2; then
         --resolution 400x400 --spp 64 --variants regen --nee on --json >"$out/bench_medium.json"
 fi
 if want 3; then
-    pts=1,2,4,8,16,32,64,128,256,512
-    run timeout 40 python3 -m jaxpt.cli converge --reference $ref --resolution 800x800 \
-        --spp $pts --json >"$out/converge_nee.json"
-    run timeout 40 python3 -m jaxpt.cli converge --reference $ref --resolution 800x800 \
-        --spp $pts --no-nee --json >"$out/converge_nonee.json"
-    run timeout 60 python3 examples/compare_mitsuba.py scenes/cornell.txt --reference $ref \
-        --resolution 800x800 --spp $pts --mi-variant cuda_ad_rgb --json >"$out/mitsuba_cuda.json"
+    run timeout 150 python3 examples/convergence_study.py scenes/cornell.txt --reference $ref \
+        --resolution 800x800 --spp 1,2,4,8,16,32,64,128,256,512 --json "$out/convergence_gpu.json" >>"$log"
 fi
 exit 0
