@@ -50,7 +50,7 @@ if want 2; then
     run timeout 50 python3 examples/bench_grad.py --resolution 256 --spp 64 >>"$log"
     sed -e 's/^SCATTER[[:space:]]*1/SCATTER     0/' scenes/medium.txt >/tmp/medium_noscatter.txt
     run timeout 50 python3 -m jaxpt.bench --scenes scenes/medium.txt /tmp/medium_noscatter.txt \
-        --resolution 400x400 --spp 64 --variants regen --nee on --json >"$out/bench_medium.json"
+        --resolution 400x400 --spp 64 --variants regen --nee on --mitsuba off --json >"$out/bench_medium.json"
 fi
 if want 3; then
     run timeout 150 python3 examples/convergence_study.py scenes/cornell.txt --reference $ref \
