@@ -51,20 +51,32 @@ def main():
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--max-subdiv", type=int, default=6)
+    ap.add_argument("--subdivs", type=str, default=None,
+                    help="comma-separated subdivision levels (overrides --max-subdiv), e.g. 1,6")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="render each scene this many times and report the best rate")
     a = ap.parse_args()
+    subs = [int(x) for x in a.subdivs.split(",")] if a.subdivs else range(1, a.max_subdiv + 1)
     print(f"device={device_kind()} resolution={a.resolution} spp={a.spp}")
     with tempfile.TemporaryDirectory() as tmp:
-        for sub in range(1, a.max_subdiv + 1):
+        for sub in subs:
             mesh = icosphere(sub, radius=0.5)
             write_obj(Path(tmp) / "ico.obj", mesh)
             t0 = time.perf_counter()
             build_bvh(mesh.triangles.astype("float32"))
             t_bvh = time.perf_counter() - t0
             sc = build_scene(parse_scene(SCENE.format(res=a.resolution, spp=a.spp), base_dir=tmp))
-            s = RenderSession(sc, spp=a.spp, key=1)
-            c = s.compile()
-            for _ in s.passes():
-                pass
+            best = None
+            for _ in range(max(1, a.repeat)):
+                s = RenderSession(sc, spp=a.spp, key=1)
+                if best is not None:  # the same program: reuse the compiled pass
+                    s._compiled, s.compile_seconds = best._compiled, best.compile_seconds
+                c = s.compile()
+                for _ in s.passes():
+                    pass
+                if best is None or s.render_seconds < best.render_seconds:
+                    best = s
+            s = best
             rate = a.resolution**2 * s.spp_done / s.render_seconds
             print(f"triangles={len(mesh.faces):8d} bvh_build_s={t_bvh:7.3f} compile_s={c:6.2f} "
                   f"samples_per_s={rate:10.4g} segments_per_s={s.segments / s.render_seconds:10.4g}",

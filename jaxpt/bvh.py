@@ -1,7 +1,14 @@
 """BVH traversal and watertight ray/triangle intersection on the device (pure JAX).
 
-Every function here handles ONE ray; callers ``jax.vmap`` them over a batch (a vmapped
-``lax.while_loop`` runs until the last lane is done, the others idle under a mask).
+Every public function here handles ONE ray; callers ``jax.vmap`` them over a batch.  A
+plain vmapped ``lax.while_loop`` would run until the slowest lane of the whole batch is
+done (the tail of grazing rays visits ~10x the mean number of nodes), so
+``intersect_triangles_bvh`` carries a ``custom_vmap`` rule that steps the batch with lane
+compaction (``_nearest_batched``), and a ``custom_jvp`` rule that differentiates only the
+hit triangle's test, never the loop.  Traversal (pbrt-v4 order): the root box is tested
+before the loop; a step at an interior node tests both children's boxes (stored together
+in the parent's row), goes to the nearer one hit and pushes the other if it is hit too, so
+missed boxes never cost a step; a leaf step tests its up to MAX_LEAF triangles.
 
 Triangle test: Woop, Benthin & Wald, "Watertight Ray/Triangle Intersection", JCGT 2(1)
 2013, without backface culling.  Per ray: ``kz`` = axis of largest ``|d|``, ``kx, ky`` the
@@ -43,6 +50,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .scene import pytree_dataclass, static_field
+
 STACK_SIZE = 64
 MAX_LEAF = 4
 _EPS32 = float(np.finfo(np.float32).eps) / 2.0
@@ -50,17 +59,26 @@ _GAMMA3 = 3 * _EPS32 / (1 - 3 * _EPS32)
 _BOX_PAD = float(np.float32(1 + 2 * _GAMMA3))
 
 
-class BVHNodes(NamedTuple):
-    """Device BVH (pbrt-v4 ``LinearBVHNode`` layout, see ``jaxpt.bvh_build``).
+@pytree_dataclass
+class BVHNodes:
+    """Device BVH: pbrt-v4's depth-first ``LinearBVHNode`` order (see ``jaxpt.bvh_build``),
+    stored so that one traversal step reads one row of each array.
 
-    bounds_min, bounds_max (N, 3) float32; offset, count, axis (N,) int32.
+    child_box (N, 12) float32: for an interior node, the boxes of its two children
+    ``[lo(c0), hi(c0), lo(c1), hi(c1)]`` (c0 = i + 1, c1 = offset); zeros for a leaf.
+    link (N, 2) int32: ``[offset, count]`` (count 0 for interior nodes; a leaf holds the
+    reordered triangles offset .. offset + count - 1).
+    root_box (6,) float32: ``[lo, hi]`` of node 0.
+    tri_rows (F + MAX_LEAF - 1, 9) float32: the reordered triangles as ``[v0, v1, v2]`` rows,
+    padded by repeating the last one so a leaf's MAX_LEAF rows are one contiguous slice.
+    stack_size: static traversal stack length (tree depth + 1), part of the compiled program.
     """
 
-    bounds_min: jax.Array
-    bounds_max: jax.Array
-    offset: jax.Array
-    count: jax.Array
-    axis: jax.Array
+    child_box: jax.Array
+    link: jax.Array
+    root_box: jax.Array
+    tri_rows: jax.Array
+    stack_size: int = static_field()
 
 
 class Triangles(NamedTuple):
@@ -79,8 +97,25 @@ def device_bvh(bvh, tri_vertices) -> tuple[BVHNodes, Triangles]:
     if bvh.max_depth >= STACK_SIZE:
         raise ValueError(f"BVH depth {bvh.max_depth} needs a stack deeper than {STACK_SIZE}")
     tv = np.asarray(tri_vertices, np.float32)[np.asarray(bvh.prim_order)]
-    arrays = (bvh.bounds_min, bvh.bounds_max, bvh.offset, bvh.count, bvh.axis)
-    nodes = BVHNodes(*(jnp.asarray(a) for a in arrays))
+    bmin = np.asarray(bvh.bounds_min, np.float32)
+    bmax = np.asarray(bvh.bounds_max, np.float32)
+    off = np.asarray(bvh.offset, np.int32)
+    cnt = np.asarray(bvh.count, np.int32)
+    n = len(off)
+    inner = np.flatnonzero(cnt == 0)
+    child_box = np.zeros((n, 12), np.float32)
+    for k, child in enumerate((inner + 1, off[inner])):
+        child_box[inner, 6 * k:6 * k + 3] = bmin[child]
+        child_box[inner, 6 * k + 3:6 * k + 6] = bmax[child]
+    rows = tv.reshape(-1, 9)
+    rows = np.concatenate([rows, np.repeat(rows[-1:], MAX_LEAF - 1, axis=0)])
+    nodes = BVHNodes(
+        child_box=jnp.asarray(child_box),
+        link=jnp.asarray(np.stack([off, cnt], axis=1)),
+        root_box=jnp.asarray(np.concatenate([bmin[0], bmax[0]])),
+        tri_rows=jnp.asarray(rows),
+        stack_size=max(1, int(bvh.max_depth) + 1),
+    )
     return nodes, triangles_from_array(tv)
 
 
@@ -168,79 +203,212 @@ def _components(tris: Triangles):
     return tuple(tuple(v[:, j] for j in range(3)) for v in (tris.v0, tris.v1, tris.v2))
 
 
+class _Trav(NamedTuple):
+    """Traversal state of one ray (``node`` -1 once it is done)."""
+
+    node: jax.Array
+    sp: jax.Array
+    stack: jax.Array
+    t: jax.Array
+    prim: jax.Array
+    b1: jax.Array
+    b2: jax.Array
+
+
+def _slab(lo, hi, ray: _Ray, tmin, t_best):
+    """(entry distance, hit) of the ray against the box [lo, hi] (3-tuples of scalars),
+    clipped to (tmin, t_best)."""
+    t0 = [(lo[j] - ray.o[j]) * ray.inv_d[j] for j in range(3)]
+    t1 = [(hi[j] - ray.o[j]) * ray.inv_d[j] for j in range(3)]
+    # d[j] == 0 gives +-inf, or NaN (0 * inf) when the origin lies on that slab plane:
+    # the ray then runs inside the closed slab for all t.
+    nan = [jnp.isnan(a) | jnp.isnan(b) for a, b in zip(t0, t1, strict=True)]
+    tn = [jnp.where(n, -jnp.inf, jnp.minimum(a, b)) for a, b, n in zip(t0, t1, nan, strict=True)]
+    tf = [jnp.where(n, jnp.inf, jnp.maximum(a, b)) for a, b, n in zip(t0, t1, nan, strict=True)]
+    t_near = jnp.maximum(jnp.maximum(jnp.maximum(tn[0], tn[1]), tn[2]), tmin)
+    t_far = jnp.minimum(jnp.minimum(tf[0], tf[1]), tf[2]) * _BOX_PAD
+    return t_near, t_near <= jnp.minimum(t_far, t_best)
+
+
+def _start(nodes: BVHNodes, o, d, tmax, tmin):
+    """(ray, initial state) of one ray: the root box is tested here, so the loop only ever
+    visits nodes whose box the ray hits."""
+    ray = _prepare_ray(o, d)
+    tmin = jnp.asarray(tmin, jnp.float32)
+    tmax = jnp.asarray(tmax, jnp.float32)
+    rb = nodes.root_box
+    _, root_hit = _slab((rb[0], rb[1], rb[2]), (rb[3], rb[4], rb[5]), ray, tmin, tmax)
+    st = _Trav(node=jnp.where(root_hit, 0, -1).astype(jnp.int32), sp=jnp.int32(0),
+               stack=jnp.zeros(nodes.stack_size, jnp.int32), t=tmax, prim=jnp.int32(-1),
+               b1=jnp.float32(0), b2=jnp.float32(0))
+    return ray, tmin, st
+
+
+def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav) -> _Trav:
+    """One traversal step of one ray at ``st.node`` (a node whose box the ray hits)."""
+    node, sp, stack, t_best = st.node, st.sp, st.stack, st.t
+    lanes = jnp.arange(MAX_LEAF, dtype=jnp.int32)
+    off, cnt = nodes.link[node, 0], nodes.link[node, 1]
+    is_leaf = cnt > 0
+
+    # Leaf: test up to MAX_LEAF triangles at once (one contiguous (MAX_LEAF, 9) slice).
+    idx = off + lanes
+    corners = tuple(tuple(nodes.tri_rows[idx, 3 * c + j] for j in range(3)) for c in range(3))
+    h, th, hb1, hb2 = _watertight(ray, corners, tmin, t_best)
+    h = h & (lanes < cnt) & is_leaf
+    th = jnp.where(h, th, jnp.inf)
+    k = jnp.argmin(th)
+    better = th[k] < t_best
+    t_new = jnp.where(better, th[k], t_best)
+    prim = jnp.where(better, idx[k], st.prim)
+    b1 = jnp.where(better, hb1[k], st.b1)
+    b2 = jnp.where(better, hb2[k], st.b2)
+
+    # Interior: test both children's boxes; go to the nearer one hit, push the other if it
+    # is hit too; pop when neither is (or after a leaf).  Missed boxes never cost a step.
+    cb = [nodes.child_box[node, j] for j in range(12)]  # both children's boxes, one row
+    tn0, h0 = _slab(cb[0:3], cb[3:6], ray, tmin, t_best)
+    tn1, h1 = _slab(cb[6:9], cb[9:12], ray, tmin, t_best)
+    c0, c1 = node + 1, off
+    h0 = h0 & ~is_leaf
+    h1 = h1 & ~is_leaf
+    first0 = h0 & (~h1 | (tn0 <= tn1))
+    near = jnp.where(first0, c0, c1)
+    far = jnp.where(first0, c1, c0)
+    push = h0 & h1
+    go = h0 | h1
+    # Stack read/write by dynamic index (a per-lane gather/scatter under vmap); one-hot
+    # selects and a shift register measured no better resp. much worse on the CPU.
+    top = stack[jnp.maximum(sp - 1, 0)]
+    stack = lax.dynamic_update_index_in_dim(stack, jnp.where(push, far, stack[sp]), sp, 0)
+    new_node = jnp.where(go, near, jnp.where(sp > 0, top, -1))
+    sp = jnp.where(push, sp + 1, jnp.where(go, sp, jnp.maximum(sp - 1, 0)))
+    return _Trav(new_node, sp, stack, t_new, prim, b1, b2)
+
+
+def _finish(st: _Trav):
+    return jnp.where(st.prim >= 0, st.t, jnp.inf), st.prim, st.b1, st.b2
+
+
+def _nearest_one(nodes, tris, o, d, tmax, tmin):
+    ray, tmin, st = _start(nodes, o, d, tmax, tmin)
+    st = lax.while_loop(lambda s: s.node >= 0, lambda s: _step(nodes, tris, ray, tmin, s), st)
+    return _finish(st)
+
+
+_MIN_POOL = 32  # the last compaction stage's lane count
+_COMPACT_FROM = 8192  # smaller batches run the plain vmapped loop (one loop body to compile)
+_MAX_STAGES = 4  # at most this many shrinks: each stage is one more loop body to compile
+_SHRINK = 4  # each stage's pool is this many times smaller than the last
+
+
+def _nearest_batched(nodes, tris, o, d, tmax, tmin):
+    """Nearest hits of a batch of rays (o, d (P, 3); tmax, tmin (P,)): the rays of
+    ``_nearest_one`` stepped together, with the lanes still traversing compacted into a
+    pool ``_SHRINK`` times smaller whenever they fit (P, P/4, ... down to _MIN_POOL lanes,
+    at most ``_MAX_STAGES`` times), so the long tail of a few rays that visit many nodes
+    (grazing rays) is stepped on a small pool rather than on all P lanes.  Every ray goes
+    through the very same steps as alone.  (Halving at every stage was ~15-20% faster on
+    the CPU but compiled twice as many loop bodies: 16-21 s against 12 s per mesh scene.)"""
+    P = o.shape[0]
+    ray, tmin, st = jax.vmap(lambda o_, d_, x_, m_: _start(nodes, o_, d_, x_, m_))(o, d, tmax, tmin)
+    step = jax.vmap(lambda r, m, s: _step(nodes, tris, r, m, s))
+    lane = jnp.arange(P, dtype=jnp.int32)
+    out = _finish(st)
+
+    def masked_step(c):
+        r, m, s, ln = c
+        new = step(r, m, s)
+        act = s.node >= 0
+        s = jax.tree.map(lambda a, b: jnp.where(act.reshape(act.shape + (1,) * (a.ndim - 1)), a, b), new, s)
+        return r, m, s, ln
+
+    carry = (ray, tmin, st, lane)
+    size = P
+    stages = 0
+    while True:  # static stages: pool sizes are Python ints
+        stages += 1
+        nxt = size // _SHRINK if size > _MIN_POOL and stages <= _MAX_STAGES else 0
+        carry = lax.while_loop(lambda c, n=nxt: jnp.sum(c[2].node >= 0) > n, masked_step, carry)
+        ln = carry[3]
+        out = tuple(x.at[ln].set(y, mode="drop") for x, y in zip(out, _finish(carry[2]), strict=True))
+        if nxt == 0:
+            break
+        act = carry[2].node >= 0
+        (idx,) = jnp.nonzero(act, size=nxt, fill_value=0)
+        carry = jax.tree.map(lambda x, i=idx: x[i], carry)
+        valid = jnp.arange(nxt) < jnp.sum(act)  # padding lanes: done, results dropped
+        r, m, s, ln = carry
+        carry = (r, m, s._replace(node=jnp.where(valid, s.node, -1)), jnp.where(valid, ln, P))
+        size = nxt
+    return out
+
+
+@jax.custom_batching.custom_vmap
+def _nearest(nodes, tris, o, d, tmax, tmin):
+    return _nearest_one(nodes, tris, o, d, tmax, tmin)
+
+
+@_nearest.def_vmap
+def _nearest_vmap(axis_size, in_batched, nodes, tris, o, d, tmax, tmin):
+    nb, tb, ob, db, xb, mb = in_batched
+    if any(jax.tree.leaves(nb)) or any(jax.tree.leaves(tb)):  # a batch of BVHs: plain vmap
+        axes = [jax.tree.map(lambda b: 0 if b else None, f) for f in in_batched]
+        return jax.vmap(_nearest_one, in_axes=tuple(axes))(nodes, tris, o, d, tmax, tmin), (True,) * 4
+
+    if axis_size < _COMPACT_FROM:  # small batches: compaction would only add compile time
+        axes = [jax.tree.map(lambda b: 0 if b else None, f) for f in in_batched]
+        return jax.vmap(_nearest_one, in_axes=tuple(axes))(nodes, tris, o, d, tmax, tmin), (True,) * 4
+
+    def full(x, b):
+        return x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+
+    out = _nearest_batched(nodes, tris, full(o, ob), full(d, db), full(tmax, xb), full(tmin, mb))
+    return out, (True,) * 4
+
+
+@jax.custom_jvp
+def _nearest_diff(nodes, tris, o, d, tmax, tmin):
+    return _nearest(nodes, tris, o, d, tmax, tmin)
+
+
+@_nearest_diff.defjvp
+def _nearest_jvp(primals, tangents):
+    """Derivatives of the hit (t, b1, b2) from the one triangle that was hit: the watertight
+    test replayed on it, differentiated (the traversal itself is piecewise constant).  The
+    traversal loop is never differentiated, so this also serves reverse mode, and
+    ``custom_vmap`` never sees a JVP tracer."""
+    nodes, tris, o, d, tmax, tmin = primals
+    out = _nearest(nodes, tris, o, d, tmax, tmin)
+    t, prim, b1, b2 = out
+    i = jnp.maximum(prim, 0)
+
+    def replay(tris, o, d, tmin):
+        corners = tuple(tuple(c[i] for c in corner) for corner in _components(tris))
+        _, th, hb1, hb2 = _watertight(_prepare_ray(o, d), corners, tmin, jnp.float32(jnp.inf))
+        return th, hb1, hb2
+
+    tan = (tangents[1], tangents[2], tangents[3], tangents[5])
+    _, (dt, db1, db2) = jax.jvp(replay, (tris, o, d, tmin), tan)
+    hit = prim >= 0
+    zero = jnp.zeros_like(dt)
+    return out, (jnp.where(hit, dt, zero), np.zeros(prim.shape, jax.dtypes.float0),
+                 jnp.where(hit, db1, zero), jnp.where(hit, db2, zero))
+
+
 def intersect_triangles_bvh(nodes: BVHNodes, tris: Triangles, o, d, tmax=jnp.inf, tmin=0.0):
     """Nearest hit of ONE ray ``o + t d`` (o, d: (3,)) with t in (tmin, tmax).
 
     Returns ``(t, prim, b1, b2)``: float32 t (inf on a miss), int32 ``prim`` = index into
     the REORDERED triangles ``tris`` (-1 on a miss; map with ``prim_order``), float32
     barycentrics of v1 and v2 (hit point = (1-b1-b2) v0 + b1 v1 + b2 v2).
+
+    Under ``jax.vmap`` over rays (not over BVHs) the batch is traversed by
+    ``_nearest_batched`` (lane compaction), with the same results per ray.
     """
-    ray = _prepare_ray(o, d)
-    tmin = jnp.asarray(tmin, jnp.float32)
-    tmax = jnp.asarray(tmax, jnp.float32)
-    n_tris = tris.v0.shape[0]
-    lanes = jnp.arange(MAX_LEAF, dtype=jnp.int32)
-    # One row per node / triangle so that each loop step does one gather of each (these
-    # concatenations do not depend on the ray and are hoisted out of vmap by XLA).
-    lo = tuple(nodes.bounds_min[:, j] for j in range(3))
-    hi = tuple(nodes.bounds_max[:, j] for j in range(3))
-    comps = _components(tris)  # 3 corners x 3 components, each (F,)
-
-    def cond(s):
-        return s[0] >= 0
-
-    def body(s):
-        node, sp, stack, t_best, prim, b1, b2 = s
-        off, cnt, ax = nodes.offset[node], nodes.count[node], nodes.axis[node]
-        t0 = [(lo[j][node] - ray.o[j]) * ray.inv_d[j] for j in range(3)]
-        t1 = [(hi[j][node] - ray.o[j]) * ray.inv_d[j] for j in range(3)]
-        # d[j] == 0 gives +-inf, or NaN (0 * inf) when the origin lies on that slab plane:
-        # the ray then runs inside the closed slab for all t.
-        nan = [jnp.isnan(a) | jnp.isnan(b) for a, b in zip(t0, t1, strict=True)]
-        tn = [jnp.where(n, -jnp.inf, jnp.minimum(a, b)) for a, b, n in zip(t0, t1, nan, strict=True)]
-        tf = [jnp.where(n, jnp.inf, jnp.maximum(a, b)) for a, b, n in zip(t0, t1, nan, strict=True)]
-        t_near = jnp.maximum(jnp.maximum(tn[0], tn[1]), tn[2])
-        t_far = jnp.minimum(jnp.minimum(tf[0], tf[1]), tf[2]) * _BOX_PAD
-        hit_box = jnp.maximum(t_near, tmin) <= jnp.minimum(t_far, t_best)
-        is_leaf = cnt > 0
-
-        # Leaf: test up to MAX_LEAF triangles at once.
-        idx = jnp.minimum(off + lanes, n_tris - 1)
-        corners = tuple(tuple(c[idx] for c in corner) for corner in comps)
-        h, th, hb1, hb2 = _watertight(ray, corners, tmin, t_best)
-        h = h & (lanes < cnt) & hit_box & is_leaf
-        th = jnp.where(h, th, jnp.inf)
-        k = jnp.argmin(th)
-        better = th[k] < t_best
-        t_best = jnp.where(better, th[k], t_best)
-        prim = jnp.where(better, idx[k], prim)
-        b1 = jnp.where(better, hb1[k], b1)
-        b2 = jnp.where(better, hb2[k], b2)
-
-        # Interior: go to the near child, push the far one; otherwise pop.  The stack is
-        # read and written with one-hot selects (cheaper than batched scatters under vmap).
-        descend = hit_box & ~is_leaf
-        neg = _pick(ray.d, ax) < 0
-        near = jnp.where(neg, off, node + 1)
-        far = jnp.where(neg, node + 1, off)
-        top = stack[jnp.maximum(sp - 1, 0)]
-        stack = lax.dynamic_update_index_in_dim(stack, jnp.where(descend, far, top * 0 + stack[sp]), sp, 0)
-        new_node = jnp.where(descend, near, jnp.where(sp > 0, top, -1))
-        sp = jnp.where(descend, sp + 1, jnp.maximum(sp - 1, 0))
-        return new_node, sp, stack, t_best, prim, b1, b2
-
-    init = (
-        jnp.int32(0),
-        jnp.int32(0),
-        jnp.zeros(STACK_SIZE, jnp.int32),
-        tmax,
-        jnp.int32(-1),
-        jnp.float32(0),
-        jnp.float32(0),
-    )
-    _, _, _, t, prim, b1, b2 = lax.while_loop(cond, body, init)
-    t = jnp.where(prim >= 0, t, jnp.inf)
-    return t, prim, b1, b2
+    f32 = jnp.float32
+    return _nearest_diff(nodes, tris, jnp.asarray(o, f32), jnp.asarray(d, f32), jnp.asarray(tmax, f32),
+                         jnp.asarray(tmin, f32))
 
 
 def intersect_triangles_brute(tris: Triangles, o, d, tmax=jnp.inf, tmin=0.0):

@@ -117,10 +117,11 @@ def shadow_transmittance(scene, o, w, dist, kind_l, prim_l, m0):
 
     def step(_, c):
         o, m, acc, tr, done = c
-        h = nearest_hit(scene, o, w)
-        sp = surface_point(scene, h, o, w)
         rem = dist - acc
-        reached = ((h.kind == kind_l) & (h.prim == prim_l)) | (h.t >= rem * (1 - 1e-4))
+        far = rem * (1 - 1e-4)  # a hit this far or farther counts as the light
+        h = nearest_hit(scene, o, w, mesh_tmax=far)  # the BVH need not look beyond it
+        sp = surface_point(scene, h, o, w)
+        reached = ((h.kind == kind_l) & (h.prim == prim_l)) | (h.t >= far)
         seg = jnp.maximum(jnp.where(reached, rem, h.t), 0.0)
         sa, ss = coefficients(media, m)
         tr_seg = jnp.where(m >= 0, jnp.exp(-(sa + ss) * seg), 1.0)

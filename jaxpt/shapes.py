@@ -76,8 +76,12 @@ def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
     return jax.vmap(fn, in_axes=(0, 0, None))(oo, dd, tmin)
 
 
-def nearest_hit(scene, o, d, tmin=0.0) -> Hit:
-    """Nearest hit of one world ray over every primitive kind the scene has."""
+def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None) -> Hit:
+    """Nearest hit of one world ray over every primitive kind the scene has.
+
+    ``mesh_tmax``: mesh hits at ``t >= mesh_tmax`` are not looked for (the BVH skips boxes
+    beyond it) and the mesh counts as missed there; shadow rays pass the distance beyond which
+    any hit counts as the light anyway, so visibility is unchanged."""
     ts, kinds, prims = [], [], []
     for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
         if shapes is None:
@@ -96,8 +100,9 @@ def nearest_hit(scene, o, d, tmin=0.0) -> Hit:
             from .bvh import intersect_triangles_bvh
 
             m = scene.meshes
+            tmax = jnp.inf if mesh_tmax is None else jnp.asarray(mesh_tmax, jnp.float32)
             tm, pm, b1, b2 = intersect_triangles_bvh(m.nodes, m.tris, o.astype(jnp.float32),
-                                                     d.astype(jnp.float32), tmin=tmin)
+                                                     d.astype(jnp.float32), tmax=tmax, tmin=tmin)
         ts.append(tm.astype(d.dtype)[None])
         kinds.append(jnp.full((1,), KIND_MESH, jnp.int32))
         prims.append(pm[None])

@@ -54,3 +54,12 @@ def seed_scene_path():
     from pathlib import Path
 
     return Path(__file__).resolve().parents[1] / "scenes" / "cornell.txt"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module: the suite compiles hundreds of
+    distinct programs (every scene structure is its own), and holding them all grows the
+    process by gigabytes."""
+    yield
+    jax.clear_caches()

@@ -280,3 +280,65 @@ def test_obj_missing_file(tmp_path):
         load_obj(tmp_path / "nope.obj")
     with pytest.raises(MeshError, match="cannot read"):
         load_obj(tmp_path)  # a directory
+
+
+def _sphere_rays(n, seed=0):
+    rng = np.random.default_rng(seed)
+    tv = icosphere(3, radius=1.0).triangles.astype(np.float32)
+    o = rng.normal(size=(n, 3)) * 3
+    d = -o + rng.normal(size=(n, 3))
+    return tv, jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+
+
+def test_compacted_batch_equals_per_ray_loop(monkeypatch):
+    """The vmap rule (lane compaction) gives bit-identical results to the plain per-ray
+    loop, for batched and unbatched tmax, and falls back to a plain vmap over BVHs."""
+    from jaxpt import bvh as B
+
+    monkeypatch.setattr(B, "_COMPACT_FROM", 2)  # compact these 3000-ray batches too
+    tv, o, d = _sphere_rays(3000)
+    nodes, tris = device_bvh(build_bvh(tv), tv)
+    tmax = jnp.asarray(np.random.default_rng(1).uniform(1, 6, len(o)), jnp.float32)
+    plain = jax.jit(jax.vmap(B._nearest_one, in_axes=(None, None, 0, 0, 0, None)))
+    fast = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, 0)))
+    ref = plain(nodes, tris, o, d, tmax, jnp.float32(0))
+    for a, b in zip(ref, fast(nodes, tris, o, d, tmax), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    # nested vmap (rays x tmax values) and a vmap over two copies of the BVH
+    nested = jax.jit(jax.vmap(jax.vmap(lambda a, b, x: intersect_triangles_bvh(nodes, tris, a, b, x)[1],
+                                       in_axes=(0, 0, None)), in_axes=(None, None, 0)))
+    prims = np.asarray(nested(o, d, jnp.asarray([2.0, np.inf], jnp.float32)))
+    assert prims.shape == (2, len(o))
+    assert np.array_equal(prims[1], np.asarray(fast(nodes, tris, o, d, jnp.full(len(o), np.inf))[1]))
+    two = jax.tree.map(lambda x: jnp.stack([x, x]), (nodes, tris))
+    over_bvh = jax.jit(jax.vmap(lambda n_, t_: intersect_triangles_bvh(n_, t_, o[0], d[0])[1]))
+    assert np.all(np.asarray(over_bvh(*two)) == prims[1][0])
+
+
+def test_hit_derivatives():
+    """d t / d origin from the replayed hit triangle: finite differences agree, and jvp
+    works both outside and inside vmap (same shapes and values)."""
+    tv, o, d = _sphere_rays(500, seed=2)
+    nodes, tris = device_bvh(build_bvh(tv), tv)
+    rng = np.random.default_rng(3)
+    do = jnp.asarray(rng.normal(size=o.shape), jnp.float32)
+
+    def t_of(o_):
+        return jax.vmap(lambda a, b: intersect_triangles_bvh(nodes, tris, a, b)[0])(o_, d)
+
+    t, dt = jax.jit(lambda x, v: jax.jvp(t_of, (x,), (v,)))(o, do)
+    inner = jax.jit(jax.vmap(lambda a, b, v: jax.jvp(
+        lambda a_: intersect_triangles_bvh(nodes, tris, a_, b)[0], (a,), (v,))[1]))(o, d, do)
+    assert inner.shape == dt.shape
+    np.testing.assert_array_equal(np.asarray(inner), np.asarray(dt))
+    h = 1e-3
+    with np.errstate(invalid="ignore"):  # inf - inf for misses
+        fd = (np.asarray(t_of(o + h * do), np.float64) - np.asarray(t_of(o - h * do), np.float64)) / (2 * h)
+    t = np.asarray(t)
+    both = np.isfinite(t) & np.isfinite(fd)
+    # away from silhouettes (the hit triangle unchanged) central differences match closely
+    close = np.abs(fd - np.asarray(dt)) <= 1e-2 * (1 + np.abs(fd))
+    assert both.sum() > 200 and close[both].mean() > 0.97
+    assert np.all(np.asarray(dt)[~np.isfinite(t)] == 0)
+    g = jax.grad(lambda x: jnp.sum(jnp.where(jnp.isfinite(t_of(x)), t_of(x), 0.0)))(o)
+    assert np.all(np.isfinite(np.asarray(g)))
