@@ -4,16 +4,15 @@ box-downsampled Mitsuba reference (image mean and relMSE), for several pool size
 import dataclasses
 import sys
 
-import numpy as np
 
-from jaxpt.bench import downsample_to
 from jaxpt.build import build_scene
 from jaxpt.bundled import bundled_scene
+from jaxpt.converge import load_reference
 from jaxpt.metrics import relmse
 from jaxpt.render import RenderSession, device_kind
 from jaxpt.scene_file import load_scene
 
-ref = downsample_to(np.load(sys.argv[1]), 200, 200)
+ref, _ = load_reference(sys.argv[1], 200, 200)
 desc = load_scene(bundled_scene())
 desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=200, height=200))
 sc = build_scene(desc)

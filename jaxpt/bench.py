@@ -82,14 +82,6 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
             "fraction_of_copy_bandwidth": need / copy_bps}
 
 
-def downsample_to(ref: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Box-downsample a reference by an integer factor to (h, w)."""
-    fy, fx = ref.shape[0] // h, ref.shape[1] // w
-    if fy * h != ref.shape[0] or fx * w != ref.shape[1]:
-        raise ValueError(f"reference {ref.shape[:2]} is not an integer multiple of {(h, w)}")
-    return ref.reshape(h, fy, w, fx, 3).mean(axis=(1, 3))
-
-
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
                rng="hash"):
     """One timed render; returns a dict of measurements (compile excluded from rates)."""
@@ -162,6 +154,7 @@ def main(argv=None) -> int:
     import dataclasses
 
     from . import distributed, peer_mitsuba
+    from .converge import load_reference
 
     distributed.use_cpu_cores()  # as the command line does (a no-op once JAX has started)
     if a.devices is None:
@@ -170,7 +163,6 @@ def main(argv=None) -> int:
         devices = None
     else:
         devices = a.devices if a.devices == "all" else int(a.devices)
-    from .image import read_image
 
     w, h = (int(x) for x in a.resolution.lower().split("x"))
     device = device_kind()
@@ -186,7 +178,6 @@ def main(argv=None) -> int:
     out = {"device": device, "default_pool": default_pool_size(), "copy_bytes_per_second": copy_bps,
            "runs": []}
     print(f"device={device} copy_bandwidth={copy_bps / 1e9:.1f} GB/s", file=sys.stderr, flush=True)
-    mi_variant = None
     if use_mi:
         mi_variant, notes = peer_mitsuba.pick_variant(a.mi_variant or peer_mitsuba.default_variant(device))
         out["mitsuba"] = {"variant": mi_variant, "notes": notes, "runs": []}
@@ -211,8 +202,7 @@ def main(argv=None) -> int:
                         _log(r)
         ref = None
         if a.reference and si == 0:
-            raw = np.load(a.reference) if a.reference.endswith(".npy") else read_image(a.reference)
-            ref = downsample_to(raw, h, w)
+            ref, _ = load_reference(a.reference, w, h)
             for nee in a.nee.split(","):
                 r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
                                   max_seconds=a.max_seconds, devices=devices)

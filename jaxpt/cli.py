@@ -706,7 +706,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = _normalise_argv(list(sys.argv[1:] if argv is None else argv))
     from .distributed import use_cpu_cores
 
-    use_cpu_cores()  # one CPU device per core, while JAX has not started (see --devices)
+    try:
+        use_cpu_cores()  # one CPU device per core, while JAX has not started (see --devices)
+    except ValueError as e:
+        _note(f"error: {e}")
+        return EXIT_USAGE
     delegated = argv[0] in _DELEGATED
     if not delegated:
         parser = _parser()

@@ -103,8 +103,12 @@ def use_cpu_cores(n: int | None = None) -> int:
     The command line calls this first thing. Returns the count asked for, 0 when nothing changed.
     """
     env = os.environ.get("JAXPT_CPU_DEVICES")
+    if n is None and env:
+        if not env.strip().isdigit():
+            raise ValueError(f"JAXPT_CPU_DEVICES={env!r}: expected a positive integer")
+        n = int(env)
     if n is None:
-        n = int(env) if env else (os.cpu_count() or 1)
+        n = os.cpu_count() or 1
     if n <= 1 or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") \
             or os.environ.get("JAX_NUM_CPU_DEVICES"):
         return 0

@@ -258,10 +258,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
                     visible = jnp.any(tr > 0, axis=-1)
             else:
                 far = ls.dist * (1 - 1e-4)  # a hit this far or farther counts as the light
-                if scene.meshes is not None:  # the BVH need not look beyond it
-                    sh = jax.vmap(lambda o_, d_, f_: nearest_hit(scene, o_, d_, mesh_tmax=f_))(so, ls.wi, far)
-                else:
-                    sh = hit_fn(so, ls.wi)
+                # (mesh_tmax: the BVH need not look beyond it; unused without meshes)
+                sh = jax.vmap(lambda o_, d_, f_: nearest_hit(scene, o_, d_, mesh_tmax=f_))(so, ls.wi, far)
                 visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
                 tr = 1.0
             ok = going & ls.valid & visible & cont

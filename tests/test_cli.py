@@ -126,6 +126,10 @@ def test_cpu_render_uses_one_device_per_core(tmp_path, monkeypatch):
     assert reps["3"]["devices"] == 3 and sum(reps["3"]["spp_per_device"]) == 4
     assert reps["1"]["devices"] == 1
     np.testing.assert_allclose(imgs["3"], imgs["1"], rtol=1e-5, atol=1e-6)
+    monkeypatch.setenv("JAXPT_CPU_DEVICES", "two")
+    r = run_cli("render", "box.txt", "--quiet", "--out", "x.exr", cwd=tmp_path)
+    assert r.returncode == 2 and "JAXPT_CPU_DEVICES='two'" in r.stderr
+    assert not (tmp_path / "x.exr").exists()
     monkeypatch.delenv("JAXPT_CPU_DEVICES")
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
     r = run_cli("render", "box.txt", "--json", "--quiet", "--out", "f.exr", cwd=tmp_path)
