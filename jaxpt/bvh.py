@@ -352,11 +352,8 @@ def _nearest(nodes, tris, o, d, tmax, tmin):
 @_nearest.def_vmap
 def _nearest_vmap(axis_size, in_batched, nodes, tris, o, d, tmax, tmin):
     nb, tb, ob, db, xb, mb = in_batched
-    if any(jax.tree.leaves(nb)) or any(jax.tree.leaves(tb)):  # a batch of BVHs: plain vmap
-        axes = [jax.tree.map(lambda b: 0 if b else None, f) for f in in_batched]
-        return jax.vmap(_nearest_one, in_axes=tuple(axes))(nodes, tris, o, d, tmax, tmin), (True,) * 4
-
-    if axis_size < _COMPACT_FROM:  # small batches: compaction would only add compile time
+    # A batch of BVHs, or a small batch (compaction would only add compile time): plain vmap.
+    if any(jax.tree.leaves(nb)) or any(jax.tree.leaves(tb)) or axis_size < _COMPACT_FROM:
         axes = [jax.tree.map(lambda b: 0 if b else None, f) for f in in_batched]
         return jax.vmap(_nearest_one, in_axes=tuple(axes))(nodes, tris, o, d, tmax, tmin), (True,) * 4
 
