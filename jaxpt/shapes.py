@@ -32,16 +32,45 @@ class Hit(NamedTuple):
     b2: jax.Array
 
 
+# The kernels below work on the three components of a vector as separate arrays (``o[..., 0]``
+# ...), never on (3,) vectors, and loop over the primitives in Python: under ``vmap`` every
+# operation is then a flat (P,) loop that XLA fuses into a few large kernels. The (3,)-vector
+# form with a vmap over primitives made (P, N, 3) temporaries and reductions over their
+# short last axis, each of which ended a fusion; on the CPU it was 2x slower (docs/PERF.md,
+# session 3).
+_UNROLL = 64  # primitives of one kind unrolled in Python; more go through a vmap
+
+
+def _xyz(v):
+    return v[..., 0], v[..., 1], v[..., 2]
+
+
+def _affine3(m, p):
+    """(3,4) affine (an array or nested lists of entries) times a point given as components
+    (a tuple of 3 arrays)."""
+    return tuple(m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3] for i in range(3))
+
+
+def _linear3(m, v):
+    return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
+
+
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def ray_sphere(o, d, tmin):
-    """Nearest t > tmin of the object-space ray against the radius-0.5 sphere (inf if none)."""
-    a = dot(d, d)
-    b = dot(o, d)
+    """Nearest t > tmin of the object-space ray (component tuples) against the radius-0.5
+    sphere (inf if none)."""
+    a = _dot3(d, d)
+    b = _dot3(o, d)
     # Discriminant in the numerically stable form of Hearn & Baker (Ray Tracing Gems ch. 7).
-    f = o - (b / a) * d
-    disc = 0.25 - dot(f, f)
+    ba = b / a
+    f = tuple(o[i] - ba * d[i] for i in range(3))
+    disc = 0.25 - _dot3(f, f)
     sq = jnp.sqrt(jnp.maximum(disc, 0.0) * a)
     q = -(b + jnp.where(b >= 0, sq, -sq))
-    c = dot(o, o) - 0.25
+    c = _dot3(o, o) - 0.25
     t0 = q / a
     t1 = safe_div(c, q)
     lo, hi = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
@@ -50,30 +79,37 @@ def ray_sphere(o, d, tmin):
 
 
 def ray_cube(o, d, tmin):
-    """Nearest t > tmin against the unit cube [-0.5, 0.5]^3 (slab test; inf if none)."""
-    inv = 1.0 / d  # +-inf for zero components: handled below without 0*inf
-    t_a = (-0.5 - o) * inv
-    t_b = (0.5 - o) * inv
-    # A zero component with the origin between the slabs spans all t; outside, no hit.
-    inside_slab = jnp.abs(o) <= 0.5
-    t_a = jnp.where(d == 0, jnp.where(inside_slab, -jnp.inf, jnp.inf), t_a)
-    t_b = jnp.where(d == 0, jnp.inf, t_b)  # outside the slab both bounds are +inf: a miss
-    t_near = jnp.max(jnp.minimum(t_a, t_b))
-    t_far = jnp.min(jnp.maximum(t_a, t_b))
+    """Nearest t > tmin of the object-space ray (component tuples) against the unit cube
+    [-0.5, 0.5]^3 (slab test; inf if none)."""
+    t_near = t_far = None
+    for i in range(3):
+        inv = 1.0 / d[i]  # +-inf for a zero component: handled below without 0*inf
+        t_a = (-0.5 - o[i]) * inv
+        t_b = (0.5 - o[i]) * inv
+        # A zero component with the origin between the slabs spans all t; outside, no hit.
+        zero = d[i] == 0
+        t_a = jnp.where(zero, jnp.where(jnp.abs(o[i]) <= 0.5, -jnp.inf, jnp.inf), t_a)
+        t_b = jnp.where(zero, jnp.inf, t_b)  # outside the slab both bounds are +inf: a miss
+        lo, hi = jnp.minimum(t_a, t_b), jnp.maximum(t_a, t_b)
+        t_near = lo if t_near is None else jnp.maximum(t_near, lo)
+        t_far = hi if t_far is None else jnp.minimum(t_far, hi)
     t = jnp.where(t_near > tmin, t_near, jnp.where(t_far > tmin, t_far, jnp.inf))
     return jnp.where(t_near <= t_far, t, jnp.inf)
 
 
-def _object_ray(shapes: "Shapes", o, d):  # noqa: F821
-    to_obj = shapes.to_object
-    return jax.vmap(lambda m: (apply_affine(m, o), apply_linear(m, d)))(to_obj)
+def _ray_prim(m, kind, o, d, tmin):
+    """t of the world ray (component tuples) against the primitive with to-object map ``m``."""
+    fn = ray_cube if kind == KIND_CUBE else ray_sphere
+    return fn(_affine3(m, o), _linear3(m, d), tmin)
 
 
 def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
-    """t of one world ray against every primitive of one kind: (N,)."""
-    oo, dd = _object_ray(shapes, o, d)
-    fn = ray_cube if kind == KIND_CUBE else ray_sphere
-    return jax.vmap(fn, in_axes=(0, 0, None))(oo, dd, tmin)
+    """t of one world ray (o, d: (3,)) against every primitive of one kind: (N,)."""
+    o3, d3 = _xyz(o), _xyz(d)
+    n = shapes.material.shape[0]
+    if n <= _UNROLL:
+        return jnp.stack([_ray_prim(shapes.to_object[j], kind, o3, d3, tmin) for j in range(n)])
+    return jax.vmap(lambda m: _ray_prim(m, kind, o3, d3, tmin))(shapes.to_object)
 
 
 def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None) -> Hit:
@@ -108,8 +144,10 @@ def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None) -> Hit:
         prims.append(pm[None])
         b1, b2 = b1.astype(d.dtype), b2.astype(d.dtype)
     t_all = jnp.concatenate(ts)
-    # (A variadic (min, argmin) lax.reduce measured within noise on the CPU and has no JVP
-    # rule for the integer operand, which forward-mode camera derivatives need.)
+    # The nearest by argmin over the stacked distances. (A variadic (min, argmin) lax.reduce
+    # measured within noise on the CPU and has no JVP rule for the integer operand, which
+    # forward-mode camera derivatives need. A chain of selects, one per primitive, was 10x
+    # slower in the wavefront loop: XLA duplicated the chain into each of its consumers.)
     i = jnp.argmin(t_all).astype(jnp.int32)
     t = finite_tangent(t_all[i])
     miss = ~jnp.isfinite(t)
@@ -132,6 +170,8 @@ class SurfacePoint(NamedTuple):
 
 
 def _surface_of_kind(shapes, kind, prim, o, d, t):
+    # (3,)-vector form: written on components with per-entry gathers it measured 1.5-2x
+    # slower on the CPU (many small gathers instead of three block gathers).
     m_obj = shapes.to_object[prim]
     m_world = shapes.to_world[prim]
     po = apply_affine(m_obj, o) + t * apply_linear(m_obj, d)

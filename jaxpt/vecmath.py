@@ -7,7 +7,10 @@ import jax.numpy as jnp
 
 
 def dot(a, b):
-    return jnp.sum(a * b, axis=-1)
+    """Dot product over the last axis (of size 3), unrolled into multiply-adds: a reduction
+    ends an XLA CPU loop fusion, so a ``jnp.sum`` here split every kernel into many small
+    loops that each wrote their operands to memory (docs/PERF.md, session 3)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def length(v):
@@ -47,9 +50,6 @@ def safe_div(a, b):
     tiny = jnp.asarray(1e-30, b.dtype)
     return a / jnp.where(jnp.abs(b) < tiny, jnp.where(b < 0, -tiny, tiny), b)
 
-
-def max3(v):
-    return jnp.max(v, axis=-1)
 
 
 @jax.custom_jvp

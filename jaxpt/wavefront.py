@@ -92,6 +92,15 @@ def _permute_lanes(st: PoolState, variant: str) -> PoolState:
     return st._replace(**moved)
 
 
+def _scoped(name: str, fn):
+    """``fn`` run under ``jax.named_scope(name)``: the stages carry their names into the
+    compiled program, so a profile attributes time to them (docs/PERF.md, session 3)."""
+    def run(*args):
+        with jax.named_scope(name):
+            return fn(*args)
+    return run
+
+
 def _keys(cfg: PassConfig, sid, pass_index):
     """(cell, global sample index) of a pass sample id."""
     n_cells = cfg.layout.n_cells
@@ -171,7 +180,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         new_id = st.next_id + rank
         give = want & (new_id < n_total)
         next_id = jnp.minimum(st.next_id + jnp.sum(want, dtype=jnp.int32), n_total)
-        co, cd = cam_fn(jnp.where(give, new_id, 0))
+        with jax.named_scope("camera"):
+            co, cd = cam_fn(jnp.where(give, new_id, 0))
         g3 = give[:, None]
         sid = jnp.where(give, new_id, st.sid)
         o = jnp.where(g3, co, st.o)
@@ -188,17 +198,21 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             v_prev = jnp.where(g3, co, st.v_prev)
 
         # Intersect.
-        hit = hit_fn(o, d)
-        sp = surf_fn(hit, o, d)
+        with jax.named_scope("intersect"):
+            hit = hit_fn(o, d)
+        with jax.named_scope("surface"):
+            sp = surf_fn(hit, o, d)
         bounce = bounce + active.astype(jnp.int32)
         miss = hit.kind < 0
         wo = -d
         mid = sp.material
         front = dot(wo, sp.n) > 0
-        base = lane_keys(sid, bounce)
+        with jax.named_scope("rng"):
+            base = lane_keys(sid, bounce)
 
         def rand(purpose, n):
-            return draw(base, purpose, n, cfg.rng).astype(dt)
+            with jax.named_scope("rng"):
+                return draw(base, purpose, n, cfg.rng).astype(dt)
 
         if med:
             # Free flight through the lane's medium up to the surface (or a scattering event).
@@ -219,7 +233,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
                     t_l = jnp.where(miss, 1.0, jnp.sqrt(jnp.sum((sp.p - v_prev) ** 2, axis=-1)))
             else:
                 o_l, t_l = o, jnp.where(miss, 1.0, hit.t)
-            p_light = jax.vmap(lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_))(
+            p_light = _scoped("light_pdf", jax.vmap(
+                lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_)))(
                 hit.kind, hit.prim, o_l, d, t_l, sp.n)
             w_e = jnp.where(delta_prev, 1.0, power_heuristic(pdf_prev, p_light))
             le = le * w_e[:, None]
@@ -236,10 +251,11 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             u_face = rand(P_FACE, 1)[:, 0]
             u_l = rand(P_LIGHT, 2)
             p_v = jnp.where(scat[:, None], x_s, sp.p) if med else sp.p
-            ls = jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c))(p_v, u_pick, u_face, u_l)
+            ls = _scoped("sample_light", jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c)))(
+                p_v, u_pick, u_face, u_l)
             if nee_lobes:
-                f_cos, p_b = jax.vmap(
-                    lambda m_, wo_, wi_, n_, ns_: eval_bsdf(feats, mats, m_, wo_, wi_, n_, ns_))(
+                f_cos, p_b = _scoped("eval_bsdf", jax.vmap(
+                    lambda m_, wo_, wi_, n_, ns_: eval_bsdf(feats, mats, m_, wo_, wi_, n_, ns_)))(
                     mid, wo, ls.wi, sp.n, sp.ns)
                 cont = jax.vmap(lambda m_: has_continuous(feats, mats, m_))(mid)
             else:
@@ -259,7 +275,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             else:
                 far = ls.dist * (1 - 1e-4)  # a hit this far or farther counts as the light
                 # (mesh_tmax: the BVH need not look beyond it; unused without meshes)
-                sh = jax.vmap(lambda o_, d_, f_: nearest_hit(scene, o_, d_, mesh_tmax=f_))(so, ls.wi, far)
+                sh = _scoped("shadow", jax.vmap(lambda o_, d_, f_: nearest_hit(scene, o_, d_, mesh_tmax=f_)))(
+                    so, ls.wi, far)
                 visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
                 tr = 1.0
             ok = going & ls.valid & visible & cont
@@ -270,8 +287,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         u_lobe = rand(P_LOBE, 1)[:, 0]
         u_dir = rand(P_DIR, 2)
         u_fr = rand(P_FRESNEL, 1)[:, 0]
-        bs = jax.vmap(
-            lambda m_, wo_, n_, a, b, c, ns_: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c, ns_))(
+        bs = _scoped("sample_bsdf", jax.vmap(
+            lambda m_, wo_, n_, a, b, c, ns_: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c, ns_)))(
             mid, wo, sp.n, u_lobe, u_dir, u_fr, sp.ns)
         wi, weight, valid, b_eta2 = bs.wi, bs.weight, bs.valid, bs.eta2
         pdf_new, delta_new = bs.pdf, bs.delta

@@ -93,3 +93,36 @@ def test_features_name_what_the_scene_uses():
     assert set(f.lobes) == {"diffuse", "glass", "glossy"}
     plain = build_scene(parse_scene(box_scene(res=(4, 4)))).features
     assert plain.lobes == ("diffuse",) and not plain.thin_lens and plain.kinds == ("cube",)
+
+
+def test_many_primitives_take_the_vmapped_path_with_the_same_hits(monkeypatch):
+    """Past ``shapes._UNROLL`` primitives of a kind the tests run under a vmap over primitives
+    instead of unrolled: the same nearest hits (t, kind, prim) either way, and every sphere hit
+    lies on the sphere it names."""
+    import jaxpt.shapes as shapes
+
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(-3, 3, size=(70, 3)) + [0, 5, 0]
+    radii = rng.uniform(0.1, 0.4, size=70)
+    obj = "".join(f"\nOBJECT {7 + i}\nsphere\nmaterial 0\nframe 0\nTRANS {c[0]} {c[1]} {c[2]}\n"
+                  f"ROTAT 0 0 0\nSCALE {2 * r} {2 * r} {2 * r}\n"
+                  for i, (c, r) in enumerate(zip(centres, radii, strict=True)))
+    sc = build_scene(parse_scene(box_scene(res=(4, 4), extra_objects=obj)))
+    o = jnp.asarray(np.tile([0.0, 5.0, 9.0], (512, 1)), jnp.float32)
+    d = rng.normal(size=(512, 3)) * [0.3, 0.3, 1.0] - [0, 0, 1]
+    d = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), jnp.float32)
+
+    def hits():
+        return jax.jit(jax.vmap(lambda a, b: nearest_hit(sc, a, b)))(o, d)
+
+    unrolled = hits()
+    monkeypatch.setattr(shapes, "_UNROLL", 8)
+    vmapped = hits()
+    for a, b in zip(unrolled, vmapped, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    sph = np.asarray(unrolled.kind) == 1
+    assert 50 < sph.sum() < 512  # most rays meet a sphere, some the box
+    first = int(np.asarray(sc.spheres.material).shape[0]) - 70  # spheres of box_scene come first
+    i = np.asarray(unrolled.prim)[sph] - first
+    p = np.asarray(o)[sph] + np.asarray(unrolled.t)[sph, None] * np.asarray(d)[sph]
+    np.testing.assert_allclose(np.linalg.norm(p - centres[i], axis=1), radii[i], rtol=2e-4, atol=2e-5)
