@@ -47,8 +47,9 @@ def _peak_bytes() -> int | None:
 def lane_bytes(scene) -> int:
     """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``)."""
     f = 4 if scene.camera.eye.dtype == np.float32 else 8
-    # sid, bounce (int32); o, d, beta, L (3 floats each); pdf_prev, eta2; delta_prev (bool)
-    n = 4 + 4 + 12 * f + 2 * f + 1
+    # sid, bounce (int32), key (uint32); o, d, beta, L (3 floats each); pdf_prev, eta2;
+    # delta_prev (bool)
+    n = 4 + 4 + 4 + 12 * f + 2 * f + 1
     if scene.features.media:
         n += 4 + 3 * f  # medium id, last scattering vertex
     return n

@@ -31,7 +31,7 @@ VARIANTS = ("regen", "mask", "compact", "sort")
 # moves live lanes to the front each iteration (the seed's stream compaction; with fixed
 # shapes it only reorders). sort: as regen, plus lanes sorted by ray-direction octant each
 # iteration (coherence). All four give the same image bit for bit (keys follow samples).
-_LANE_FIELDS = ("sid", "o", "d", "beta", "L", "bounce", "pdf_prev", "delta_prev", "eta2", "medium",
+_LANE_FIELDS = ("sid", "key", "o", "d", "beta", "L", "bounce", "pdf_prev", "delta_prev", "eta2", "medium",
                 "v_prev")
 
 # Random-number purposes (the last word of the key).
@@ -60,6 +60,8 @@ class PoolState(NamedTuple):
 
     next_id: jax.Array  # () next sample id of the pass to hand out
     sid: jax.Array  # (P,) sample id in the pass, -1 when the lane is free
+    key: jax.Array  # (P,) uint32 hash of (seed, cell, sample index): a bounce's key is one mix
+    # away (rng "hash"; unused, zero, with "threefry")
     o: jax.Array  # (P,3) ray origin
     d: jax.Array  # (P,3) unit ray direction
     beta: jax.Array  # (P,3) path throughput
@@ -116,7 +118,13 @@ def lane_hash(seed, cell, s, bounce, rng: str = "hash"):
     """Per-(sample, bounce) key; every random number of that vertex derives from it."""
     if rng == "threefry":
         return sampling.threefry_chain(seed, cell, s, bounce)
-    return sampling.hash_u32(seed, cell, s, bounce)
+    return bounce_hash(sampling.hash_u32(seed, cell, s), bounce)
+
+
+def bounce_hash(sample_key, bounce):
+    """``lane_hash`` from the sample's key ``hash_u32(seed, cell, s)``, which the pool keeps per
+    lane: the hash is a chain, so this is the same value for one mix instead of four."""
+    return sampling.mix32(sample_key ^ jnp.asarray(bounce).astype(jnp.uint32))
 
 
 def draw(base, purpose: int, n: int, rng: str = "hash"):
@@ -130,17 +138,26 @@ def draw(base, purpose: int, n: int, rng: str = "hash"):
 def camera_uniforms(seed, cell, s, rng: str = "hash"):
     """(in-cell jitter (2,), lens uniforms (2,)) of a sample, from one key of its bounce 0.
     The resolve recomputes them (film positions) instead of storing them per sample."""
-    base = lane_hash(seed, cell, s, 0, rng)
+    return _camera_draws(lane_hash(seed, cell, s, 0, rng), rng)
+
+
+def _camera_draws(base, rng: str):
     return draw(base, P_JITTER, 2, rng), draw(base, P_LENS, 2, rng)
 
 
 def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
-    """Camera ray of one pass sample."""
+    """Camera ray of one pass sample and the sample's key (see ``PoolState.key``)."""
     cell, s = _keys(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
-    jit, u_lens = camera_uniforms(seed, cell, s, cfg.rng)
+    if cfg.rng == "hash":
+        key = sampling.hash_u32(seed, cell, s)
+        jit, u_lens = _camera_draws(bounce_hash(key, 0), cfg.rng)
+    else:
+        key = jnp.zeros((), jnp.uint32)
+        jit, u_lens = camera_uniforms(seed, cell, s, cfg.rng)
     x, y = film_point(cfg.layout, cell, jit.astype(dt))
-    return generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
+    o, d = generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
+    return o, d, key
 
 
 def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
@@ -165,7 +182,9 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     hit_fn = jax.vmap(lambda o, d: nearest_hit(scene, o, d))
     surf_fn = jax.vmap(lambda h, o, d: surface_point(scene, h, o, d))
 
-    def lane_keys(sid, bounce):
+    def lane_keys(sid, key, bounce):
+        if cfg.rng == "hash":
+            return bounce_hash(key, bounce)
         cell, s = _keys(cfg, jnp.maximum(sid, 0), pass_index)
         return lane_hash(seed, cell, s, bounce, cfg.rng)
 
@@ -181,9 +200,10 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         give = want & (new_id < n_total)
         next_id = jnp.minimum(st.next_id + jnp.sum(want, dtype=jnp.int32), n_total)
         with jax.named_scope("camera"):
-            co, cd = cam_fn(jnp.where(give, new_id, 0))
+            co, cd, ckey = cam_fn(jnp.where(give, new_id, 0))
         g3 = give[:, None]
         sid = jnp.where(give, new_id, st.sid)
+        key = jnp.where(give, ckey, st.key)
         o = jnp.where(g3, co, st.o)
         d = jnp.where(g3, cd, st.d)
         beta = jnp.where(g3, 1.0, st.beta)
@@ -208,7 +228,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         mid = sp.material
         front = dot(wo, sp.n) > 0
         with jax.named_scope("rng"):
-            base = lane_keys(sid, bounce)
+            base = lane_keys(sid, key, bounce)
 
         def rand(purpose, n):
             with jax.named_scope("rng"):
@@ -345,7 +365,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], L, 0.0), mode="drop")
         sid = jnp.where(term, -1, sid)
         segments = st.segments + jnp.sum(active, dtype=jnp.int32)
-        return PoolState(next_id, sid, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
+        return PoolState(next_id, sid, key, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
                          nonfinite, segments, medium if med else None, v_prev if med else None)
 
     def cond(st: PoolState):
@@ -353,7 +373,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
     z3 = jnp.zeros((P, 3), dt)
     init = PoolState(
-        next_id=jnp.zeros((), jnp.int32), sid=jnp.full((P,), -1, jnp.int32), o=z3, d=z3, beta=z3, L=z3,
+        next_id=jnp.zeros((), jnp.int32), sid=jnp.full((P,), -1, jnp.int32),
+        key=jnp.zeros((P,), jnp.uint32), o=z3, d=z3, beta=z3, L=z3,
         bounce=jnp.zeros((P,), jnp.int32), pdf_prev=jnp.zeros((P,), dt),
         delta_prev=jnp.ones((P,), bool), eta2=jnp.ones((P,), dt),
         buffer=jnp.zeros((0 if scan else n_buf, 3), dt),

@@ -92,7 +92,7 @@ def test_bench_json_report(capsys):
     assert r["spp"] == 2 and r["nee"] is True and r["samples_per_second"] > 0
     assert 3.0 <= r["segments_per_sample"] <= 8.0  # the seed scene at depth 8
     bw = r["bandwidth"]
-    assert bw["lane_bytes"] == 65
+    assert bw["lane_bytes"] == 69
     assert 0 < bw["fraction_of_copy_bandwidth"] < 1
     assert out["copy_bytes_per_second"] > 1e8
     assert "mitsuba" not in out
