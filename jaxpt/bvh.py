@@ -43,6 +43,7 @@ that a ray grazes.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -244,8 +245,9 @@ def _start(nodes: BVHNodes, o, d, tmax, tmin):
     return ray, tmin, st
 
 
-def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav) -> _Trav:
-    """One traversal step of one ray at ``st.node`` (a node whose box the ray hits)."""
+def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav, any_hit: bool = False) -> _Trav:
+    """One traversal step of one ray at ``st.node`` (a node whose box the ray hits).
+    ``any_hit`` (static): the first hit in (tmin, tmax) ends the traversal (shadow rays)."""
     node, sp, stack, t_best = st.node, st.sp, st.stack, st.t
     lanes = jnp.arange(MAX_LEAF, dtype=jnp.int32)
     off, cnt = nodes.link[node, 0], nodes.link[node, 1]
@@ -282,6 +284,8 @@ def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav) -> _Trav
     top = stack[jnp.maximum(sp - 1, 0)]
     stack = lax.dynamic_update_index_in_dim(stack, jnp.where(push, far, stack[sp]), sp, 0)
     new_node = jnp.where(go, near, jnp.where(sp > 0, top, -1))
+    if any_hit:
+        new_node = jnp.where(better, -1, new_node)
     sp = jnp.where(push, sp + 1, jnp.where(go, sp, jnp.maximum(sp - 1, 0)))
     return _Trav(new_node, sp, stack, t_new, prim, b1, b2)
 
@@ -290,9 +294,9 @@ def _finish(st: _Trav):
     return jnp.where(st.prim >= 0, st.t, jnp.inf), st.prim, st.b1, st.b2
 
 
-def _nearest_one(nodes, tris, o, d, tmax, tmin):
+def _nearest_one(nodes, tris, o, d, tmax, tmin, any_hit=False):
     ray, tmin, st = _start(nodes, o, d, tmax, tmin)
-    st = lax.while_loop(lambda s: s.node >= 0, lambda s: _step(nodes, tris, ray, tmin, s), st)
+    st = lax.while_loop(lambda s: s.node >= 0, lambda s: _step(nodes, tris, ray, tmin, s, any_hit), st)
     return _finish(st)
 
 
@@ -302,7 +306,7 @@ _MAX_STAGES = 4  # at most this many shrinks: each stage is one more loop body t
 _SHRINK = 4  # each stage's pool is this many times smaller than the last
 
 
-def _nearest_batched(nodes, tris, o, d, tmax, tmin):
+def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
     """Nearest hits of a batch of rays (o, d (P, 3); tmax, tmin (P,)): the rays of
     ``_nearest_one`` stepped together, with the lanes still traversing compacted into a
     pool ``_SHRINK`` times smaller whenever they fit (P, P/4, ... down to _MIN_POOL lanes,
@@ -312,7 +316,7 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin):
     the CPU but compiled twice as many loop bodies: 16-21 s against 12 s per mesh scene.)"""
     P = o.shape[0]
     ray, tmin, st = jax.vmap(lambda o_, d_, x_, m_: _start(nodes, o_, d_, x_, m_))(o, d, tmax, tmin)
-    step = jax.vmap(lambda r, m, s: _step(nodes, tris, r, m, s))
+    step = jax.vmap(lambda r, m, s: _step(nodes, tris, r, m, s, any_hit))
     lane = jnp.arange(P, dtype=jnp.int32)
     out = _finish(st)
 
@@ -344,57 +348,69 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin):
     return out
 
 
-@jax.custom_batching.custom_vmap
-def _nearest(nodes, tris, o, d, tmax, tmin):
-    return _nearest_one(nodes, tris, o, d, tmax, tmin)
+def _make_nearest(any_hit: bool):
+    """The traversal entry point for one (static) ``any_hit``: a ``custom_vmap`` (lane
+    compaction) inside a ``custom_jvp`` (the hit triangle replayed)."""
+
+    @jax.custom_batching.custom_vmap
+    def nearest(nodes, tris, o, d, tmax, tmin):
+        return _nearest_one(nodes, tris, o, d, tmax, tmin, any_hit)
+
+    @nearest.def_vmap
+    def nearest_vmap(axis_size, in_batched, nodes, tris, o, d, tmax, tmin):
+        nb, tb, ob, db, xb, mb = in_batched
+        # A batch of BVHs, or a small batch (compaction would only add compile time): plain vmap.
+        if any(jax.tree.leaves(nb)) or any(jax.tree.leaves(tb)) or axis_size < _COMPACT_FROM:
+            axes = [jax.tree.map(lambda b: 0 if b else None, f) for f in in_batched]
+            one = partial(_nearest_one, any_hit=any_hit)
+            return jax.vmap(one, in_axes=tuple(axes))(nodes, tris, o, d, tmax, tmin), (True,) * 4
+
+        def full(x, b):
+            return x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+
+        out = _nearest_batched(nodes, tris, full(o, ob), full(d, db), full(tmax, xb), full(tmin, mb),
+                               any_hit)
+        return out, (True,) * 4
+
+    @jax.custom_jvp
+    def nearest_diff(nodes, tris, o, d, tmax, tmin):
+        return nearest(nodes, tris, o, d, tmax, tmin)
+
+    @nearest_diff.defjvp
+    def nearest_jvp(primals, tangents):
+        """Derivatives of the hit (t, b1, b2) from the one triangle that was hit: the
+        watertight test replayed on it, differentiated (the traversal itself is piecewise
+        constant).  The traversal loop is never differentiated, so this also serves reverse
+        mode, and ``custom_vmap`` never sees a JVP tracer."""
+        nodes, tris, o, d, tmax, tmin = primals
+        out = nearest(nodes, tris, o, d, tmax, tmin)
+        t, prim, b1, b2 = out
+        i = jnp.maximum(prim, 0)
+
+        def replay(tris, o, d, tmin):
+            corners = tuple(tuple(c[i] for c in corner) for corner in _components(tris))
+            _, th, hb1, hb2 = _watertight(_prepare_ray(o, d), corners, tmin, jnp.float32(jnp.inf))
+            return th, hb1, hb2
+
+        tan = (tangents[1], tangents[2], tangents[3], tangents[5])
+        _, (dt, db1, db2) = jax.jvp(replay, (tris, o, d, tmin), tan)
+        hit = prim >= 0
+        zero = jnp.zeros_like(dt)
+        return out, (jnp.where(hit, dt, zero), np.zeros(prim.shape, jax.dtypes.float0),
+                     jnp.where(hit, db1, zero), jnp.where(hit, db2, zero))
+
+    return nearest_diff
 
 
-@_nearest.def_vmap
-def _nearest_vmap(axis_size, in_batched, nodes, tris, o, d, tmax, tmin):
-    nb, tb, ob, db, xb, mb = in_batched
-    # A batch of BVHs, or a small batch (compaction would only add compile time): plain vmap.
-    if any(jax.tree.leaves(nb)) or any(jax.tree.leaves(tb)) or axis_size < _COMPACT_FROM:
-        axes = [jax.tree.map(lambda b: 0 if b else None, f) for f in in_batched]
-        return jax.vmap(_nearest_one, in_axes=tuple(axes))(nodes, tris, o, d, tmax, tmin), (True,) * 4
-
-    def full(x, b):
-        return x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
-
-    out = _nearest_batched(nodes, tris, full(o, ob), full(d, db), full(tmax, xb), full(tmin, mb))
-    return out, (True,) * 4
+_NEAREST = {flag: _make_nearest(flag) for flag in (False, True)}
 
 
-@jax.custom_jvp
-def _nearest_diff(nodes, tris, o, d, tmax, tmin):
-    return _nearest(nodes, tris, o, d, tmax, tmin)
-
-
-@_nearest_diff.defjvp
-def _nearest_jvp(primals, tangents):
-    """Derivatives of the hit (t, b1, b2) from the one triangle that was hit: the watertight
-    test replayed on it, differentiated (the traversal itself is piecewise constant).  The
-    traversal loop is never differentiated, so this also serves reverse mode, and
-    ``custom_vmap`` never sees a JVP tracer."""
-    nodes, tris, o, d, tmax, tmin = primals
-    out = _nearest(nodes, tris, o, d, tmax, tmin)
-    t, prim, b1, b2 = out
-    i = jnp.maximum(prim, 0)
-
-    def replay(tris, o, d, tmin):
-        corners = tuple(tuple(c[i] for c in corner) for corner in _components(tris))
-        _, th, hb1, hb2 = _watertight(_prepare_ray(o, d), corners, tmin, jnp.float32(jnp.inf))
-        return th, hb1, hb2
-
-    tan = (tangents[1], tangents[2], tangents[3], tangents[5])
-    _, (dt, db1, db2) = jax.jvp(replay, (tris, o, d, tmin), tan)
-    hit = prim >= 0
-    zero = jnp.zeros_like(dt)
-    return out, (jnp.where(hit, dt, zero), np.zeros(prim.shape, jax.dtypes.float0),
-                 jnp.where(hit, db1, zero), jnp.where(hit, db2, zero))
-
-
-def intersect_triangles_bvh(nodes: BVHNodes, tris: Triangles, o, d, tmax=jnp.inf, tmin=0.0):
+def intersect_triangles_bvh(nodes: BVHNodes, tris: Triangles, o, d, tmax=jnp.inf, tmin=0.0,
+                            any_hit: bool = False):
     """Nearest hit of ONE ray ``o + t d`` (o, d: (3,)) with t in (tmin, tmax).
+
+    ``any_hit`` (static): return the first hit found in (tmin, tmax) instead of the nearest,
+    ending the traversal there (occlusion queries: shadow rays).
 
     Returns ``(t, prim, b1, b2)``: float32 t (inf on a miss), int32 ``prim`` = index into
     the REORDERED triangles ``tris`` (-1 on a miss; map with ``prim_order``), float32
@@ -404,8 +420,8 @@ def intersect_triangles_bvh(nodes: BVHNodes, tris: Triangles, o, d, tmax=jnp.inf
     ``_nearest_batched`` (lane compaction), with the same results per ray.
     """
     f32 = jnp.float32
-    return _nearest_diff(nodes, tris, jnp.asarray(o, f32), jnp.asarray(d, f32), jnp.asarray(tmax, f32),
-                         jnp.asarray(tmin, f32))
+    return _NEAREST[bool(any_hit)](nodes, tris, jnp.asarray(o, f32), jnp.asarray(d, f32),
+                                   jnp.asarray(tmax, f32), jnp.asarray(tmin, f32))
 
 
 def intersect_triangles_brute(tris: Triangles, o, d, tmax=jnp.inf, tmin=0.0):

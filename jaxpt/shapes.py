@@ -112,12 +112,14 @@ def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
     return jax.vmap(lambda m: _ray_prim(m, kind, o3, d3, tmin))(shapes.to_object)
 
 
-def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None) -> Hit:
+def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool = False) -> Hit:
     """Nearest hit of one world ray over every primitive kind the scene has.
 
     ``mesh_tmax``: mesh hits at ``t >= mesh_tmax`` are not looked for (the BVH skips boxes
     beyond it) and the mesh counts as missed there; shadow rays pass the distance beyond which
-    any hit counts as the light anyway, so visibility is unchanged."""
+    any hit counts as the light anyway, so visibility is unchanged. ``mesh_any_hit`` (static):
+    the BVH stops at the first triangle it finds before ``mesh_tmax`` instead of the nearest
+    (an occlusion query: which occluder blocks a shadow ray does not matter)."""
     ts, kinds, prims = [], [], []
     for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
         if shapes is None:
@@ -138,7 +140,8 @@ def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None) -> Hit:
             m = scene.meshes
             tmax = jnp.inf if mesh_tmax is None else jnp.asarray(mesh_tmax, jnp.float32)
             tm, pm, b1, b2 = intersect_triangles_bvh(m.nodes, m.tris, o.astype(jnp.float32),
-                                                     d.astype(jnp.float32), tmax=tmax, tmin=tmin)
+                                                     d.astype(jnp.float32), tmax=tmax, tmin=tmin,
+                                                     any_hit=mesh_any_hit)
         ts.append(tm.astype(d.dtype)[None])
         kinds.append(jnp.full((1,), KIND_MESH, jnp.int32))
         prims.append(pm[None])

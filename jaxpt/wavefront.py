@@ -294,9 +294,10 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
                     visible = jnp.any(tr > 0, axis=-1)
             else:
                 far = ls.dist * (1 - 1e-4)  # a hit this far or farther counts as the light
-                # (mesh_tmax: the BVH need not look beyond it; unused without meshes)
-                sh = _scoped("shadow", jax.vmap(lambda o_, d_, f_: nearest_hit(scene, o_, d_, mesh_tmax=f_)))(
-                    so, ls.wi, far)
+                # (mesh_tmax: the BVH need not look beyond it, and any triangle before it
+                # blocks the light, so the first one found will do; unused without meshes)
+                sh = _scoped("shadow", jax.vmap(lambda o_, d_, f_: nearest_hit(
+                    scene, o_, d_, mesh_tmax=f_, mesh_any_hit=True)))(so, ls.wi, far)
                 visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
                 tr = 1.0
             ok = going & ls.valid & visible & cont

@@ -342,3 +342,30 @@ def test_hit_derivatives():
     assert np.all(np.asarray(dt)[~np.isfinite(t)] == 0)
     g = jax.grad(lambda x: jnp.sum(jnp.where(jnp.isfinite(t_of(x)), t_of(x), 0.0)))(o)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("compact", [False, True])
+def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypatch, compact):
+    """Occlusion queries (``any_hit``, shadow rays): a hit is reported for exactly the rays
+    whose nearest hit lies before tmax, never nearer than the nearest, and on a triangle the
+    ray really crosses there (the brute-force test on that one triangle agrees)."""
+    from jaxpt import bvh as B
+
+    if compact:
+        monkeypatch.setattr(B, "_COMPACT_FROM", 2)
+    tv, o, d = _sphere_rays(3000)
+    nodes, tris = device_bvh(build_bvh(tv), tv)
+    tmax = jnp.asarray(np.random.default_rng(2).uniform(0.5, 6, len(o)), jnp.float32)
+    near = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, 0)))(nodes, tris, o, d, tmax)
+    anyh = jax.jit(jax.vmap(lambda n_, t_, a, b, x: intersect_triangles_bvh(n_, t_, a, b, x, any_hit=True),
+                            in_axes=(None, None, 0, 0, 0)))(nodes, tris, o, d, tmax)
+    t_n, p_n = np.asarray(near[0]), np.asarray(near[1])
+    t_a, p_a = np.asarray(anyh[0]), np.asarray(anyh[1])
+    assert np.array_equal(p_n >= 0, p_a >= 0)
+    assert 0.2 < np.mean(p_n >= 0) < 0.95  # both outcomes occur
+    hit = p_a >= 0
+    assert np.all(t_a[hit] >= t_n[hit]) and np.all(t_a[hit] < np.asarray(tmax)[hit])
+    assert np.any(p_a[hit] != p_n[hit])  # it stopped before the nearest on some rays (~0.6%)
+    one = jax.vmap(lambda i, a, b: intersect_triangles_brute(
+        jax.tree.map(lambda x: x[i][None], tris), a, b)[0])(jnp.asarray(p_a[hit]), o[hit], d[hit])
+    np.testing.assert_allclose(np.asarray(one), t_a[hit], rtol=1e-6)
