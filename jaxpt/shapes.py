@@ -172,27 +172,44 @@ class SurfacePoint(NamedTuple):
     ns: jax.Array
 
 
-def _surface_of_kind(shapes, kind, prim, o, d, t):
-    # (3,)-vector form: written on components with per-entry gathers it measured 1.5-2x
-    # slower on the CPU (many small gathers instead of three block gathers).
-    m_obj = shapes.to_object[prim]
-    m_world = shapes.to_world[prim]
+def _surface_of_prims(kinds, shapes_list, hit: Hit, o, d):
+    """Surface point on the cube or sphere ``hit`` names: the primitives of both kinds are
+    one table here (concatenated per trace, a few dozen rows), so each lane gathers its
+    transforms once and maps the hit point once; only the kind's projection onto its surface
+    differs (both are computed and selected: a few multiply-adds)."""
+    def cat(field):
+        xs = [getattr(sh, field) for sh in shapes_list]
+        return xs[0] if len(xs) == 1 else jnp.concatenate(xs)
+
+    g = jnp.clip(hit.prim, 0, shapes_list[0].material.shape[0] - 1)
+    if len(kinds) == 2:  # cubes first, then spheres
+        n0, n1 = (sh.material.shape[0] for sh in shapes_list)
+        g = jnp.where(hit.kind == kinds[1], n0 + jnp.clip(hit.prim, 0, n1 - 1), g)
+    t = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
+    m_obj = cat("to_object")[g]
+    m_world = cat("to_world")[g]
     po = apply_affine(m_obj, o) + t * apply_linear(m_obj, d)
-    if kind == KIND_SPHERE:
-        # Re-project onto the surface: the object-space point is then exact to a few ulps.
-        po = po * (0.5 / jnp.maximum(jnp.sqrt(dot(po, po)), 1e-30))
-        n_obj = po
-    else:
-        ax = jnp.argmax(jnp.abs(po)).astype(jnp.int32)
-        onehot = jnp.arange(3, dtype=jnp.int32) == ax
-        po = jnp.where(onehot, jnp.where(po[ax] >= 0, 0.5, -0.5), jnp.clip(po, -0.5, 0.5))
-        n_obj = jnp.where(onehot, jnp.sign(po), 0.0)
+    cands = []
+    for kind in kinds:
+        if kind == KIND_SPHERE:
+            # Re-project onto the surface: the object-space point is then exact to a few ulps.
+            ps = po * (0.5 / jnp.maximum(jnp.sqrt(dot(po, po)), 1e-30))
+            cands.append((ps, ps))
+        else:
+            ax = jnp.argmax(jnp.abs(po)).astype(jnp.int32)
+            onehot = jnp.arange(3, dtype=jnp.int32) == ax
+            pc = jnp.where(onehot, jnp.where(po[ax] >= 0, 0.5, -0.5), jnp.clip(po, -0.5, 0.5))
+            cands.append((pc, jnp.where(onehot, jnp.sign(pc), 0.0)))
+    po, n_obj = cands[0]
+    if len(kinds) == 2:
+        is1 = hit.kind == kinds[1]
+        po, n_obj = jnp.where(is1, cands[1][0], po), jnp.where(is1, cands[1][1], n_obj)
     p = apply_affine(m_world, po)
-    n = normalize(matvec(shapes.normal_mat[prim], n_obj))
+    n = normalize(matvec(cat("normal_mat")[g], n_obj))
     # Forward error bound of the affine map (pbrt-v4 Transform::ApplyPoint error).
     eps = jnp.asarray(jnp.finfo(p.dtype).eps, p.dtype) * _GAMMA_SCALE
     err = eps * (matvec(jnp.abs(m_world), jnp.abs(po)) + jnp.abs(m_world[:, 3]))
-    return SurfacePoint(p=p, n=n, err=err, material=shapes.material[prim], ns=n)
+    return SurfacePoint(p=p, n=n, err=err, material=cat("material")[g], ns=n)
 
 
 @jax.named_scope("shape_mesh")
@@ -217,13 +234,12 @@ def _surface_of_mesh(meshes, hit: Hit, dt):
 
 def surface_point(scene, hit: Hit, o, d) -> SurfacePoint:
     """Surface data at a hit (garbage but finite for a miss; callers mask)."""
+    present = [(k, sh) for k, sh in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres))
+               if sh is not None]
     outs = []
-    for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
-        if shapes is None:
-            continue
-        prim = jnp.clip(hit.prim, 0, shapes.material.shape[0] - 1)
-        t = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
-        outs.append((kind, _surface_of_kind(shapes, kind, prim, o, d, t)))
+    if present:
+        kinds, shapes_list = zip(*present, strict=True)
+        outs.append((kinds[0], _surface_of_prims(kinds, shapes_list, hit, o, d)))
     if scene.meshes is not None:
         outs.append((KIND_MESH, _surface_of_mesh(scene.meshes, hit, d.dtype)))
     sp = outs[0][1]
