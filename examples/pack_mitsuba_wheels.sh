@@ -4,7 +4,8 @@
 #
 #   bash examples/pack_mitsuba_wheels.sh        # then carry ".whl" (and ".refs") in the device call
 #
-# The mitsuba wheel (62 MB) holds every variant; only cuda_ad_rgb, llvm_ad_rgb and scalar_rgb and
+# The mitsuba wheel (62 MB) holds every variant; only cuda_ad_rgb, llvm_ad_rgb and scalar_rgb (with
+# the mitsuba_alias and mitsuba_ext modules every variant imports; session 2 dropped them) and
 # the plugins the translated scenes use are kept, re-packed as one .tar.xz (29 MB) that
 # examples/gpu_session.sh unpacks into /tmp/site.
 set -eu
@@ -19,7 +20,7 @@ dl "$tmp" drjit==1.5.0
 mkdir -p .whl "$tmp/site"
 (cd "$tmp/site" && for w in "$tmp"/mitsuba-*.whl "$tmp"/drjit-*.whl; do unzip -q -o "$w"; done)
 m="$tmp/site/mitsuba"
-ls "$m"/*.cpython-312-*.so | grep -v -E '/(cuda_ad_rgb|llvm_ad_rgb|scalar_rgb)\.' | xargs rm -f
+ls "$m"/*.cpython-312-*.so | grep -v -E '/(cuda_ad_rgb|llvm_ad_rgb|scalar_rgb|mitsuba_alias|mitsuba_ext)\.' | xargs rm -f
 (cd "$m/plugins" && rm -f ellipsoids*.so volpathmis.so bsplinecurve.so sdfgrid.so sunsky.so \
     timed_sunsky.so ptracer.so cylinder.so principled*.so linearcurve.so blendbsdf_polarized.so \
     hair.so measured*.so pplastic.so polarizer.so retarder.so stokes.so)
