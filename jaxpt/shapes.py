@@ -46,13 +46,12 @@ def _xyz(v):
 
 
 def _affine3(m, p):
-    """(3,4) affine (an array or nested lists of entries) times a point given as components
-    (a tuple of 3 arrays)."""
-    return tuple(m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3] for i in range(3))
+    """(3,4) affine times a point given as components (a tuple of 3 arrays)."""
+    return tuple(m[i, 0] * p[0] + m[i, 1] * p[1] + m[i, 2] * p[2] + m[i, 3] for i in range(3))
 
 
 def _linear3(m, v):
-    return tuple(m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2] for i in range(3))
+    return tuple(m[i, 0] * v[0] + m[i, 1] * v[1] + m[i, 2] * v[2] for i in range(3))
 
 
 def _dot3(a, b):

@@ -138,10 +138,7 @@ def draw(base, purpose: int, n: int, rng: str = "hash"):
 def camera_uniforms(seed, cell, s, rng: str = "hash"):
     """(in-cell jitter (2,), lens uniforms (2,)) of a sample, from one key of its bounce 0.
     The resolve recomputes them (film positions) instead of storing them per sample."""
-    return _camera_draws(lane_hash(seed, cell, s, 0, rng), rng)
-
-
-def _camera_draws(base, rng: str):
+    base = lane_hash(seed, cell, s, 0, rng)
     return draw(base, P_JITTER, 2, rng), draw(base, P_LENS, 2, rng)
 
 
@@ -149,12 +146,9 @@ def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     """Camera ray of one pass sample and the sample's key (see ``PoolState.key``)."""
     cell, s = _keys(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
-    if cfg.rng == "hash":
-        key = sampling.hash_u32(seed, cell, s)
-        jit, u_lens = _camera_draws(bounce_hash(key, 0), cfg.rng)
-    else:
-        key = jnp.zeros((), jnp.uint32)
-        jit, u_lens = camera_uniforms(seed, cell, s, cfg.rng)
+    jit, u_lens = camera_uniforms(seed, cell, s, cfg.rng)
+    # (the same hash chain as inside camera_uniforms: XLA computes it once)
+    key = sampling.hash_u32(seed, cell, s) if cfg.rng == "hash" else jnp.zeros((), jnp.uint32)
     x, y = film_point(cfg.layout, cell, jit.astype(dt))
     o, d = generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
     return o, d, key
