@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # The GPU measurements of docs/PERF.md and docs/CONVERGENCE.md in one device call.
 #
-#   bash examples/gpu_session.sh PART OUTDIR        (PART: 1, 2, 3 or all)
+#   bash examples/gpu_session.sh PARTS OUTDIR       (PARTS: a comma list of 1, 2, 3, 4, or all)
 #
 # PART 1: correctness across pool sizes, jaxpt against Mitsuba 3 cuda_ad_rgb in one process
 #         (samples/s and seconds to relMSE 1e-2), the four pool variants with NEE on and off,
 #         a pool sweep and a 1024 spp render.
 # PART 2: the mesh series, the focus-derivative cost and the medium against SCATTER 0.
 # PART 3: the convergence study of the seed scene: jaxpt's variants, NEE off, and Mitsuba.
+# PART 4: the pool variants with NEE off alone, and the mesh series' ends (80 and 1.31 M triangles).
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
 # .whl (see docs/PERF.md, "How the GPU figures are made").
@@ -23,14 +24,14 @@ if [ -d .whl ]; then
 fi
 export PYTHONPATH=/tmp/site:.
 ref=.refs/sampleScene.ref.npy
-log=$out/log$part.txt
+log=$out/log${part//,/_}.txt
 run() { echo "### $*" | tee -a "$log"; local t0=$SECONDS; "$@" 2>>"$log"; echo "### rc=$? ${SECONDS}-${t0}s" >>"$log"; }
 
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv >>"$log" 2>&1
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >>"$log" 2>&1
 
 # PART all: everything, in priority order, each step under its own time limit (one call).
-want() { [ "$part" = all ] || [ "$part" = "$1" ]; }
+want() { [ "$part" = all ] || [[ ",$part," == *",$1,"* ]]; }
 if want 1; then
     run timeout 90 python3 examples/gpu_check.py $ref >>"$log"
     run timeout 120 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
@@ -55,5 +56,11 @@ fi
 if want 3; then
     run timeout 150 python3 examples/convergence_study.py scenes/cornell.txt --reference $ref \
         --resolution 800x800 --spp 1,2,4,8,16,32,64,128,256,512 --json "$out/convergence_gpu.json" >>"$log"
+fi
+if want 4; then
+    run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
+        --variants regen,mask,compact,sort --nee off --json >"$out/bench_variants_neeoff.json"
+    run timeout 200 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,8 \
+        --repeat 2 >>"$log"
 fi
 exit 0

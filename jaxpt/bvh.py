@@ -8,7 +8,7 @@ compaction (``_nearest_batched``), and a ``custom_jvp`` rule that differentiates
 hit triangle's test, never the loop.  Traversal (pbrt-v4 order): the root box is tested
 before the loop; a step at an interior node tests both children's boxes (stored together
 in the parent's row), goes to the nearer one hit and pushes the other if it is hit too, so
-missed boxes never cost a step; a leaf step tests its up to MAX_LEAF triangles.
+missed boxes never cost a step; a leaf step tests its one triangle, stored in the leaf node.
 
 Triangle test: Woop, Benthin & Wald, "Watertight Ray/Triangle Intersection", JCGT 2(1)
 2013, without backface culling.  Per ray: ``kz`` = axis of largest ``|d|``, ``kx, ky`` the
@@ -54,7 +54,7 @@ from jax import lax
 from .scene import pytree_dataclass, static_field
 
 STACK_SIZE = 64
-MAX_LEAF = 4
+MAX_LEAF = 1  # triangles per leaf of the device layout (stored in the leaf node)
 _EPS32 = float(np.finfo(np.float32).eps) / 2.0
 _GAMMA3 = 3 * _EPS32 / (1 - 3 * _EPS32)
 _BOX_PAD = float(np.float32(1 + 2 * _GAMMA3))
@@ -63,22 +63,20 @@ _BOX_PAD = float(np.float32(1 + 2 * _GAMMA3))
 @pytree_dataclass
 class BVHNodes:
     """Device BVH: pbrt-v4's depth-first ``LinearBVHNode`` order (see ``jaxpt.bvh_build``),
-    stored so that one traversal step reads one row of each array.
+    with one triangle per leaf and the leaf's triangle stored in the node itself, so that one
+    traversal step reads one 64-byte row (one cache line), whatever the node.
 
-    child_box (N, 12) float32: for an interior node, the boxes of its two children
-    ``[lo(c0), hi(c0), lo(c1), hi(c1)]`` (c0 = i + 1, c1 = offset); zeros for a leaf.
-    link (N, 2) int32: ``[offset, count]`` (count 0 for interior nodes; a leaf holds the
-    reordered triangles offset .. offset + count - 1).
+    rows (N, 16) float32: columns 0-11 hold, for an interior node, the boxes of its two
+    children ``[lo(c0), hi(c0), lo(c1), hi(c1)]`` (c0 = i + 1, c1 = link), for a leaf its
+    triangle ``[v0, v1, v2]`` and three zeros; column 12 holds the int32 bits of ``link``:
+    an interior node's second child (always > 0), or ``-1 - j`` for a leaf holding
+    reordered triangle j; columns 13-15 are padding.
     root_box (6,) float32: ``[lo, hi]`` of node 0.
-    tri_rows (F + MAX_LEAF - 1, 9) float32: the reordered triangles as ``[v0, v1, v2]`` rows,
-    padded by repeating the last one so a leaf's MAX_LEAF rows are one contiguous slice.
     stack_size: static traversal stack length (tree depth + 1), part of the compiled program.
     """
 
-    child_box: jax.Array
-    link: jax.Array
+    rows: jax.Array
     root_box: jax.Array
-    tri_rows: jax.Array
     stack_size: int = static_field()
 
 
@@ -91,8 +89,9 @@ class Triangles(NamedTuple):
 
 
 def device_bvh(bvh, tri_vertices) -> tuple[BVHNodes, Triangles]:
-    """(BVHNodes, Triangles) on the device from a host ``bvh_build.BVH`` and the ORIGINAL
-    (F, 3, 3) triangles (they are reordered here with ``bvh.prim_order``)."""
+    """(BVHNodes, Triangles) on the device from a host ``bvh_build.BVH`` with one triangle
+    per leaf (``build_bvh(..., max_leaf=1)``, the default) and the ORIGINAL (F, 3, 3)
+    triangles (they are reordered here with ``bvh.prim_order``)."""
     if bvh.max_leaf_size > MAX_LEAF:
         raise ValueError(f"BVH leaves hold up to {bvh.max_leaf_size} triangles; traversal handles {MAX_LEAF}")
     if bvh.max_depth >= STACK_SIZE:
@@ -104,17 +103,16 @@ def device_bvh(bvh, tri_vertices) -> tuple[BVHNodes, Triangles]:
     cnt = np.asarray(bvh.count, np.int32)
     n = len(off)
     inner = np.flatnonzero(cnt == 0)
-    child_box = np.zeros((n, 12), np.float32)
+    leaf = np.flatnonzero(cnt > 0)
+    rows = np.zeros((n, 16), np.float32)
     for k, child in enumerate((inner + 1, off[inner])):
-        child_box[inner, 6 * k:6 * k + 3] = bmin[child]
-        child_box[inner, 6 * k + 3:6 * k + 6] = bmax[child]
-    rows = tv.reshape(-1, 9)
-    rows = np.concatenate([rows, np.repeat(rows[-1:], MAX_LEAF - 1, axis=0)])
+        rows[inner, 6 * k:6 * k + 3] = bmin[child]
+        rows[inner, 6 * k + 3:6 * k + 6] = bmax[child]
+    rows[leaf, :9] = tv[off[leaf]].reshape(-1, 9)
+    rows[:, 12] = np.where(cnt > 0, -1 - off, off).astype(np.int32).view(np.float32)
     nodes = BVHNodes(
-        child_box=jnp.asarray(child_box),
-        link=jnp.asarray(np.stack([off, cnt], axis=1)),
+        rows=jnp.asarray(rows),
         root_box=jnp.asarray(np.concatenate([bmin[0], bmax[0]])),
-        tri_rows=jnp.asarray(rows),
         stack_size=max(1, int(bvh.max_depth) + 1),
     )
     return nodes, triangles_from_array(tv)
@@ -246,34 +244,36 @@ def _start(nodes: BVHNodes, o, d, tmax, tmin):
 
 
 def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav, any_hit: bool = False) -> _Trav:
-    """One traversal step of one ray at ``st.node`` (a node whose box the ray hits).
-    ``any_hit`` (static): the first hit in (tmin, tmax) ends the traversal (shadow rays)."""
-    node, sp, stack, t_best = st.node, st.sp, st.stack, st.t
-    lanes = jnp.arange(MAX_LEAF, dtype=jnp.int32)
-    off, cnt = nodes.link[node, 0], nodes.link[node, 1]
-    is_leaf = cnt > 0
+    """One traversal step of one ray at ``st.node``, a node whose box the ray hits; a lane
+    that is done (node -1) is left unchanged, so batched loops need no select of the state.
+    ``any_hit`` (static): the first hit in (tmin, tmax) ends the traversal (shadow rays).
 
-    # Leaf: test up to MAX_LEAF triangles at once (one contiguous (MAX_LEAF, 9) slice).
-    idx = off + lanes
-    corners = tuple(tuple(nodes.tri_rows[idx, 3 * c + j] for j in range(3)) for c in range(3))
+    The node's row is read once: as a leaf's triangle (watertight test) and as an interior
+    node's two child boxes (slab tests); ``link``'s sign picks which result counts."""
+    node, sp, stack, t_best = st.node, st.sp, st.stack, st.t
+    act = node >= 0
+    nd = jnp.maximum(node, 0)
+    r = nodes.rows[nd]  # one gather of one 64-byte row
+    row = [r[j] for j in range(12)]
+    lk = lax.bitcast_convert_type(r[12], jnp.int32)
+    is_leaf = act & (lk < 0)
+    inner = act & (lk >= 0)
+
+    corners = (tuple(row[0:3]), tuple(row[3:6]), tuple(row[6:9]))
     h, th, hb1, hb2 = _watertight(ray, corners, tmin, t_best)
-    h = h & (lanes < cnt) & is_leaf
-    th = jnp.where(h, th, jnp.inf)
-    k = jnp.argmin(th)
-    better = th[k] < t_best
-    t_new = jnp.where(better, th[k], t_best)
-    prim = jnp.where(better, idx[k], st.prim)
-    b1 = jnp.where(better, hb1[k], st.b1)
-    b2 = jnp.where(better, hb2[k], st.b2)
+    better = h & is_leaf
+    t_new = jnp.where(better, th, t_best)
+    prim = jnp.where(better, -1 - lk, st.prim)
+    b1 = jnp.where(better, hb1, st.b1)
+    b2 = jnp.where(better, hb2, st.b2)
 
     # Interior: test both children's boxes; go to the nearer one hit, push the other if it
     # is hit too; pop when neither is (or after a leaf).  Missed boxes never cost a step.
-    cb = [nodes.child_box[node, j] for j in range(12)]  # both children's boxes, one row
-    tn0, h0 = _slab(cb[0:3], cb[3:6], ray, tmin, t_best)
-    tn1, h1 = _slab(cb[6:9], cb[9:12], ray, tmin, t_best)
-    c0, c1 = node + 1, off
-    h0 = h0 & ~is_leaf
-    h1 = h1 & ~is_leaf
+    tn0, h0 = _slab(row[0:3], row[3:6], ray, tmin, t_best)
+    tn1, h1 = _slab(row[6:9], row[9:12], ray, tmin, t_best)
+    c0, c1 = node + 1, lk
+    h0 = h0 & inner
+    h1 = h1 & inner
     first0 = h0 & (~h1 | (tn0 <= tn1))
     near = jnp.where(first0, c0, c1)
     far = jnp.where(first0, c1, c0)
@@ -286,7 +286,8 @@ def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav, any_hit:
     new_node = jnp.where(go, near, jnp.where(sp > 0, top, -1))
     if any_hit:
         new_node = jnp.where(better, -1, new_node)
-    sp = jnp.where(push, sp + 1, jnp.where(go, sp, jnp.maximum(sp - 1, 0)))
+    new_node = jnp.where(act, new_node, -1)
+    sp = jnp.where(push, sp + 1, jnp.where(go | ~act, sp, jnp.maximum(sp - 1, 0)))
     return _Trav(new_node, sp, stack, t_new, prim, b1, b2)
 
 
@@ -320,12 +321,9 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
     lane = jnp.arange(P, dtype=jnp.int32)
     out = _finish(st)
 
-    def masked_step(c):
+    def masked_step(c):  # a done lane's step leaves it unchanged (see _step)
         r, m, s, ln = c
-        new = step(r, m, s)
-        act = s.node >= 0
-        s = jax.tree.map(lambda a, b: jnp.where(act.reshape(act.shape + (1,) * (a.ndim - 1)), a, b), new, s)
-        return r, m, s, ln
+        return r, m, step(r, m, s), ln
 
     carry = (ray, tmin, st, lane)
     size = P

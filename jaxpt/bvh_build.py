@@ -10,7 +10,8 @@ Split rule (as pbrt-v4's ``BVHAggregate::buildRecursive`` with SAH): bin the pri
 bounding-box centroids into ``n_bins`` bins along the axis of largest centroid extent,
 take the cheapest of the ``n_bins - 1`` bin boundaries by
 ``count_below * area_below + count_above * area_above``.  Nodes with at most ``max_leaf``
-triangles become leaves.  Nodes whose centroids all coincide (duplicated triangles) are
+triangles become leaves (the default, 1, is what the device layout of ``jaxpt.bvh`` takes);
+nodes of two triangles are split one each side without binning.  Nodes whose centroids all coincide (duplicated triangles) are
 split in the middle of their (arbitrary) order.  If SAH splits would make the tree deeper
 than ``max_depth`` (the traversal stack size), the subtree switches to object-median splits
 (sorted by centroid on the largest axis), which bound its remaining depth by
@@ -74,7 +75,7 @@ def _half_area(dx, dy, dz):
     return dx * dy + dy * dz + dz * dx
 
 
-def build_bvh(tri_vertices, max_leaf: int = 4, n_bins: int = 16, max_depth: int = 64) -> BVH:
+def build_bvh(tri_vertices, max_leaf: int = 1, n_bins: int = 16, max_depth: int = 64) -> BVH:
     """Build a binned-SAH BVH over ``tri_vertices`` (F, 3, 3) (see the module docstring).
 
     ``max_depth`` is the traversal stack size the tree must respect (every leaf depth is
@@ -130,7 +131,8 @@ def build_bvh(tri_vertices, max_leaf: int = 4, n_bins: int = 16, max_depth: int 
             ar = np.arange(k)
             e = ext[ar, axis].astype(np.float64)
             scale = (B / e).astype(np.float32)
-            good = (e > 0) & np.isfinite(scale)
+            # Two triangles have one split (one each side): the median rule, without bins.
+            good = (e > 0) & np.isfinite(scale) & (seg_cnt > 2)
             need = np.ceil(np.log2(seg_cnt / max_leaf)).astype(np.int64)
             forced = good & (depth + need + 1 >= max_depth)
             sah = good & ~forced
