@@ -11,11 +11,11 @@ bounding-box centroids into ``n_bins`` bins along the axis of largest centroid e
 take the cheapest of the ``n_bins - 1`` bin boundaries by
 ``count_below * area_below + count_above * area_above``.  Nodes with at most ``max_leaf``
 triangles become leaves (the default, 1, is what the device layout of ``jaxpt.bvh`` takes);
-nodes of two triangles are split one each side without binning.  Nodes whose centroids all coincide (duplicated triangles) are
-split in the middle of their (arbitrary) order.  If SAH splits would make the tree deeper
-than ``max_depth`` (the traversal stack size), the subtree switches to object-median splits
-(sorted by centroid on the largest axis), which bound its remaining depth by
-ceil(log2(n / max_leaf)).
+nodes of two triangles are split one each side without binning.  Nodes whose centroids all
+coincide (duplicated triangles) are split in the middle of their (arbitrary) order.  If SAH
+splits would make the tree deeper than ``max_depth`` (the traversal stack size), the subtree
+switches to object-median splits (sorted by centroid on the largest axis), which bound its
+remaining depth by ceil(log2(n / max_leaf)).
 
 Output is pbrt-v4's depth-first ``LinearBVHNode`` layout: node 0 is the root, the first
 child of an interior node ``i`` is ``i + 1`` and its second child is ``offset[i]``; a leaf
