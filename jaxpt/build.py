@@ -29,6 +29,33 @@ def object_to_world(t: TransformDesc) -> np.ndarray:
     return np.concatenate([lin, np.asarray(t.trans, np.float64)[:, None]], axis=1)
 
 
+def _axis_aligned(lin: np.ndarray) -> bool:
+    """Whether ``lin`` maps the coordinate axes onto the coordinate axes (a permutation times
+    a diagonal, up to the ~1e-16 that cos(90 degrees) leaves in float64)."""
+    big = np.abs(lin) > 1e-12 * np.abs(lin).max()
+    return bool(np.all(big.sum(axis=0) == 1) and np.all(big.sum(axis=1) == 1))
+
+
+def _uniform(lin: np.ndarray) -> bool:
+    """Whether ``lin`` is a rotation times a uniform scale (maps the unit sphere to a sphere)."""
+    sv = np.linalg.svd(lin, compute_uv=False)
+    return bool(sv.max() - sv.min() <= 1e-12 * sv.max())
+
+
+def _world_box(m: np.ndarray) -> np.ndarray:
+    """``[lo, hi]`` of the image of the unit cube [-0.5, 0.5]^3 under the affine ``m``."""
+    h = 0.5 * np.abs(m[:, :3]).sum(axis=1)
+    return np.concatenate([m[:, 3] - h, m[:, 3] + h])
+
+
+def _sphere_world(m: np.ndarray) -> np.ndarray:
+    """``[c, r, r, r]``: centre and radius of the image of the radius-0.5 sphere under a
+    uniform-scale ``m`` (r = half the largest singular value: the bounding sphere of an
+    ellipsoid otherwise)."""
+    r = 0.5 * np.linalg.svd(m[:, :3], compute_uv=False).max()
+    return np.concatenate([m[:, 3], [r, r, r]])
+
+
 def _invert(m: np.ndarray) -> np.ndarray:
     inv = np.linalg.inv(m[:, :3])
     return np.concatenate([inv, -inv @ m[:, 3:]], axis=1)
@@ -126,7 +153,12 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
                                  "(light sampling of ellipsoids is not implemented)",
                                  desc.source, o.frame(frame).line)
         power = mat.emittance * _luminance(mat.rgb) * area if mat.is_emitter else 0.0
-        groups[o.kind].append(dict(index=i, m=m, mat=o.material, faces=faces, area=area, power=power))
+        # World-space test in every frame (so every frame compiles to the same program): a cube
+        # rotated by multiples of 90 degrees, a sphere scaled uniformly.
+        test = _axis_aligned if o.kind == "cube" else _uniform
+        aligned = all(test(object_to_world(o.frame(f))[:, :3]) for f in range(desc.num_frames))
+        groups[o.kind].append(dict(index=i, m=m, mat=o.material, faces=faces, area=area, power=power,
+                                   aligned=aligned))
 
     total_power = sum(g["power"] for k in groups for g in groups[k])
     total_power += sum(float(mp["power"].sum()) for mp in mesh_parts)
@@ -143,6 +175,8 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
             material=arr([g["mat"] for g in items], np.int32),
             emit_pmf=arr([g["power"] / total_power if total_power > 0 else 0.0 for g in items]),
             inv_area=arr([1.0 / g["area"] for g in items]),
+            world=arr(np.stack([(_world_box if kind == "cube" else _sphere_world)(x) for x in ms])),
+            axis_aligned=tuple(g["aligned"] for g in items),
         )
 
     has_media = any(mats[o.material].scatter == 1.0 for o in desc.objects)

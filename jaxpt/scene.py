@@ -73,7 +73,11 @@ class Shapes:
     to_world (N,3,4) object-to-world affine [L | T]; to_object (N,3,4) its inverse;
     normal_mat (N,3,3) inverse transpose of L; material (N,) int32;
     emit_pmf (N,) probability that light sampling picks this primitive (0: not an emitter);
-    inv_area (N,) 1 / world surface area.
+    inv_area (N,) 1 / world surface area; world (N,6) the primitive in world space: a cube's
+    box ``[lo, hi]``, a sphere's centre and radius ``[c, r, r, r]``; axis_aligned (static,
+    one bool per primitive): a cube whose image is the box ``world`` (rotated by multiples of
+    90 degrees), a sphere scaled uniformly, in every frame: these are tested in world space,
+    without mapping the ray to object space.
     """
 
     to_world: jax.Array
@@ -82,6 +86,8 @@ class Shapes:
     material: jax.Array
     emit_pmf: jax.Array
     inv_area: jax.Array
+    world: jax.Array
+    axis_aligned: tuple[bool, ...] = static_field(default=())
 
 
 @pytree_dataclass

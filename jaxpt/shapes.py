@@ -96,6 +96,42 @@ def ray_cube(o, d, tmin):
     return jnp.where(t_near <= t_far, t, jnp.inf)
 
 
+def ray_box(lo, hi, o, inv_d, zero, tmin):
+    """Nearest t > tmin of the world ray against the box [lo, hi] (component tuples; ``inv_d``
+    = 1/d and ``zero`` = (d == 0) per component, shared by every box): ``ray_cube`` without
+    the map to object space, for cubes rotated by multiples of 90 degrees."""
+    t_near = t_far = None
+    for i in range(3):
+        t_a = (lo[i] - o[i]) * inv_d[i]
+        t_b = (hi[i] - o[i]) * inv_d[i]
+        inside = (o[i] >= lo[i]) & (o[i] <= hi[i])
+        t_a = jnp.where(zero[i], jnp.where(inside, -jnp.inf, jnp.inf), t_a)
+        t_b = jnp.where(zero[i], jnp.inf, t_b)
+        lo_t, hi_t = jnp.minimum(t_a, t_b), jnp.maximum(t_a, t_b)
+        t_near = lo_t if t_near is None else jnp.maximum(t_near, lo_t)
+        t_far = hi_t if t_far is None else jnp.minimum(t_far, hi_t)
+    t = jnp.where(t_near > tmin, t_near, jnp.where(t_far > tmin, t_far, jnp.inf))
+    return jnp.where(t_near <= t_far, t, jnp.inf)
+
+
+def ray_world_sphere(c, r, o, d, tmin):
+    """Nearest t > tmin of the world ray (component tuples, ``d`` unit) against the sphere of
+    centre ``c`` (a tuple) and radius ``r``: ``ray_sphere``'s stable form without the map to
+    object space, for spheres scaled uniformly."""
+    oc = tuple(o[i] - c[i] for i in range(3))
+    b = _dot3(oc, d)
+    f = tuple(oc[i] - b * d[i] for i in range(3))
+    disc = r * r - _dot3(f, f)
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    q = -(b + jnp.where(b >= 0, sq, -sq))
+    cc = _dot3(oc, oc) - r * r
+    t0 = q
+    t1 = safe_div(cc, q)
+    lo, hi = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+    t = jnp.where(lo > tmin, lo, jnp.where(hi > tmin, hi, jnp.inf))
+    return jnp.where(disc >= 0, t, jnp.inf)
+
+
 def _ray_prim(m, kind, o, d, tmin):
     """t of the world ray (component tuples) against the primitive with to-object map ``m``."""
     fn = ray_cube if kind == KIND_CUBE else ray_sphere
@@ -103,11 +139,26 @@ def _ray_prim(m, kind, o, d, tmin):
 
 
 def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
-    """t of one world ray (o, d: (3,)) against every primitive of one kind: (N,)."""
+    """t of one world ray (o, d: (3,)) against every primitive of one kind: (N,).
+    Axis-aligned cubes and uniformly scaled spheres (static ``shapes.axis_aligned``) are
+    tested in world space."""
     o3, d3 = _xyz(o), _xyz(d)
     n = shapes.material.shape[0]
     if n <= _UNROLL:
-        return jnp.stack([_ray_prim(shapes.to_object[j], kind, o3, d3, tmin) for j in range(n)])
+        aligned = shapes.axis_aligned
+        if kind == KIND_CUBE and any(aligned):
+            inv_d = tuple(1.0 / c for c in d3)  # +-inf for a zero component (masked in ray_box)
+            zero = tuple(c == 0 for c in d3)
+        ts = []
+        for j in range(n):
+            b = shapes.world[j]
+            if j < len(aligned) and aligned[j] and kind == KIND_CUBE:
+                ts.append(ray_box((b[0], b[1], b[2]), (b[3], b[4], b[5]), o3, inv_d, zero, tmin))
+            elif j < len(aligned) and aligned[j]:
+                ts.append(ray_world_sphere((b[0], b[1], b[2]), b[3], o3, d3, tmin))
+            else:
+                ts.append(_ray_prim(shapes.to_object[j], kind, o3, d3, tmin))
+        return jnp.stack(ts)
     return jax.vmap(lambda m: _ray_prim(m, kind, o3, d3, tmin))(shapes.to_object)
 
 

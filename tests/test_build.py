@@ -126,3 +126,93 @@ def test_many_primitives_take_the_vmapped_path_with_the_same_hits(monkeypatch):
     i = np.asarray(unrolled.prim)[sph] - first
     p = np.asarray(o)[sph] + np.asarray(unrolled.t)[sph, None] * np.asarray(d)[sph]
     np.testing.assert_allclose(np.linalg.norm(p - centres[i], axis=1), radii[i], rtol=2e-4, atol=2e-5)
+
+
+def test_axis_aligned_cubes_are_world_boxes_with_the_same_hits():
+    """Cubes rotated by multiples of 90 degrees in every frame are marked axis-aligned and
+    tested as world boxes (no map to object space); a cube rotated otherwise in any frame is
+    not. Both tests give the same nearest hits (t to float32 rounding, the same primitive),
+    also for rays with zero direction components and origins on a box face's plane."""
+    import dataclasses
+
+    obj = ("\nOBJECT 7\ncube\nmaterial 0\nframe 0\nTRANS 1 2 -1\nROTAT 90 0 270\nSCALE 1 2 3\n"
+           "\nOBJECT 8\ncube\nmaterial 0\nframe 0\nTRANS -1 3 1\nROTAT 0 0 0\nSCALE 1 1 1\n"
+           "frame 1\nTRANS -1 3 1\nROTAT 0 30 0\nSCALE 1 1 1\n")
+    desc = parse_scene(box_scene(res=(4, 4), extra_objects=obj))
+    sc = build_scene(desc)
+    aligned = sc.cubes.axis_aligned
+    assert len(aligned) >= 3 and aligned[-2] and not aligned[-1] and all(aligned[:-1])
+    lo, hi = np.asarray(sc.cubes.world[-2, :3]), np.asarray(sc.cubes.world[-2, 3:])
+    # ROTAT 90 0 270 of SCALE 1 2 3: x <- -y extent 2, y <- z extent 3... (the image's box)
+    np.testing.assert_allclose(hi - lo, np.abs(np.asarray(sc.cubes.to_world[-2, :, :3])).sum(1), rtol=1e-6)
+    general = dataclasses.replace(sc, cubes=dataclasses.replace(sc.cubes,
+                                                                axis_aligned=(False,) * len(aligned)))
+
+    rng = np.random.default_rng(5)
+    n = 2048
+    o = rng.uniform(-4, 4, size=(n, 3)) + [0, 5, 0]
+    d = rng.normal(size=(n, 3))
+    d[: n // 4, 0] = 0.0  # parallel to the x slabs
+    d[n // 4: n // 2, 1] = 0.0
+    o[n // 8: n // 4, 0] = float(lo[0])  # ... with the origin on a face plane
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+
+    def hits(s):
+        return jax.jit(jax.vmap(lambda a, b: nearest_hit(s, a, b, 1e-4)))(o, d)
+
+    a, b = hits(sc), hits(general)
+    # A ray parallel to a face and running in its plane is inside the closed slab for the
+    # world box; in object space the plane's coordinate rounds to either side of -0.5, so
+    # there the general test may miss: the world box only ever finds nearer hits.
+    on_plane = np.zeros(n, bool)
+    on_plane[n // 8: n // 4] = True
+    assert np.all(np.asarray(a.t)[on_plane] <= np.asarray(b.t)[on_plane] * (1 + 1e-5))
+    same = (np.asarray(a.prim) == np.asarray(b.prim)) & ~on_plane
+    assert same.sum() > 0.999 * (~on_plane).sum()  # a ray grazing an edge may pick the neighbour
+    np.testing.assert_array_equal(np.asarray(a.kind)[same], np.asarray(b.kind)[same])
+    ta, tb = np.asarray(a.t)[same], np.asarray(b.t)[same]
+    assert np.array_equal(np.isfinite(ta), np.isfinite(tb))
+    fin = np.isfinite(ta)
+    np.testing.assert_allclose(ta[fin], tb[fin], rtol=1e-5, atol=1e-5)
+    assert fin.mean() > 0.9
+
+
+def test_uniform_spheres_are_world_spheres_with_the_same_hits():
+    """A sphere scaled uniformly (any rotation) is tested in world space from its centre and
+    radius; a non-uniform one (an ellipsoid) in object space. Same nearest hits either way,
+    also for a tiny sphere far from the origin (the centre and radius are stored as such,
+    never as a difference of large numbers)."""
+    import dataclasses
+
+    obj = ("\nOBJECT 7\nsphere\nmaterial 0\nframe 0\nTRANS 1 2 -1\nROTAT 30 40 50\nSCALE 2 2 2\n"
+           "\nOBJECT 8\nsphere\nmaterial 0\nframe 0\nTRANS -1 3 1\nROTAT 0 0 0\nSCALE 1 2 1\n"
+           "\nOBJECT 9\nsphere\nmaterial 0\nframe 0\nTRANS 2000 3 1\nROTAT 0 0 0\nSCALE .002 .002 .002\n")
+    sc = build_scene(parse_scene(box_scene(res=(4, 4), extra_objects=obj)))
+    aligned = sc.spheres.axis_aligned
+    assert aligned[-3] and not aligned[-2] and aligned[-1]
+    np.testing.assert_allclose(np.asarray(sc.spheres.world[-1]), [2000, 3, 1, 1e-3, 1e-3, 1e-3], rtol=1e-6)
+    general = dataclasses.replace(sc, spheres=dataclasses.replace(sc.spheres,
+                                                                  axis_aligned=(False,) * len(aligned)))
+    rng = np.random.default_rng(6)
+    n = 1024
+    o = np.concatenate([rng.uniform(-4, 4, size=(n, 3)) + [0, 5, 0],
+                        np.tile([2000.0, 3.0, 5.0], (n // 4, 1))])
+    d = np.concatenate([rng.normal(size=(n, 3)),
+                        np.stack([rng.uniform(-3e-4, 3e-4, n // 4), rng.uniform(-3e-4, 3e-4, n // 4),
+                                  -np.ones(n // 4)], 1)])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+
+    def hits(s):
+        return jax.jit(jax.vmap(lambda a, b: nearest_hit(s, a, b, 1e-4)))(o, d)
+
+    a, b = hits(sc), hits(general)
+    same = np.asarray(a.prim) == np.asarray(b.prim)
+    assert same.mean() > 0.995  # rays grazing a silhouette may differ
+    ta, tb = np.asarray(a.t)[same], np.asarray(b.t)[same]
+    fin = np.isfinite(ta)
+    np.testing.assert_allclose(ta[fin], tb[fin], rtol=2e-5, atol=1e-5)
+    tiny = np.asarray(a.prim)[n:] == len(aligned) - 1
+    assert 0.3 < tiny.mean() < 0.95  # the far tiny sphere is hit by some of the rays at it
+    assert np.array_equal(tiny, np.asarray(b.prim)[n:] == len(aligned) - 1)
