@@ -57,8 +57,19 @@ def _write_exr(path: str, img: np.ndarray) -> None:
     OpenEXR.File(header, {"RGB": img}).write(path)
 
 
+def import_colour():
+    """colour-science, imported without its warning that matplotlib (an optional extra of
+    ours, needed only for plots) is missing."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*Matplotlib.*not available")
+        import colour
+    return colour
+
+
 def _write_png(path: str, img: np.ndarray) -> None:
-    import colour
+    colour = import_colour()
 
     img = np.where(np.isfinite(img), img, 0.0)
     enc = colour.cctf_encoding(np.clip(img, 0.0, 1.0), function="sRGB")
@@ -149,8 +160,9 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         if arr.ndim != 3 or arr.shape[2] < 3:
             raise ValueError(f"{p}: expected an (H, W, 3) array, got shape {arr.shape}")
         return np.ascontiguousarray(arr[..., :3], dtype=np.float32)
-    import colour
     import imageio.v3 as iio
+
+    colour = import_colour()
 
     # imageio directly: colour.io.read_image squeezes away a height or width of 1.
     raw = np.asarray(iio.imread(p))

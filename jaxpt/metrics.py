@@ -36,7 +36,9 @@ def rmse(img, ref) -> float:
 
 
 def _linear_to_lab(rgb):
-    import colour
+    from .image import import_colour
+
+    colour = import_colour()
 
     cs = colour.RGB_COLOURSPACES["sRGB"]
     encoded = cs.cctf_encoding(np.clip(rgb, 0.0, 1.0))  # sRGB-encoded, in [0, 1]
@@ -56,9 +58,9 @@ def mean_delta_e(img, ref) -> float:
     a, b = _pair(img, ref)
     if a.shape[-1] != 3:
         raise ValueError(f"mean_delta_e needs (..., 3) RGB images, got {a.shape}")
-    import colour
+    from .image import import_colour
 
-    de = colour.delta_E(_linear_to_lab(a), _linear_to_lab(b), method="CIE 2000")
+    de = import_colour().delta_E(_linear_to_lab(a), _linear_to_lab(b), method="CIE 2000")
     return float(np.mean(de))
 
 

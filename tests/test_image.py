@@ -178,3 +178,17 @@ def test_replaces_existing_file_and_permissions(tmp_path):
 def test_creates_missing_directory(tmp_path):
     out = write_image(tmp_path / "new" / "dir" / "h.exr", np.zeros((1, 2, 3)))
     assert out.exists()
+
+
+def test_colour_imports_without_the_matplotlib_warning():
+    """colour-science warns at import when matplotlib (our optional ``plot`` extra) is missing;
+    jaxpt imports it with that warning silenced, so a render prints no such noise. Run in a
+    fresh interpreter with every warning an error."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-W", "error", "-c",
+                        "from jaxpt.image import import_colour; import_colour().cctf_encoding(0.5)"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "Matplotlib" not in r.stderr
