@@ -8,7 +8,7 @@
 #         a pool sweep and a 1024 spp render.
 # PART 2: the mesh series, the focus-derivative cost and the medium against SCATTER 0.
 # PART 3: the convergence study of the seed scene: jaxpt's variants, NEE off, and Mitsuba.
-# PART 4: the pool variants with NEE off alone, and the mesh series (80 ... 1.31 M triangles).
+# PART 4: the pool variants with NEE off alone, and the mesh series (80, 20 480, 1.31 M triangles).
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
 # .whl (see docs/PERF.md, "How the GPU figures are made").
@@ -60,7 +60,7 @@ fi
 if want 4; then
     run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
         --variants regen,mask,compact,sort --nee off --json >"$out/bench_variants_neeoff.json"
-    run timeout 330 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,3,5,7,8 \
+    run timeout 200 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,5,8 \
         >>"$log"
 fi
 exit 0
