@@ -80,33 +80,22 @@ def ray_sphere(o, d, tmin):
 def ray_cube(o, d, tmin):
     """Nearest t > tmin of the object-space ray (component tuples) against the unit cube
     [-0.5, 0.5]^3 (slab test; inf if none)."""
-    t_near = t_far = None
-    for i in range(3):
-        inv = 1.0 / d[i]  # +-inf for a zero component: handled below without 0*inf
-        t_a = (-0.5 - o[i]) * inv
-        t_b = (0.5 - o[i]) * inv
-        # A zero component with the origin between the slabs spans all t; outside, no hit.
-        zero = d[i] == 0
-        t_a = jnp.where(zero, jnp.where(jnp.abs(o[i]) <= 0.5, -jnp.inf, jnp.inf), t_a)
-        t_b = jnp.where(zero, jnp.inf, t_b)  # outside the slab both bounds are +inf: a miss
-        lo, hi = jnp.minimum(t_a, t_b), jnp.maximum(t_a, t_b)
-        t_near = lo if t_near is None else jnp.maximum(t_near, lo)
-        t_far = hi if t_far is None else jnp.minimum(t_far, hi)
-    t = jnp.where(t_near > tmin, t_near, jnp.where(t_far > tmin, t_far, jnp.inf))
-    return jnp.where(t_near <= t_far, t, jnp.inf)
+    inv_d = tuple(1.0 / c for c in d)  # +-inf for a zero component: handled without 0*inf
+    return ray_box((-0.5,) * 3, (0.5,) * 3, o, inv_d, tuple(c == 0 for c in d), tmin)
 
 
 def ray_box(lo, hi, o, inv_d, zero, tmin):
-    """Nearest t > tmin of the world ray against the box [lo, hi] (component tuples; ``inv_d``
-    = 1/d and ``zero`` = (d == 0) per component, shared by every box): ``ray_cube`` without
-    the map to object space, for cubes rotated by multiples of 90 degrees."""
+    """Nearest t > tmin of a ray against the box [lo, hi] (slab test; component tuples;
+    ``inv_d`` = 1/d and ``zero`` = (d == 0) per component, shared by every box of a world-space
+    test; inf if none)."""
     t_near = t_far = None
     for i in range(3):
         t_a = (lo[i] - o[i]) * inv_d[i]
         t_b = (hi[i] - o[i]) * inv_d[i]
+        # A zero component with the origin between the slabs spans all t; outside, no hit.
         inside = (o[i] >= lo[i]) & (o[i] <= hi[i])
         t_a = jnp.where(zero[i], jnp.where(inside, -jnp.inf, jnp.inf), t_a)
-        t_b = jnp.where(zero[i], jnp.inf, t_b)
+        t_b = jnp.where(zero[i], jnp.inf, t_b)  # outside the slab both bounds are +inf: a miss
         lo_t, hi_t = jnp.minimum(t_a, t_b), jnp.maximum(t_a, t_b)
         t_near = lo_t if t_near is None else jnp.maximum(t_near, lo_t)
         t_far = hi_t if t_far is None else jnp.minimum(t_far, hi_t)
