@@ -61,15 +61,20 @@ def _dot3(a, b):
 def ray_sphere(o, d, tmin):
     """Nearest t > tmin of the object-space ray (component tuples) against the radius-0.5
     sphere (inf if none)."""
-    a = _dot3(d, d)
+    return _sphere_t(o, d, _dot3(d, d), 0.25, tmin)
+
+
+def _sphere_t(o, d, a, r2, tmin):
+    """Nearest t > tmin of the ray ``o + t d`` (component tuples, ``a`` = |d|^2) against the
+    sphere of squared radius ``r2`` about the origin (inf if none)."""
     b = _dot3(o, d)
     # Discriminant in the numerically stable form of Hearn & Baker (Ray Tracing Gems ch. 7).
     ba = b / a
     f = tuple(o[i] - ba * d[i] for i in range(3))
-    disc = 0.25 - _dot3(f, f)
+    disc = r2 - _dot3(f, f)
     sq = jnp.sqrt(jnp.maximum(disc, 0.0) * a)
     q = -(b + jnp.where(b >= 0, sq, -sq))
-    c = _dot3(o, o) - 0.25
+    c = _dot3(o, o) - r2
     t0 = q / a
     t1 = safe_div(c, q)
     lo, hi = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
@@ -105,20 +110,9 @@ def ray_box(lo, hi, o, inv_d, zero, tmin):
 
 def ray_world_sphere(c, r, o, d, tmin):
     """Nearest t > tmin of the world ray (component tuples, ``d`` unit) against the sphere of
-    centre ``c`` (a tuple) and radius ``r``: ``ray_sphere``'s stable form without the map to
-    object space, for spheres scaled uniformly."""
-    oc = tuple(o[i] - c[i] for i in range(3))
-    b = _dot3(oc, d)
-    f = tuple(oc[i] - b * d[i] for i in range(3))
-    disc = r * r - _dot3(f, f)
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    q = -(b + jnp.where(b >= 0, sq, -sq))
-    cc = _dot3(oc, oc) - r * r
-    t0 = q
-    t1 = safe_div(cc, q)
-    lo, hi = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
-    t = jnp.where(lo > tmin, lo, jnp.where(hi > tmin, hi, jnp.inf))
-    return jnp.where(disc >= 0, t, jnp.inf)
+    centre ``c`` (a tuple) and radius ``r``: ``ray_sphere``'s test without the map to object
+    space, for spheres scaled uniformly (|d|^2 = 1: the divisions by it fold away)."""
+    return _sphere_t(tuple(o[i] - c[i] for i in range(3)), d, 1.0, r * r, tmin)
 
 
 def _ray_prim(m, kind, o, d, tmin):
@@ -130,7 +124,8 @@ def _ray_prim(m, kind, o, d, tmin):
 def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
     """t of one world ray (o, d: (3,)) against every primitive of one kind: (N,).
     Axis-aligned cubes and uniformly scaled spheres (static ``shapes.axis_aligned``) are
-    tested in world space."""
+    tested in world space, as long as the kind's primitives are unrolled (up to ``_UNROLL``);
+    the vmapped path beyond maps every ray to object space."""
     o3, d3 = _xyz(o), _xyz(d)
     n = shapes.material.shape[0]
     if n <= _UNROLL:
@@ -140,11 +135,12 @@ def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
             zero = tuple(c == 0 for c in d3)
         ts = []
         for j in range(n):
-            b = shapes.world[j]
-            if j < len(aligned) and aligned[j] and kind == KIND_CUBE:
-                ts.append(ray_box((b[0], b[1], b[2]), (b[3], b[4], b[5]), o3, inv_d, zero, tmin))
-            elif j < len(aligned) and aligned[j]:
-                ts.append(ray_world_sphere((b[0], b[1], b[2]), b[3], o3, d3, tmin))
+            if j < len(aligned) and aligned[j]:
+                w = shapes.world[j]
+                if kind == KIND_CUBE:
+                    ts.append(ray_box((w[0], w[1], w[2]), (w[3], w[4], w[5]), o3, inv_d, zero, tmin))
+                else:
+                    ts.append(ray_world_sphere((w[0], w[1], w[2]), w[3], o3, d3, tmin))
             else:
                 ts.append(_ray_prim(shapes.to_object[j], kind, o3, d3, tmin))
         return jnp.stack(ts)
