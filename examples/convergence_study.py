@@ -1,5 +1,6 @@
 """The convergence study of docs/CONVERGENCE.md in one process: jaxpt with each pool variant
-(NEE on), jaxpt without NEE, and Mitsuba 3 (when importable) on the same scene, resolution,
+(NEE on, the default sampler), jaxpt with the independent sampler (``hash``), jaxpt without
+NEE, and Mitsuba 3 (when importable) on the same scene, resolution,
 reference and spp points, measured back to back.
 
     PYTHONPATH=. python examples/convergence_study.py scenes/cornell.txt --reference REF \\
@@ -34,6 +35,7 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default="regen,mask,compact,sort")
     p.add_argument("--mi-variant", default=None, help="default: llvm_ad_rgb on a CPU, cuda_ad_rgb on a GPU")
     p.add_argument("--no-mitsuba", action="store_true")
+    p.add_argument("--no-hash", action="store_true", help="skip the independent-sampler run")
     p.add_argument("--plot", default=None)
     p.add_argument("--json", default=None, help="write all reports to this file")
     a = p.parse_args(argv)
@@ -50,6 +52,10 @@ def main(argv=None) -> int:
         rep = cv.convergence(a.scene, spp_points=pts, reference=a.reference, resolution=(w, h),
                              variant=variant, nee=True)
         show(rep, f"jaxpt {variant} NEE ({rep['device']})")
+    if not a.no_hash:
+        rep = cv.convergence(a.scene, spp_points=pts, reference=a.reference, resolution=(w, h),
+                             variant="regen", nee=True, rng="hash")
+        show(rep, f"jaxpt regen NEE, independent sampler ({rep['device']})")
     rep = cv.convergence(a.scene, spp_points=pts, reference=a.reference, resolution=(w, h),
                          variant="regen", nee=False)
     show(rep, f"jaxpt regen no NEE ({rep['device']})")

@@ -28,6 +28,7 @@ from .build import build_scene
 from .bundled import bundled_scene
 from .metrics import relmse
 from .render import RenderSession, default_pool_size, device_kind
+from .wavefront import DEFAULT_RNG
 from .scene_file import load_scene
 
 
@@ -84,7 +85,7 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
-               rng="hash"):
+               rng=DEFAULT_RNG):
     """One timed render; returns a dict of measurements (compile excluded from rates)."""
     s = RenderSession(scene, spp=spp, key=seed, nee=nee, variant=variant, pool_size=pool_size,
                       filter=filter, devices=devices, rng=rng)
@@ -111,11 +112,11 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
-                  seed=1, spp_per_pass=None, devices=None):
+                  seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target."""
     big = 1 << 20
     s = RenderSession(scene, spp=big, key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass,
-                      devices=devices)
+                      devices=devices, rng=rng)
     s.compile()
     trace = []
     while s.render_seconds < max_seconds:
@@ -145,8 +146,8 @@ def main(argv=None) -> int:
                    help="run Mitsuba 3 on the same scenes (auto: when importable)")
     p.add_argument("--mi-variant", default=None,
                    help="Mitsuba variant (default: cuda_ad_rgb on a GPU, llvm_ad_rgb on a CPU)")
-    p.add_argument("--rng", default="hash", help="comma list of random number generators: hash "
-                   "(the default counter hash), threefry (JAX's, for comparison)")
+    p.add_argument("--rng", default=DEFAULT_RNG, help="comma list of samplers: sobol (the default, "
+                   "Owen-scrambled Sobol), hash (independent, the counter hash), threefry (JAX's)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--json", action="store_true")
@@ -205,11 +206,12 @@ def main(argv=None) -> int:
         if a.reference and si == 0:
             ref, _ = load_reference(a.reference, w, h)
             for nee in a.nee.split(","):
-                r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
-                                  max_seconds=a.max_seconds, devices=devices)
-                r.update(scene=path, nee=nee == "on")
-                out.setdefault("time_to_error", []).append(r)
-                _log(r)
+                for rng in a.rng.split(","):
+                    r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
+                                      max_seconds=a.max_seconds, devices=devices, rng=rng)
+                    r.update(scene=path, nee=nee == "on", rng=rng)
+                    out.setdefault("time_to_error", []).append(r)
+                    _log(r)
         if use_mi:
             out["mitsuba"]["runs"].append(_mitsuba_runs(peer_mitsuba, desc, path, out, ref, spp, a))
     if use_mi:

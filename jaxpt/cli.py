@@ -2,13 +2,15 @@
 
     jaxpt render [SCENE] [--spp N] [--depth D] [--resolution WxH] [--frame K | --all-frames]
                  [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
-                 [--pool-size N] [--variant regen|mask|compact|sort] [--json] [--quiet]
+                 [--pool-size N] [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry]
+                 [--json] [--quiet]
                  [--devices N|all] [--reduction psum|ordered] [--spp-per-pass K]
                  [--coordinator HOST:PORT --num-processes N --process-id I]
     jaxpt info [SCENE] [--json]
     jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
                    [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
-                   [--variant regen|mask|compact|sort] [--depth D] [--filter box|tent|gaussian]
+                   [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry] [--depth D]
+                   [--filter box|tent|gaussian]
     jaxpt grad [SCENE] --wrt focal|fovy [--spp N] [--seed S] [--method exact|naive]
                [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
     jaxpt bench ...     (delegates to jaxpt.bench; see ``jaxpt bench --help``)
@@ -53,6 +55,7 @@ from .errors import SceneError
 from .image import output_path, write_image
 from .render import RenderSession, device_kind
 from .scene_file import load_scene
+from .wavefront import DEFAULT_RNG, RNGS
 
 __all__ = ["main"]
 
@@ -128,6 +131,9 @@ def _parser() -> argparse.ArgumentParser:
                    "(default per device)")
     r.add_argument("--variant", choices=("regen", "mask", "compact", "sort"), default="regen",
                    help="path pool strategy (default regen)")
+    r.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
+                   help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
+                        "(independent uniforms), threefry (JAX's generator)")
     r.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no summary line")
     r.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
@@ -184,6 +190,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="pixel reconstruction filter (default box)")
     c.add_argument("--variant", choices=("regen", "mask", "compact", "sort"), default="regen",
                    help="path pool strategy (default regen)")
+    c.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
+                   help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
+                        "(independent uniforms), threefry (JAX's generator)")
     c.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
                    help="samples per pixel per pass (default from the image size and device)")
     c.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
@@ -383,7 +392,7 @@ def _render(args) -> int:
         session = RenderSession(scene, spp=cam.iterations, key=args.seed, depth=cam.depth,
                                 filter=args.filter, nee=args.nee, pool_size=args.pool_size,
                                 variant=args.variant, spp_per_pass=args.spp_per_pass,
-                                devices=device_list, reduction=args.reduction)
+                                devices=device_list, reduction=args.reduction, rng=args.rng)
         label = f"frame {f}" if args.all_frames else "render"
         if n_dev > 1:
             label += f" ({n_dev} devices)"
@@ -455,6 +464,7 @@ def _render(args) -> int:
             "features": sorted(set().union(*(r["features"] for r in runs))),
             "nonfinite_samples": sum(r["nonfinite_samples"] for r in runs),
             "variant": args.variant,
+            "rng": args.rng,
             "pool_size": runs[0]["pool_size"],
             "filter": args.filter,
             "nee": args.nee,
@@ -538,7 +548,7 @@ def _converge(args) -> int:
             desc, spp_points=args.spp or list(cv.DEFAULT_SPP_POINTS), reference=args.reference,
             seed=args.seed, nee=args.nee, depth=args.depth, filter=args.filter, variant=args.variant,
             resolution=args.resolution, time_budget=args.time_budget, spp_per_pass=args.spp_per_pass,
-            pool_size=args.pool_size, progress=progress)
+            pool_size=args.pool_size, rng=args.rng, progress=progress)
     except ValueError as e:
         if isinstance(e, SceneError):
             raise

@@ -165,7 +165,7 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
                 depth: int | None = None, filter: str = "box", variant: str = "regen",
                 resolution: tuple[int, int] | None = None, time_budget: float | None = None,
                 spp_per_pass: int | None = None, pool_size: int | None = None, frame: int = 0,
-                reference_factor: int = REFERENCE_SPP_FACTOR,
+                rng: str | None = None, reference_factor: int = REFERENCE_SPP_FACTOR,
                 progress: Callable[[dict], None] | None = None) -> dict:
     """Measure error against spp and render time; returns the JSON-shaped report.
 
@@ -176,7 +176,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
         an (H, W, 3) array, or None: render one at ``reference_factor`` x the largest spp with
         :func:`reference_seed` ``(seed)``.
       seed: seed of the measured session.
-      nee, depth, filter, variant, pool_size, spp_per_pass: passed to :class:`RenderSession`.
+      nee, depth, filter, variant, pool_size, spp_per_pass, rng: passed to :class:`RenderSession`
+        (``rng`` None: its default sampler).
       resolution: (width, height) replacing the scene's RES.
       time_budget: stop adding points once the cumulative render seconds exceed it (the point
         that crossed it is kept).
@@ -199,6 +200,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     built = build_scene(desc, frame=frame)
     width, height = desc.camera.width, desc.camera.height
     session_kw = dict(depth=desc.camera.depth, filter=filter, nee=nee, variant=variant, pool_size=pool_size)
+    if rng is not None:
+        session_kw["rng"] = rng
 
     ref_seed = ref_spp = ref_seconds = None
     if isinstance(reference, np.ndarray):
@@ -260,6 +263,7 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
         "nee": bool(nee),
         "depth": desc.camera.depth,
         "variant": variant,
+        "rng": session.cfg.rng,
         "filter": filter,
         "spp_per_pass": session.cfg.k,
         "pool_size": session.cfg.pool,

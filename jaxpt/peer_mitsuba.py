@@ -127,8 +127,10 @@ def _ellipsoid_obj(path: Path, n_th: int = 96, n_ph: int = 192) -> Path:
     return path
 
 
-def scene_dict(desc: SceneDesc, frame: int = 0, *, tmpdir: str | None = None) -> tuple[dict, list[str]]:
-    """Translate frame ``frame`` of a scene description; returns (Mitsuba scene dict, notes)."""
+def scene_dict(desc: SceneDesc, frame: int = 0, *, tmpdir: str | None = None,
+               sampler: str = "independent") -> tuple[dict, list[str]]:
+    """Translate frame ``frame`` of a scene description; returns (Mitsuba scene dict, notes).
+    ``sampler``: Mitsuba's sampler plugin (``independent``, its default, or e.g. ``ldsampler``)."""
     notes: set[str] = set()
     cam = desc.camera
     cf = cam.frame(frame)
@@ -139,7 +141,7 @@ def scene_dict(desc: SceneDesc, frame: int = 0, *, tmpdir: str | None = None) ->
     sensor = {"type": "perspective", "fov": 2.0 * cam.fovy, "fov_axis": "y",
               "to_world": {"type": "look_at_placeholder", "origin": eye.tolist(), "target": target.tolist(),
                            "up": list(cf.up)},
-              "film": film, "sampler": {"type": "independent", "sample_count": 1}}
+              "film": film, "sampler": {"type": sampler, "sample_count": 1}}
     if cam.aperture > 0 and cam.focal > 0:
         sensor.update(type="thinlens", aperture_radius=float(cam.aperture), focus_distance=float(cam.focal))
     d = {"type": "scene", "integrator": {"type": "path", "max_depth": int(cam.depth)}, "sensor": sensor}
@@ -243,12 +245,12 @@ def default_variant(device: str) -> str:
     return "llvm_ad_rgb" if device == "cpu" else "cuda_ad_rgb"
 
 
-def load_peer_scene(desc: SceneDesc, variant: str):
+def load_peer_scene(desc: SceneDesc, variant: str, sampler: str = "independent"):
     """Set ``variant`` and load the translated scene; returns (mitsuba scene, notes)."""
     import mitsuba as mi
 
     mi.set_variant(variant)
-    d, notes = scene_dict(desc)
+    d, notes = scene_dict(desc, sampler=sampler)
     return mi.load_dict(_realise(mi, d)), notes
 
 

@@ -21,7 +21,7 @@ from . import sampling
 from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
 from .camera import exact_film_positions
-from .wavefront import RNGS, VARIANTS, PassConfig, _keys, camera_uniforms, run_pass
+from .wavefront import DEFAULT_RNG, RNGS, VARIANTS, PassConfig, _keys, camera_uniforms, run_pass
 
 
 def device_kind() -> str:
@@ -147,6 +147,10 @@ class RenderSession:
         ``jax.devices()``) or a sequence of devices: each pass runs one sub-pass of
         ``spp_per_pass`` samples per cell on every device and sums the images once (the same
         samples and random numbers as one device; see ``jaxpt.distributed``).
+      rng: the sampler: ``"sobol"`` (default: Owen-scrambled Sobol points, a pixel's samples
+        stratified in every pair of dimensions of a vertex; Burley 2020), ``"hash"``
+        (independent uniforms from a counter hash) or ``"threefry"`` (JAX's generator, for
+        comparison). Each keys its numbers by (seed, pixel, sample index, bounce, purpose).
       reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
         then add in device order: bit-identical to ``distributed.partitioned_reference``).
     """
@@ -154,7 +158,7 @@ class RenderSession:
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
-                 rng: str = "hash"):
+                 rng: str = DEFAULT_RNG):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
@@ -290,7 +294,7 @@ class RenderSession:
 def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
            pool_size: int | None = None, nee: bool = True, variant: str = "regen",
            spp_per_pass: int | None = None, gradient: str = "exact", loop: str = "while",
-           devices=None, reduction: str = "psum"):
+           devices=None, reduction: str = "psum", rng: str = DEFAULT_RNG):
     """Render one built frame. Returns (H, W, 3) float32 linear radiance.
 
     See :class:`RenderSession` for most arguments. Differentiable: when ``scene`` holds
@@ -320,7 +324,7 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
     if not traced and loop == "while":
         s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
                           pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass,
-                          devices=devices, reduction=reduction)
+                          devices=devices, reduction=reduction, rng=rng)
         for _ in s.passes():
             pass
         return s.image()
@@ -333,7 +337,7 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
             "filter (its weights are discontinuous): use filter='tent' or filter='gaussian', or "
             "gradient='naive' for the per-ray derivative")
     base = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
-                         pool_size=pool_size, variant=variant,
+                         pool_size=pool_size, variant=variant, rng=rng,
                          spp_per_pass=spp_per_pass or (1 if loop == "scan" else None))
     cfg = dataclasses.replace(base.cfg, loop=loop,
                               gradient="exact" if (gradient == "exact" and filter != "box") else "none")

@@ -357,3 +357,67 @@ def rand(seed, pixel, sample, bounce, purpose, n):
     prefix = hash_u32(seed, pixel, sample, dim)
     i = jnp.arange(n, dtype=_U32)
     return uniform_from_u32(mix32(prefix ^ i))
+
+
+# ----------------------------------------------------- Owen-scrambled Sobol (rng "sobol")
+#
+# Burley 2020, "Practical Hash-based Owen Scrambling" (JCGT 9(4)): every (bounce, purpose) of a
+# pixel draws the first two Sobol dimensions at a shuffled sample index, both the index shuffle
+# and the points Owen-scrambled by hash (the Laine-Karras permutation of the reversed bits, with
+# Vegdahl's constants). The first 2^m samples of a pixel are then a (0, m, 2)-net in every pair of
+# dimensions, and each point is uniform on [0,1)^2, so any count stays unbiased.
+
+def reverse_bits(x):
+    """The 32 bits of a uint32 in reverse order (five swap steps)."""
+    x = _u32(x)
+    for sh, m in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF)):
+        m = np.uint32(m)
+        x = ((x >> np.uint32(sh)) & m) | ((x & m) << np.uint32(sh))
+    return (x >> np.uint32(16)) | (x << np.uint32(16))
+
+
+def _laine_karras(x, seed):
+    x = x ^ (x * np.uint32(0x3D20ADEA))
+    x = x + seed
+    x = x * ((seed >> np.uint32(16)) | np.uint32(1))
+    x = x ^ (x * np.uint32(0x05526C56))
+    return x ^ (x * np.uint32(0x53A22864))
+
+
+def owen_scramble(x, seed):
+    """Nested uniform (Owen) scramble of ``x`` read as a binary fraction, keyed by ``seed``."""
+    return reverse_bits(_laine_karras(reverse_bits(x), _u32(seed)))
+
+
+def _hash_combine(seed, d: int):
+    """Boost's ``hash_combine(seed, d)``, as Burley's reference code derives per-dimension keys."""
+    return seed ^ (np.uint32((d + 0x9E3779B9) & 0xFFFFFFFF) + (seed << np.uint32(6)) + (seed >> np.uint32(2)))
+
+
+def _pascal(x):
+    """Bit j of the result is the XOR of the bits k of ``x`` whose positions contain j's
+    (Lucas: C(k, j) odd): the second Sobol dimension's matrix, up to the bit reversal."""
+    for sh, m in ((1, 0x55555555), (2, 0x33333333), (4, 0x0F0F0F0F), (8, 0x00FF00FF), (16, 0x0000FFFF)):
+        x = x ^ ((x >> np.uint32(sh)) & np.uint32(m))
+    return x
+
+
+def sobol2_u32(i):
+    """The first two dimensions of the Sobol sequence at index ``i``, as 32-bit fractions."""
+    i = _u32(i)
+    return reverse_bits(i), reverse_bits(_pascal(i))
+
+
+def sobol_u32(index, dim_key, n: int):
+    """``n`` (1 or 2) scrambled Sobol fractions (uint32, last axis) of sample ``index`` for one
+    (pixel, dimension pair) key ``dim_key``."""
+    dim_key = _u32(dim_key)
+    # the shuffled index owen(index) = reverse(LK(reverse(index)))
+    idx = reverse_bits(_laine_karras(reverse_bits(index), dim_key))
+    # owen(sobol_0(idx)) = owen(reverse(idx)) = reverse(LK(idx)); likewise for dimension 1
+    out = [reverse_bits(_laine_karras(idx, _hash_combine(dim_key, 0)))]
+    if n == 2:
+        out.append(reverse_bits(_laine_karras(_pascal(idx), _hash_combine(dim_key, 1))))
+    elif n != 1:
+        raise ValueError("a Sobol draw gives 1 or 2 dimensions")
+    return jnp.stack(out, axis=-1)

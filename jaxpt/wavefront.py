@@ -52,7 +52,8 @@ class PassConfig:
     rr_start: int = 3  # Russian roulette from this many segments on
     loop: str = "while"  # "while" (regeneration, forward-mode AD) or "scan" (bounded, reverse-mode AD)
     gradient: str = "none"  # camera derivative: "none", "exact" (film reparametrisation), "naive"
-    rng: str = "hash"  # "hash" (triple32 counter hash) or "threefry" (JAX's, for comparison)
+    rng: str = "sobol"  # "sobol" (Owen-scrambled Sobol, per-pixel dimension pairs; the default),
+    # "hash" (independent uniforms from the triple32 counter hash) or "threefry" (JAX's, for comparison)
 
 
 class PoolState(NamedTuple):
@@ -61,7 +62,7 @@ class PoolState(NamedTuple):
     next_id: jax.Array  # () next sample id of the pass to hand out
     sid: jax.Array  # (P,) sample id in the pass, -1 when the lane is free
     key: jax.Array  # (P,) uint32 hash of (seed, cell, sample index): a bounce's key is one mix
-    # away (rng "hash"; unused, zero, with "threefry")
+    # away (rng "hash"); hash of (seed, cell) (rng "sobol"); unused, zero, with "threefry"
     o: jax.Array  # (P,3) ray origin
     d: jax.Array  # (P,3) unit ray direction
     beta: jax.Array  # (P,3) path throughput
@@ -111,7 +112,8 @@ def _keys(cfg: PassConfig, sid, pass_index):
     return cell, pass_index * cfg.k + j
 
 
-RNGS = ("hash", "threefry")
+RNGS = ("sobol", "hash", "threefry")
+DEFAULT_RNG = "sobol"  # docs/PERF.md, session 5: 16% fewer samples to equal error on the seed scene
 
 
 def lane_hash(seed, cell, s, bounce, rng: str = "hash"):
@@ -135,9 +137,32 @@ def draw(base, purpose: int, n: int, rng: str = "hash"):
     return sampling.uniform_from_u32(sampling.mix32(base[..., None] ^ words))
 
 
-def camera_uniforms(seed, cell, s, rng: str = "hash"):
+# rng "sobol": the one-dimensional purposes of a vertex share Sobol pairs (purpose: (pair, axis)).
+_SOBOL_PAIRS = {P_PICK: (P_PICK, 0), P_FACE: (P_PICK, 1), P_LOBE: (P_LOBE, 0), P_FRESNEL: (P_LOBE, 1),
+                P_MCHAN: (P_MCHAN, 0), P_MDIST: (P_MCHAN, 1)}
+
+
+def sobol_draw(cell_key, s, bounce, purpose: int, n: int):
+    """``n`` (1 or 2) uniforms of sample ``s`` for one (bounce, purpose) of a cell: scrambled
+    Sobol points whose scramble keys depend on the cell (``cell_key = hash_u32(seed, cell)``),
+    the bounce and the purpose, never on the sample (rng "sobol"). Paired one-dimensional
+    purposes (``_SOBOL_PAIRS``) are the two axes of one point, computed once (XLA's CSE)."""
+    axis = None
+    if n == 1 and purpose in _SOBOL_PAIRS:
+        purpose, axis = _SOBOL_PAIRS[purpose]
+    dim = (jnp.asarray(bounce).astype(jnp.uint32) << np.uint32(8)) | np.uint32(purpose)
+    dim_key = sampling.mix32(cell_key ^ dim)
+    if axis is None:
+        return sampling.uniform_from_u32(sampling.sobol_u32(s, dim_key, n))
+    return sampling.uniform_from_u32(sampling.sobol_u32(s, dim_key, 2))[..., axis:axis + 1]
+
+
+def camera_uniforms(seed, cell, s, rng: str = DEFAULT_RNG):
     """(in-cell jitter (2,), lens uniforms (2,)) of a sample, from one key of its bounce 0.
     The resolve recomputes them (film positions) instead of storing them per sample."""
+    if rng == "sobol":
+        ck = sampling.hash_u32(seed, cell)
+        return sobol_draw(ck, s, 0, P_JITTER, 2), sobol_draw(ck, s, 0, P_LENS, 2)
     base = lane_hash(seed, cell, s, 0, rng)
     return draw(base, P_JITTER, 2, rng), draw(base, P_LENS, 2, rng)
 
@@ -148,7 +173,12 @@ def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     dt = scene.camera.eye.dtype
     jit, u_lens = camera_uniforms(seed, cell, s, cfg.rng)
     # (the same hash chain as inside camera_uniforms: XLA computes it once)
-    key = sampling.hash_u32(seed, cell, s) if cfg.rng == "hash" else jnp.zeros((), jnp.uint32)
+    if cfg.rng == "hash":
+        key = sampling.hash_u32(seed, cell, s)
+    elif cfg.rng == "sobol":  # the cell's key; the sample index comes from the lane's sid
+        key = sampling.hash_u32(seed, cell)
+    else:
+        key = jnp.zeros((), jnp.uint32)
     x, y = film_point(cfg.layout, cell, jit.astype(dt))
     o, d = generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
     return o, d, key
@@ -222,10 +252,15 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         mid = sp.material
         front = dot(wo, sp.n) > 0
         with jax.named_scope("rng"):
-            base = lane_keys(sid, key, bounce)
+            if cfg.rng == "sobol":
+                s_index = _keys(cfg, jnp.maximum(sid, 0), pass_index)[1]
+            else:
+                base = lane_keys(sid, key, bounce)
 
         def rand(purpose, n):
             with jax.named_scope("rng"):
+                if cfg.rng == "sobol":
+                    return sobol_draw(key, s_index, bounce, purpose, n).astype(dt)
                 return draw(base, purpose, n, cfg.rng).astype(dt)
 
         if med:

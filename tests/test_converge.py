@@ -1,6 +1,9 @@
 """``jaxpt.converge`` and ``jaxpt converge``: unbiasedness shows as relMSE falling like 1/spp.
 
-Tolerances, on a 16x16 closed box (tests/conftest.py ``box_scene``, depth 3, NEE on), spp points
+With independent samples (``rng="hash"``) an unbiased estimator's relMSE is exactly
+proportional to 1/spp in expectation, so the flatness and bias checks use that sampler; the
+default Owen-scrambled Sobol sampler falls at least as fast (its slope is steeper), which a
+test below checks. Tolerances, on a 16x16 closed box (tests/conftest.py ``box_scene``, depth 3, NEE on), spp points
 1, 2, 4, ..., 64 of one progressive session, against a 1024 spp render with another seed:
 
 - relMSE*spp stays within a factor 2 across the points (max / min <= 2). Measured: 1.64 for
@@ -94,7 +97,8 @@ def test_box_downsample_is_block_mean():
 
 def test_unbiased_relmse_times_spp_is_flat(box):
     desc, _, ref = box
-    rep = convergence(desc, spp_points=PTS, reference=ref, seed=0)
+    rep = convergence(desc, spp_points=PTS, reference=ref, seed=0, rng="hash")
+    assert rep["rng"] == "hash"
     assert [p["spp"] for p in rep["points"]] == PTS
     prod = np.array([p["relmse_spp"] for p in rep["points"]])
     assert np.allclose(prod, [p["relmse"] * p["spp"] for p in rep["points"]])
@@ -111,7 +115,7 @@ def test_unbiased_relmse_times_spp_is_flat(box):
 def test_biased_estimators_are_flagged(box):
     _, scene, ref = box
     # One sample per pass: the pass increments are single samples, clamped one by one.
-    s = RenderSession(scene, spp=PTS[-1], key=0, spp_per_pass=1)
+    s = RenderSession(scene, spp=PTS[-1], key=0, spp_per_pass=1, rng="hash")
     prev = np.zeros_like(ref, dtype=np.float64)
     clamped = np.zeros_like(prev)
     err_plain, err_clamped, err_offset = [], [], []
@@ -130,6 +134,18 @@ def test_biased_estimators_are_flagged(box):
     for name, errs in (("clamped", err_clamped), ("offset", err_offset)):
         f = fit_slope(PTS, errs)
         assert f.flagged, (name, f)
+
+
+def test_sobol_converges_at_least_as_fast_as_independent_sampling(box):
+    """The default sampler: not flagged (slope steeper than -0.8), and at 64 spp its relMSE is
+    below the independent sampler's. Measured on this box (seed 0): slope -1.28 against -1.12,
+    relMSE at 64 spp 0.76 of the independent sampler's."""
+    desc, _, ref = box
+    sob = convergence(desc, spp_points=PTS, reference=ref, seed=0)
+    ind = convergence(desc, spp_points=PTS, reference=ref, seed=0, rng="hash")
+    assert sob["rng"] == "sobol"
+    assert not sob["slope_flagged"] and sob["slope"] <= SLOPE_RANGE[1], sob["slope"]
+    assert sob["points"][-1]["relmse"] < ind["points"][-1]["relmse"], (sob["points"][-1], ind["points"][-1])
 
 
 # ---------------------------------------------------------------------------------------------

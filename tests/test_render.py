@@ -235,28 +235,31 @@ def test_filters_preserve_flat_field():
             assert abs(part.mean() - 0.5) < 4 * se + 1e-6, (f, part.mean(), se)
 
 
-def _lowered_text(sc):
+def _lowered_text(sc, rng="sobol"):
     from jaxpt.render import _pass_step
 
-    s = RenderSession(sc, spp=1)
+    s = RenderSession(sc, spp=1, rng=rng)
     return _pass_step.lower(*s._args(1), cfg=s.cfg).as_text(debug_info=True)
 
 
-def test_program_leaves_out_unused_features():
+@pytest.mark.parametrize("rng,ratio", [("sobol", 1.2), ("hash", 1.3)])
+def test_program_leaves_out_unused_features(rng, ratio):
     """The diffuse-only program lacks glass, mirror, glossy and thin-lens code and is
-    clearly smaller than one with all of them."""
-    diffuse = _lowered_text(scene_of(box_scene(res=(8, 8))))
+    clearly smaller than one with all of them: by more than ``ratio`` in lowered text (measured
+    1.25 with the Sobol sampler, whose draws are a larger share of both programs, and 1.38 with
+    the counter hash)."""
+    diffuse = _lowered_text(scene_of(box_scene(res=(8, 8))), rng)
     mats = ("\nMATERIAL 2\nREFR 1\nREFRIOR 1.5\n\nMATERIAL 3\nREFL 1\n\n"
             "MATERIAL 4\nREFL 1\nSPECX 50\n")
     objs = "".join(f"\nOBJECT {7 + i}\nsphere\nmaterial {2 + i}\nframe 0\nTRANS {2 * i - 2} 2 0\n"
                    "ROTAT 0 0 0\nSCALE 1 1 1\n" for i in range(3))
     full = _lowered_text(scene_of(box_scene(res=(8, 8), extra_materials=mats, extra_objects=objs,
-                                            camera_extra="FOCAL 8\nAPERTURE 0.2\n")))
+                                            camera_extra="FOCAL 8\nAPERTURE 0.2\n")), rng)
     for scope in ("lobe_glass", "lobe_mirror", "lobe_glossy", "thin_lens", "shape_sphere"):
         assert scope not in diffuse, scope
         assert scope in full, scope
     assert "shape_mesh" not in diffuse and "emitter_mesh" not in diffuse
-    assert len(full) > 1.3 * len(diffuse), (len(full), len(diffuse))
+    assert len(full) > ratio * len(diffuse), (len(full), len(diffuse))
 
 
 def test_float64_mode_matches_float32():
