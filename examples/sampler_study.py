@@ -15,7 +15,6 @@ import argparse
 import dataclasses
 import json
 import sys
-import time
 
 import numpy as np
 
@@ -71,17 +70,17 @@ def main(argv=None) -> int:
                 render_mitsuba(mi_scene, [spp], seed0=10_000)  # compiles this spp's kernel
                 errs, secs = [], []
                 for seed in range(a.seeds):
-                    t0 = time.perf_counter()
                     (img,), (dt,) = render_mitsuba(mi_scene, [spp], seed0=seed + 1)
                     errs.append(relmse(img, ref))
                     secs.append(dt)
                 rows.append({"renderer": "mitsuba", "sampler": sampler, "spp": spp,
-                             "relmse": float(np.mean(errs)), "relmse_seeds": errs,
+                             "relmse": float(np.mean(errs)),
+                             "relmse_seeds": errs,
                              "seconds": float(np.median(secs)),
                              "samples_per_second": n * n * spp / float(np.median(secs))})
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    print(f"{'renderer':8s} {'sampler':12s} {'spp':>5s} {'relMSE':>9s} {'relMSE*spp':>10s} {'samples/s':>10s} "
-          f"{'s to 1e-2':>9s}")
+    print(f"{'renderer':8s} {'sampler':12s} {'spp':>5s} {'relMSE':>9s} {'relMSE*spp':>10s} "
+          f"{'samples/s':>10s} {'s to 1e-2':>9s}")
     for r in rows:
         # seconds to relMSE 1e-2 at this point's efficiency (relMSE ~ 1/spp)
         t = r["relmse"] * r["spp"] / 1e-2 * n * n / r["samples_per_second"]

@@ -3,8 +3,9 @@
 With independent samples (``rng="hash"``) an unbiased estimator's relMSE is exactly
 proportional to 1/spp in expectation, so the flatness and bias checks use that sampler; the
 default Owen-scrambled Sobol sampler falls at least as fast (its slope is steeper), which a
-test below checks. Tolerances, on a 16x16 closed box (tests/conftest.py ``box_scene``, depth 3, NEE on), spp points
-1, 2, 4, ..., 64 of one progressive session, against a 1024 spp render with another seed:
+test below checks. Tolerances, on a 16x16 closed box (tests/conftest.py ``box_scene``, depth 3,
+NEE on), spp points 1, 2, 4, ..., 64 of one progressive session, against a 1024 spp render with
+another seed:
 
 - relMSE*spp stays within a factor 2 across the points (max / min <= 2). Measured: 1.64 for
   seed 0. With 256 pixels the relMSE of one image is itself noisy, and heavy-tailed samples make

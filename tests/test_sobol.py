@@ -35,14 +35,16 @@ def test_unscrambled_points_are_sobol():
     d0, d1 = (np.asarray(x) for x in sampling.sobol2_u32(jnp.asarray(i)))
     rev = np.array([int(f"{int(x):032b}"[::-1], 2) for x in i], np.uint64)
     assert np.array_equal(d0.astype(np.uint64), rev)
-    assert np.array_equal(d1.astype(np.uint64), np.array([_sobol_dim1_reference(int(x)) for x in i], np.uint64))
+    ref = np.array([_sobol_dim1_reference(int(x)) for x in i], np.uint64)
+    assert np.array_equal(d1.astype(np.uint64), ref)
     assert np.array_equal(np.asarray(sampling.reverse_bits(sampling.reverse_bits(jnp.asarray(i)))), i)
 
 
 def _is_net(u, m):
     """Whether 2^m points of [0,1)^2 have one point in every elementary interval of area 2^-m."""
     for k in range(m + 1):
-        cell = np.floor(u[:, 0] * 2**k).astype(np.int64) * 2 ** (m - k) + np.floor(u[:, 1] * 2 ** (m - k)).astype(np.int64)
+        cx = np.floor(u[:, 0] * 2**k).astype(np.int64)
+        cell = cx * 2 ** (m - k) + np.floor(u[:, 1] * 2 ** (m - k)).astype(np.int64)
         if not np.array_equal(np.bincount(cell, minlength=2**m), np.ones(2**m, np.int64)):
             return False
     return True
