@@ -248,7 +248,7 @@ def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
 
 def ratios(out: dict) -> list[dict]:
     """jaxpt/Mitsuba per scene: samples/s of jaxpt's fastest NEE run (> 1: jaxpt faster) and
-    seconds to the relMSE target (< 1: jaxpt faster)."""
+    seconds to the relMSE target (< 1: jaxpt faster) of the first ``--rng`` listed."""
     res = []
     for m in out["mitsuba"]["runs"]:
         if "samples_per_second" not in m:
@@ -263,6 +263,7 @@ def ratios(out: dict) -> list[dict]:
         mt = m.get("time_to_error", {})
         if tte and tte[0]["seconds"] and mt.get("seconds"):
             row["seconds_to_target_ratio"] = tte[0]["seconds"] / mt["seconds"]
+            row["rng"] = tte[0].get("rng")
         res.append(row)
     return res
 

@@ -1,5 +1,6 @@
 """The Owen-scrambled Sobol sampler (rng "sobol", the default): the points, their
-stratification, their uniformity under scrambling, and the renderer with them.
+stratification, their uniformity under scrambling, and the renderer with them. (Determinism
+across pool sizes, variants and pass splits is tests/test_render.py's, on the default sampler.)
 
 Every statistical check states its tolerance; seeds are fixed."""
 
@@ -108,11 +109,3 @@ def test_sobol_renders_converge_to_the_same_image_as_independent_sampling():
     e_sob = np.mean((sob - ref) ** 2)
     e_hash = np.mean((hsh - ref) ** 2)
     assert e_sob < 0.8 * e_hash, (e_sob, e_hash)
-
-
-def test_sobol_is_deterministic_across_pool_sizes_and_pass_splits():
-    sc = build_scene(parse_scene(box_scene(res=(12, 10), spp=1)))
-    a = render(sc, spp=8, key=4, pool_size=4096, rng="sobol")
-    assert np.array_equal(a, render(sc, spp=8, key=4, pool_size=257, variant="compact", rng="sobol"))
-    np.testing.assert_allclose(a, render(sc, spp=8, key=4, spp_per_pass=3, rng="sobol"), rtol=1e-5, atol=1e-6)
-    assert not np.array_equal(a, render(sc, spp=8, key=5, rng="sobol"))
