@@ -165,7 +165,8 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser(
         "converge", help="measure error against spp and render time (convergence table)",
         description="Render progressively, stop at each spp point, and compare with a reference: "
-                    "relMSE, RMSE, mean CIEDE2000 and relMSE*spp (flat for an unbiased estimator), "
+                    "relMSE, RMSE, mean CIEDE2000 and relMSE*spp (flat for an unbiased estimator with "
+                    "independent samples, --rng hash; falling with the default sobol sampler), "
                     "with the slope of log relMSE against log spp (about -1 when unbiased; flatter "
                     "than -0.8 is flagged as bias or fireflies). Seconds are cumulative render "
                     "seconds after compilation; compile time is reported separately.")

@@ -6,7 +6,9 @@ compilation (compile time is reported on its own), and compares each image with 
 
 - ``relmse`` (mean of ``(img - ref)^2 / (ref^2 + 0.01)``), ``rmse``, ``delta_e`` (mean CIEDE2000),
   see :mod:`jaxpt.metrics`;
-- ``relmse * spp``: flat for an unbiased estimator, whose variance falls as ``1/spp``;
+- ``relmse * spp``: flat for an unbiased estimator with independent samples (``rng="hash"``),
+  whose variance falls as ``1/spp``; falling for the default stratified sampler (``"sobol"``),
+  whose error falls faster;
 - the least-squares slope of ``log relMSE`` against ``log spp`` (:func:`fit_slope`): about -1 for
   an unbiased estimator; a slope flatter than ``-0.8`` is flagged: a bias (the error stops
   falling) or fireflies (rare huge samples that dominate the mean squared error).
@@ -303,7 +305,8 @@ def slope_line(report: dict) -> str:
         return "slope of log relMSE against log spp: - (needs two points or more)"
     thr = report.get("slope_threshold", SLOPE_THRESHOLD)
     verdict = (f"FLAGGED: flatter than {thr:g}: bias or fireflies" if report.get("slope_flagged")
-               else f"ok (unbiased: about -1; flagged when flatter than {thr:g})")
+               else f"ok (unbiased: about -1, steeper with a stratified sampler; flagged when flatter "
+                    f"than {thr:g})")
     return f"slope of log relMSE against log spp: {s:.3f}  {verdict}"
 
 
