@@ -31,8 +31,8 @@ VARIANTS = ("regen", "mask", "compact", "sort")
 # moves live lanes to the front each iteration (the seed's stream compaction; with fixed
 # shapes it only reorders). sort: as regen, plus lanes sorted by ray-direction octant each
 # iteration (coherence). All four give the same image bit for bit (keys follow samples).
-_LANE_FIELDS = ("sid", "key", "o", "d", "beta", "L", "bounce", "pdf_prev", "delta_prev", "eta2", "medium",
-                "v_prev")
+_LANE_FIELDS = ("sid", "key", "s_index", "o", "d", "beta", "L", "bounce", "pdf_prev", "delta_prev", "eta2",
+                "medium", "v_prev")
 
 # Random-number purposes (the last word of the key).
 P_JITTER, P_LENS, P_LOBE, P_DIR, P_FRESNEL, P_PICK, P_FACE, P_LIGHT, P_RR = range(9)
@@ -76,6 +76,7 @@ class PoolState(NamedTuple):
     segments: jax.Array  # () path segments traced (for statistics)
     medium: jax.Array | None = None  # (P,) material id of the medium the ray is in, -1 none
     v_prev: jax.Array | None = None  # (P,3) last scattering vertex (MIS across matched boundaries)
+    s_index: jax.Array | None = None  # (P,) uint32 the lane's sample index in its cell (rng "sobol")
 
 
 def _permute_lanes(st: PoolState, variant: str) -> PoolState:
@@ -168,7 +169,7 @@ def camera_uniforms(seed, cell, s, rng: str = DEFAULT_RNG):
 
 
 def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
-    """Camera ray of one pass sample and the sample's key (see ``PoolState.key``)."""
+    """Camera ray of one pass sample, the sample's key (see ``PoolState.key``) and its index."""
     cell, s = _keys(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
     jit, u_lens = camera_uniforms(seed, cell, s, cfg.rng)
@@ -181,7 +182,7 @@ def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
         key = jnp.zeros((), jnp.uint32)
     x, y = film_point(cfg.layout, cell, jit.astype(dt))
     o, d = generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
-    return o, d, key
+    return o, d, key, jnp.asarray(s).astype(jnp.uint32)
 
 
 def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
@@ -224,10 +225,11 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         give = want & (new_id < n_total)
         next_id = jnp.minimum(st.next_id + jnp.sum(want, dtype=jnp.int32), n_total)
         with jax.named_scope("camera"):
-            co, cd, ckey = cam_fn(jnp.where(give, new_id, 0))
+            co, cd, ckey, cs = cam_fn(jnp.where(give, new_id, 0))
         g3 = give[:, None]
         sid = jnp.where(give, new_id, st.sid)
         key = jnp.where(give, ckey, st.key)
+        s_index = jnp.where(give, cs, st.s_index) if cfg.rng == "sobol" else None
         o = jnp.where(g3, co, st.o)
         d = jnp.where(g3, cd, st.d)
         beta = jnp.where(g3, 1.0, st.beta)
@@ -252,9 +254,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         mid = sp.material
         front = dot(wo, sp.n) > 0
         with jax.named_scope("rng"):
-            if cfg.rng == "sobol":
-                s_index = _keys(cfg, jnp.maximum(sid, 0), pass_index)[1]
-            else:
+            if cfg.rng != "sobol":
                 base = lane_keys(sid, key, bounce)
 
         def rand(purpose, n):
@@ -396,7 +396,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         sid = jnp.where(term, -1, sid)
         segments = st.segments + jnp.sum(active, dtype=jnp.int32)
         return PoolState(next_id, sid, key, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
-                         nonfinite, segments, medium if med else None, v_prev if med else None)
+                         nonfinite, segments, medium if med else None, v_prev if med else None, s_index)
 
     def cond(st: PoolState):
         return (st.next_id < n_total) | jnp.any(st.sid >= 0)
@@ -409,7 +409,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         delta_prev=jnp.ones((P,), bool), eta2=jnp.ones((P,), dt),
         buffer=jnp.zeros((0 if scan else n_buf, 3), dt),
         nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32),
-        medium=jnp.full((P,), -1, jnp.int32) if med else None, v_prev=z3 if med else None)
+        medium=jnp.full((P,), -1, jnp.int32) if med else None, v_prev=z3 if med else None,
+        s_index=jnp.zeros((P,), jnp.uint32) if cfg.rng == "sobol" else None)
     if cfg.depth <= 0:
         final = init
     elif scan:
