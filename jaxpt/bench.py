@@ -45,7 +45,7 @@ def _peak_bytes() -> int | None:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def lane_bytes(scene) -> int:
+def lane_bytes(scene, rng: str = DEFAULT_RNG) -> int:
     """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``)."""
     f = 4 if scene.camera.eye.dtype == np.float32 else 8
     # sid, bounce (int32), key (uint32); o, d, beta, L (3 floats each); pdf_prev, eta2;
@@ -53,6 +53,8 @@ def lane_bytes(scene) -> int:
     n = 4 + 4 + 4 + 12 * f + 2 * f + 1
     if scene.features.media:
         n += 4 + 3 * f  # medium id, last scattering vertex
+    if rng == "sobol":
+        n += 4  # the sample index
     return n
 
 
@@ -190,7 +192,6 @@ def main(argv=None) -> int:
         desc = load_scene(path)
         desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=w, height=h))
         scene = build_scene(desc)
-        lane_b = lane_bytes(scene)
         pools = [int(x) for x in a.pool_sizes.split(",")] if a.pool_sizes else [None]
         for variant in a.variants.split(","):
             for nee in a.nee.split(","):
@@ -199,7 +200,7 @@ def main(argv=None) -> int:
                         r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
                                        pool_size=pool, devices=devices, rng=rng)
                         r["scene"] = path
-                        r["bandwidth"] = bandwidth_bound(r, lane_b, copy_bps)
+                        r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
                         out["runs"].append(r)
                         _log(r)
         ref = None

@@ -38,9 +38,9 @@ def _while_eqns(jaxpr):
                     yield from _while_eqns(inner)
 
 
-def _carried_lane_bytes(scene, pool):
+def _carried_lane_bytes(scene, pool, rng):
     """Bytes per lane of the while loop's carry, read from the traced program itself."""
-    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4)
+    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng)
     assert s.cfg.pool == pool
     jaxpr = jax.make_jaxpr(lambda *a: _pass_body(*a, cfg=s.cfg))(*s._args(4))
     loops = list(_while_eqns(jaxpr.jaxpr))
@@ -49,11 +49,12 @@ def _carried_lane_bytes(scene, pool):
     return sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in avals if a.shape and a.shape[0] == pool)
 
 
+@pytest.mark.parametrize("rng", ["sobol", "hash"])
 @pytest.mark.parametrize("name", ["cornell.txt", "medium.txt"])
-def test_lane_bytes_is_what_the_loop_carries(name):
+def test_lane_bytes_is_what_the_loop_carries(name, rng):
     scene = build_scene(_small(SCENES / name))
     pool = 96  # differs from the pass buffer's length (k * cells = 256 at 8x8, 4 spp)
-    assert bench.lane_bytes(scene) == _carried_lane_bytes(scene, pool)
+    assert bench.lane_bytes(scene, rng) == _carried_lane_bytes(scene, pool, rng)
 
 
 def test_bandwidth_bound_arithmetic():
@@ -92,7 +93,9 @@ def test_bench_json_report(capsys):
     assert r["spp"] == 2 and r["nee"] is True and r["samples_per_second"] > 0
     assert 3.0 <= r["segments_per_sample"] <= 8.0  # the seed scene at depth 8
     bw = r["bandwidth"]
-    assert bw["lane_bytes"] == 69
+    # the default (Sobol) sampler's carry: 69 bytes of path state + its 4-byte sample index
+    # (checked against the traced loop by test_lane_bytes_is_what_the_loop_carries)
+    assert r["rng"] == "sobol" and bw["lane_bytes"] == 73
     assert 0 < bw["fraction_of_copy_bandwidth"] < 1
     assert out["copy_bytes_per_second"] > 1e8
     assert "mitsuba" not in out
