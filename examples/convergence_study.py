@@ -61,9 +61,12 @@ def main(argv=None) -> int:
     show(rep, f"jaxpt regen no NEE ({rep['device']})")
     if not a.no_mitsuba and peer_mitsuba.mitsuba_available():
         mv = a.mi_variant or peer_mitsuba.default_variant(device_kind())
-        rep = peer_mitsuba.mitsuba_convergence(a.scene, spp_points=pts, reference=a.reference,
-                                               resolution=(w, h), variant=mv)
-        show(rep, rep["renderer"])
+        try:
+            rep = peer_mitsuba.mitsuba_convergence(a.scene, spp_points=pts, reference=a.reference,
+                                                   resolution=(w, h), variant=mv)
+            show(rep, rep["renderer"])
+        except ValueError as e:  # a feature the translation does not cover (media)
+            print(f"mitsuba: skipped: {e}", flush=True)
     # Side by side: seconds to each spp point, and relMSE (variants share theirs).
     print("| spp | " + " | ".join(labels) + " |")
     print("| --- | " + " | ".join("---" for _ in labels) + " |")
