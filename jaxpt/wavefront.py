@@ -176,7 +176,7 @@ def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     # (the same hash chain as inside camera_uniforms: XLA computes it once)
     if cfg.rng == "hash":
         key = sampling.hash_u32(seed, cell, s)
-    elif cfg.rng == "sobol":  # the cell's key; the sample index comes from the lane's sid
+    elif cfg.rng == "sobol":  # the cell's key; the lane keeps the sample index (returned below)
         key = sampling.hash_u32(seed, cell)
     else:
         key = jnp.zeros((), jnp.uint32)
