@@ -109,3 +109,16 @@ def test_sobol_renders_converge_to_the_same_image_as_independent_sampling():
     e_sob = np.mean((sob - ref) ** 2)
     e_hash = np.mean((hsh - ref) ** 2)
     assert e_sob < 0.8 * e_hash, (e_sob, e_hash)
+
+
+def test_sobol_u32_is_the_textbook_composition():
+    """``sobol_u32`` folds the bit reversals together; it must equal Burley's composition:
+    owen(sobol_d(owen(index, key)), hash_combine(key, d)) for d = 0, 1."""
+    i = jnp.asarray(np.r_[np.arange(2048), [2**31 + 3, 2**32 - 1]].astype(np.uint32))
+    for key in (0, 77, 0xFFFFFFFF):
+        k = jnp.uint32(key)
+        shuffled = sampling.owen_scramble(i, k)
+        d0, d1 = sampling.sobol2_u32(shuffled)
+        want = np.stack([np.asarray(sampling.owen_scramble(d0, sampling._hash_combine(k, 0))),
+                         np.asarray(sampling.owen_scramble(d1, sampling._hash_combine(k, 1)))], axis=-1)
+        assert np.array_equal(np.asarray(sampling.sobol_u32(i, k, 2)), want), key
