@@ -5,7 +5,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import colour
 import numpy as np
 import pytest
 
@@ -14,6 +13,9 @@ try:
 except ImportError:  # running `pytest` without the repository root on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from jaxpt import metrics as M
+from jaxpt.image import import_colour  # noqa: E402  (colour-science without its matplotlib warning)
+
+colour = import_colour()
 
 REF = np.array([[[1.0, 0.0, 2.0], [0.5, 0.5, 0.5]]])
 IMG = np.array([[[2.0, 0.0, 2.0], [0.5, 1.5, 0.0]]])
