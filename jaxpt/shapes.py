@@ -85,8 +85,13 @@ def _sphere_t(o, d, a, r2, tmin):
 def ray_cube(o, d, tmin):
     """Nearest t > tmin of the object-space ray (component tuples) against the unit cube
     [-0.5, 0.5]^3 (slab test; inf if none)."""
-    inv_d = tuple(1.0 / c for c in d)  # +-inf for a zero component: handled without 0*inf
-    return ray_box((-0.5,) * 3, (0.5,) * 3, o, inv_d, tuple(c == 0 for c in d), tmin)
+    return ray_box((-0.5,) * 3, (0.5,) * 3, o, *_slab_dirs(d), tmin)
+
+
+def _slab_dirs(d):
+    """``(1/d, d == 0)`` per component, for :func:`ray_box`: +-inf for a zero component, which
+    ``ray_box`` masks instead of forming 0*inf."""
+    return tuple(1.0 / c for c in d), tuple(c == 0 for c in d)
 
 
 def ray_box(lo, hi, o, inv_d, zero, tmin):
@@ -131,8 +136,7 @@ def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
     if n <= _UNROLL:
         aligned = shapes.axis_aligned
         if kind == KIND_CUBE and any(aligned):
-            inv_d = tuple(1.0 / c for c in d3)  # +-inf for a zero component (masked in ray_box)
-            zero = tuple(c == 0 for c in d3)
+            inv_d, zero = _slab_dirs(d3)  # one 1/d per ray, shared by every box
         ts = []
         for j in range(n):
             if j < len(aligned) and aligned[j]:
