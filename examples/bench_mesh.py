@@ -46,7 +46,7 @@ UP 0 1 0
 ) + "\nOBJECT 6\nmesh ico.obj\nmaterial 2\nframe 0\nTRANS 0 3 0\nROTAT 0 0 0\nSCALE 5 5 5\n"
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--spp", type=int, default=4)
@@ -55,7 +55,7 @@ def main():
                     help="comma-separated subdivision levels (overrides --max-subdiv), e.g. 1,6")
     ap.add_argument("--repeat", type=int, default=1,
                     help="render each scene this many times and report the best rate")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     subs = [int(x) for x in a.subdivs.split(",")] if a.subdivs else range(1, a.max_subdiv + 1)
     print(f"device={device_kind()} resolution={a.resolution} spp={a.spp}")
     with tempfile.TemporaryDirectory() as tmp:

@@ -9,6 +9,9 @@
 # PART 2: the mesh series, the focus-derivative cost and the medium against SCATTER 0.
 # PART 3: the convergence study of the seed scene: jaxpt's variants, NEE off, and Mitsuba.
 # PART 4: the pool variants with NEE off alone, and the mesh series (80, 20 480, 1.31 M triangles).
+# PART 5: the traversal's knobs against mesh size (examples/bench_traversal.py), with and without
+#         XLA's device-side while loops (command buffers), and the seed scene's bench with both.
+# PART 6: the convergence study of the other bundled scenes at 400x400 (examples/convergence_bundled.py).
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
 # .whl (see docs/PERF.md, "How the GPU figures are made").
@@ -62,5 +65,21 @@ if want 4; then
         --variants regen,mask,compact,sort --nee off --json >"$out/bench_variants_neeoff.json"
     run timeout 200 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,5,8 \
         >>"$log"
+fi
+if want 5; then
+    run timeout 220 python3 examples/bench_traversal.py --subdivs 1,5,8 --configs base,u2,u4,u8,u4all \
+        --render 400x64 --render-subdivs 1,8 >>"$log"
+    cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
+    echo "### XLA_FLAGS=$cb" >>"$log"
+    XLA_FLAGS=$cb run timeout 150 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,u4 \
+        --render 400x64 --render-subdivs 1,8 --render-configs base,u4 >>"$log"
+    XLA_FLAGS=$cb run timeout 70 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+        --nee on --mitsuba off >>"$log"
+    run timeout 70 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+        --nee on --mitsuba off >>"$log"
+fi
+if want 6; then
+    run timeout 560 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
+        >"$out/convergence_bundled.md"
 fi
 exit 0

@@ -305,6 +305,8 @@ _MIN_POOL = 32  # the last compaction stage's lane count
 _COMPACT_FROM = 8192  # smaller batches run the plain vmapped loop (one loop body to compile)
 _MAX_STAGES = 4  # at most this many shrinks: each stage is one more loop body to compile
 _SHRINK = 4  # each stage's pool is this many times smaller than the last
+_TAIL_UNROLL = 1  # traversal steps per loop iteration in stages of at most _UNROLL_LANES lanes
+_UNROLL_LANES = 65536
 
 
 def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
@@ -321,9 +323,11 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
     lane = jnp.arange(P, dtype=jnp.int32)
     out = _finish(st)
 
-    def masked_step(c):  # a done lane's step leaves it unchanged (see _step)
+    def masked_step(c, k=1):  # a done lane's step leaves it unchanged (see _step)
         r, m, s, ln = c
-        return r, m, step(r, m, s), ln
+        for _ in range(k):
+            s = step(r, m, s)
+        return r, m, s, ln
 
     carry = (ray, tmin, st, lane)
     size = P
@@ -331,7 +335,9 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
     while True:  # static stages: pool sizes are Python ints
         stages += 1
         nxt = size // _SHRINK if size > _MIN_POOL and stages <= _MAX_STAGES else 0
-        carry = lax.while_loop(lambda c, n=nxt: jnp.sum(c[2].node >= 0) > n, masked_step, carry)
+        k = _TAIL_UNROLL if size <= _UNROLL_LANES else 1
+        carry = lax.while_loop(lambda c, n=nxt: jnp.sum(c[2].node >= 0) > n,
+                               partial(masked_step, k=k), carry)
         ln = carry[3]
         out = tuple(x.at[ln].set(y, mode="drop") for x, y in zip(out, _finish(carry[2]), strict=True))
         if nxt == 0:
