@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import io
 import json
 import sys
@@ -38,8 +37,7 @@ SCENES = ("glass", "glossy", "mirror", "dof", "frames", "mesh", "medium")
 
 
 def reference(path, w, h, spp, seed=987_654):
-    desc = load_scene(path)
-    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=w, height=h))
+    desc = load_scene(path).with_camera(width=w, height=h)
     s = RenderSession(build_scene(desc), spp=spp, key=seed, rng="hash")
     s.compile()
     for _ in s.passes():

@@ -1,7 +1,6 @@
 """Correctness across pool sizes on the present device: the seed scene at 200x200 against the
 box-downsampled Mitsuba reference (image mean and relMSE), for several pool sizes."""
 
-import dataclasses
 import sys
 
 
@@ -14,7 +13,7 @@ from jaxpt.scene_file import load_scene
 
 ref, _ = load_reference(sys.argv[1], 200, 200)
 desc = load_scene(bundled_scene())
-desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=200, height=200))
+desc = desc.with_camera(width=200, height=200)
 sc = build_scene(desc)
 print("device", device_kind(), "ref mean", ref.mean(axis=(0, 1)))
 for pool in (4096, 262144, 1 << 20):

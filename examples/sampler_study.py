@@ -12,7 +12,6 @@ against time follows (seconds = N * pixels / samples/s). See docs/PERF.md, sessi
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 
@@ -40,7 +39,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     n = a.resolution
     desc = load_scene(a.scene)
-    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=n, height=n))
+    desc = desc.with_camera(width=n, height=n)
     ref, _ = load_reference(a.reference, n, n)
     spps = [int(x) for x in a.spp.split(",")]
     rows = []

@@ -155,7 +155,6 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
-    import dataclasses
 
     from . import distributed, peer_mitsuba
     from .converge import load_reference
@@ -189,8 +188,7 @@ def main(argv=None) -> int:
             print(f"mitsuba: {notes[0]}; no Mitsuba timings", file=sys.stderr)
             use_mi = False
     for si, path in enumerate(scenes):
-        desc = load_scene(path)
-        desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=w, height=h))
+        desc = load_scene(path).with_camera(width=w, height=h)
         scene = build_scene(desc)
         pools = [int(x) for x in a.pool_sizes.split(",")] if a.pool_sizes else [None]
         for variant in a.variants.split(","):

@@ -36,7 +36,6 @@ Exit status:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import re
@@ -289,9 +288,7 @@ def _with_overrides(desc: SceneDesc, args) -> SceneDesc:
         changes["depth"] = args.depth
     if args.out is not None:
         changes["file"] = args.out
-    if not changes:
-        return desc
-    return dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, **changes)).validate()
+    return desc.with_camera(**changes)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -28,7 +28,6 @@ reference and the compilation are outside them.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from pathlib import Path
@@ -157,9 +156,7 @@ def _desc_for(scene, resolution, depth):
         changes["width"], changes["height"] = (int(resolution[0]), int(resolution[1]))
     if depth is not None:
         changes["depth"] = int(depth)
-    if changes:
-        desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, **changes)).validate()
-    return desc, name
+    return desc.with_camera(**changes), name
 
 
 def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,

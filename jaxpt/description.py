@@ -7,6 +7,7 @@ rules; the parser calls it, and so does ``build_scene``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -113,6 +114,13 @@ class SceneDesc:
     objects: tuple[ObjectDesc, ...]
     source: str | None = None
     base_dir: Path = field(default_factory=Path.cwd)
+
+    def with_camera(self, **changes) -> "SceneDesc":
+        """This scene with the named camera fields replaced (``width=``, ``height=``,
+        ``depth=``, ``iterations=``, ...), validated; the scene itself when none are given."""
+        if not changes:
+            return self
+        return dataclasses.replace(self, camera=dataclasses.replace(self.camera, **changes)).validate()
 
     @property
     def num_frames(self) -> int:

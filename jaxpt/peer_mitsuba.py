@@ -290,7 +290,6 @@ def peer_time_to_error(mi_scene, reference, *, increment: int, target=1e-2, max_
 def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resolution=None, depth=None,
                         variant="llvm_ad_rgb", time_budget=None, threads=None, progress=None) -> dict:
     """The jaxpt ``convergence`` report, measured with Mitsuba 3 on the translated scene."""
-    import dataclasses
 
     desc = load_scene(scene_path)
     changes = {}
@@ -298,8 +297,7 @@ def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resol
         changes["width"], changes["height"] = resolution
     if depth is not None:
         changes["depth"] = depth
-    if changes:
-        desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, **changes)).validate()
+    desc = desc.with_camera(**changes)
     w, h = desc.camera.width, desc.camera.height
     variant, notes = pick_variant(variant)
     import mitsuba as mi
