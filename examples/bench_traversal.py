@@ -33,7 +33,9 @@ from jaxpt.bvh_build import build_bvh  # noqa: E402
 from jaxpt.obj import icosphere  # noqa: E402
 
 CONFIGS = {  # name: (stages, shrink, tail unroll, unroll lanes)
-    "base": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536),
+    "base": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62),
+    "sort": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=0),
+    "sortu4": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=4, _UNROLL_LANES=65536, _SORT_NODES=0),
     "u2": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=2, _UNROLL_LANES=65536),
     "u4": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=4, _UNROLL_LANES=65536),
     "u8": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=8, _UNROLL_LANES=65536),

@@ -67,15 +67,15 @@ if want 4; then
         >>"$log"
 fi
 if want 5; then
-    run timeout 220 python3 examples/bench_traversal.py --subdivs 1,5,8 --configs base,u2,u4,u8,u4all \
-        --render 400x64 --render-subdivs 1,8 >>"$log"
+    run timeout 300 python3 examples/bench_traversal.py --subdivs 1,5,8 --configs base,u2,u4,u8,u4all,sort,sortu4 \
+        --render 400x64 --render-subdivs 1,8 --render-configs base,u4,u8,sortu4 >>"$log"
     cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
     echo "### XLA_FLAGS=$cb" >>"$log"
-    XLA_FLAGS=$cb run timeout 150 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,u4 \
+    XLA_FLAGS=$cb run timeout 120 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,u4 \
         --render 400x64 --render-subdivs 1,8 --render-configs base,u4 >>"$log"
-    XLA_FLAGS=$cb run timeout 70 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    XLA_FLAGS=$cb run timeout 55 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
-    run timeout 70 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    run timeout 55 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
 fi
 if want 6; then

@@ -352,6 +352,39 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
     return out
 
 
+_SORT_NODES = 1 << 62  # BVHs of at least this many nodes trace rays sorted by (octant, Morton code)
+
+
+def _spread3(x):
+    """The low 10 bits of uint32 ``x`` spread to every third bit (Morton code)."""
+    x = x & 0x3FF
+    x = (x | (x << 16)) & 0x030000FF
+    x = (x | (x << 8)) & 0x0300F00F
+    x = (x | (x << 4)) & 0x030C30C3
+    return (x | (x << 2)) & 0x09249249
+
+
+def ray_order(lo, hi, o, d):
+    """A permutation of the rays (o, d (P, 3)) that puts rays of one direction octant and
+    nearby origins (9-bit Morton code in the box [lo, hi]) next to each other, so that
+    neighbouring lanes visit the same nodes: coherent gathers on a GPU."""
+    u = jnp.clip((o - lo[None]) / jnp.maximum(hi - lo, 1e-30)[None], 0.0, 1.0)
+    q = jnp.minimum((u * 512.0).astype(jnp.uint32), 511)
+    code = _spread3(q[:, 0]) | (_spread3(q[:, 1]) << 1) | (_spread3(q[:, 2]) << 2)
+    octant = ((d[:, 0] < 0).astype(jnp.uint32) | ((d[:, 1] < 0).astype(jnp.uint32) << 1)
+              | ((d[:, 2] < 0).astype(jnp.uint32) << 2))
+    return jnp.argsort(code | (octant << 27))
+
+
+def _sorted_nearest(nodes, tris, o, d, tmax, tmin, any_hit):
+    """``_nearest_batched`` on the rays in ``ray_order``, results returned in input order."""
+    rb = nodes.root_box
+    perm = ray_order(rb[:3], rb[3:], o, d)
+    out = _nearest_batched(nodes, tris, o[perm], d[perm], tmax[perm], tmin[perm], any_hit)
+    inv = jnp.zeros_like(perm).at[perm].set(jnp.arange(perm.shape[0], dtype=perm.dtype))
+    return tuple(x[inv] for x in out)
+
+
 def _make_nearest(any_hit: bool):
     """The traversal entry point for one (static) ``any_hit``: a ``custom_vmap`` (lane
     compaction) inside a ``custom_jvp`` (the hit triangle replayed)."""
@@ -372,9 +405,10 @@ def _make_nearest(any_hit: bool):
         def full(x, b):
             return x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
 
-        out = _nearest_batched(nodes, tris, full(o, ob), full(d, db), full(tmax, xb), full(tmin, mb),
-                               any_hit)
-        return out, (True,) * 4
+        args = (full(o, ob), full(d, db), full(tmax, xb), full(tmin, mb))
+        if nodes.rows.shape[0] >= _SORT_NODES:  # static: the BVH's size is part of the program
+            return _sorted_nearest(nodes, tris, *args, any_hit=any_hit), (True,) * 4
+        return _nearest_batched(nodes, tris, *args, any_hit), (True,) * 4
 
     @jax.custom_jvp
     def nearest_diff(nodes, tris, o, d, tmax, tmin):

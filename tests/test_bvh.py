@@ -315,6 +315,32 @@ def test_compacted_batch_equals_per_ray_loop(monkeypatch):
     assert np.all(np.asarray(over_bvh(*two)) == prims[1][0])
 
 
+@pytest.mark.parametrize("knobs", [{"_TAIL_UNROLL": 4}, {"_SORT_NODES": 0},
+                                   {"_SORT_NODES": 0, "_TAIL_UNROLL": 3}])
+def test_traversal_knobs_keep_the_hits(monkeypatch, knobs):
+    """Several steps per loop iteration in the small stages, and rays traced in Morton order,
+    find the same triangles as the per-ray loop, and the same t (to float32 rounding: the
+    unrolled program may fuse the division differently)."""
+    from jaxpt import bvh as B
+
+    monkeypatch.setattr(B, "_COMPACT_FROM", 2)
+    for k, v in knobs.items():
+        monkeypatch.setattr(B, k, v)
+    tv, o, d = _sphere_rays(3000, seed=3)
+    nodes, tris = device_bvh(build_bvh(tv), tv)
+    plain = jax.jit(jax.vmap(B._nearest_one, in_axes=(None, None, 0, 0, None, None)))
+    t_ref, p_ref, _, _ = plain(nodes, tris, o, d, jnp.float32(np.inf), jnp.float32(0))
+    for any_hit in (False, True):
+        fast = jax.jit(jax.vmap(lambda a, b, ah=any_hit: intersect_triangles_bvh(nodes, tris, a, b,
+                                                                                 any_hit=ah)))
+        t, p, _, _ = fast(o, d)
+        if any_hit:  # a hit exactly where the nearest hit exists
+            assert np.array_equal(np.asarray(p) >= 0, np.asarray(p_ref) >= 0)
+        else:
+            assert np.array_equal(np.asarray(p), np.asarray(p_ref))
+            np.testing.assert_allclose(np.asarray(t), np.asarray(t_ref), rtol=1e-6)
+
+
 def test_hit_derivatives():
     """d t / d origin from the replayed hit triangle: finite differences agree, and jvp
     works both outside and inside vmap (same shapes and values)."""
