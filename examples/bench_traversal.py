@@ -34,6 +34,8 @@ from jaxpt.obj import icosphere  # noqa: E402
 
 CONFIGS = {  # name: (stages, shrink, tail unroll, unroll lanes)
     "base": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62),
+    "stack64": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62,
+                    stack=64),
     "sort": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=0),
     "sortu4": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=4, _UNROLL_LANES=65536, _SORT_NODES=0),
     "u2": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=2, _UNROLL_LANES=65536),
@@ -128,6 +130,7 @@ def main():
     ap.add_argument("--render", default=None, help="RESxSPP, e.g. 400x64: also render the mesh scene")
     ap.add_argument("--render-subdivs", default="1,8")
     ap.add_argument("--render-configs", default="base,u4,u8")
+    ap.add_argument("--hlo", default=None, help="write the optimized program of the first traversal here")
     a = ap.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0]}; {a.rays} rays", flush=True)
     o, d = rays(a.rays, np.random.default_rng(0))
@@ -144,12 +147,17 @@ def main():
               flush=True)
         ref = None
         for name in a.configs.split(","):
-            cfg = CONFIGS[name]
+            cfg = dict(CONFIGS[name])
+            stack = cfg.pop("stack", None)
             for k, v in cfg.items():
                 setattr(bvh, k, v)
+            nodes = bvh.BVHNodes(nodes.rows, nodes.root_box, stack or b.max_depth + 1)
             jax.clear_caches()
             it, work = stage_model(steps, cfg)
             sec, comp, out = time_trace(nodes, tris, o, d, False)
+            if a.hlo and ref is None:
+                f = jax.jit(jax.vmap(bvh.intersect_triangles_bvh, in_axes=(None, None, 0, 0)))
+                Path(a.hlo).write_text(f.lower(nodes, tris, o, d).compile().as_text())
             if ref is None:
                 ref = out
             # same hits; t may differ in the last bit (the unrolled program fuses differently)
@@ -167,7 +175,8 @@ def main():
 
         for name in a.render_configs.split(","):
             for k, v in CONFIGS[name].items():
-                setattr(bvh, k, v)
+                if k != "stack":
+                    setattr(bvh, k, v)
             jax.clear_caches()
             print(f"# render, config {name}", flush=True)
             bench_mesh.main(["--resolution", str(res), "--spp", str(spp), "--subdivs", a.render_subdivs])

@@ -67,7 +67,7 @@ if want 4; then
         >>"$log"
 fi
 if want 5; then
-    run timeout 300 python3 examples/bench_traversal.py --subdivs 1,5,8 --configs base,u2,u4,u8,u4all,sort,sortu4 \
+    run timeout 300 python3 examples/bench_traversal.py --subdivs 1,5,8 --configs base,stack64,u4,u8,u4all,sort,sortu4 --hlo "$out/trav_hlo.txt" \
         --render 400x64 --render-subdivs 1,8 --render-configs base,u4,u8,sortu4 >>"$log"
     cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
     echo "### XLA_FLAGS=$cb" >>"$log"

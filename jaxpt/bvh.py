@@ -280,9 +280,11 @@ def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav, any_hit:
     push = h0 & h1
     go = h0 | h1
     # Stack read/write by dynamic index (a per-lane gather/scatter under vmap); one-hot
-    # selects and a shift register measured no better resp. much worse on the CPU.
+    # selects and a shift register measured no better resp. much worse on the CPU.  Entry
+    # ``sp`` is above the top (dead) whatever this step does, so ``far`` is written there
+    # unconditionally: the write does not read the stack.
     top = stack[jnp.maximum(sp - 1, 0)]
-    stack = lax.dynamic_update_index_in_dim(stack, jnp.where(push, far, stack[sp]), sp, 0)
+    stack = lax.dynamic_update_index_in_dim(stack, far, sp, 0)
     new_node = jnp.where(go, near, jnp.where(sp > 0, top, -1))
     if any_hit:
         new_node = jnp.where(better, -1, new_node)
