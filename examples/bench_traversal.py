@@ -34,6 +34,8 @@ from jaxpt.obj import icosphere  # noqa: E402
 
 CONFIGS = {  # name: (stages, shrink, tail unroll, unroll lanes)
     "base": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62),
+    "stack24": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62,
+                    stack=24),
     "stack64": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62,
                     stack=64),
     "sort": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=0),

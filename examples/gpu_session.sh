@@ -67,19 +67,19 @@ if want 4; then
         >>"$log"
 fi
 if want 5; then
-    run timeout 300 python3 examples/bench_traversal.py --subdivs 1,5,8 --configs base,stack64,u4,u8,u4all,sort,sortu4 --hlo "$out/trav_hlo.txt" \
-        --render 400x64 --render-subdivs 1,8 --render-configs base,u4,u8,sortu4 >>"$log"
+    run timeout 200 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,stack64,u8,sortu4 \
+        --hlo "$out/trav_hlo.txt" --render 400x64 --render-subdivs 1,8 --render-configs base,u8 >>"$log"
     cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
     echo "### XLA_FLAGS=$cb" >>"$log"
-    XLA_FLAGS=$cb run timeout 120 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,u4 \
-        --render 400x64 --render-subdivs 1,8 --render-configs base,u4 >>"$log"
-    XLA_FLAGS=$cb run timeout 55 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    XLA_FLAGS=$cb run timeout 100 python3 examples/bench_traversal.py --subdivs 1,8 --configs base \
+        --render 400x64 --render-subdivs 1,8 --render-configs base >>"$log"
+    XLA_FLAGS=$cb run timeout 50 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
-    run timeout 55 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    run timeout 50 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
 fi
 if want 6; then
-    run timeout 560 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
+    run timeout 480 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
         >"$out/convergence_bundled.md"
 fi
 exit 0
