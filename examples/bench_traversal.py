@@ -81,12 +81,15 @@ def step_counts(nodes, tris, o, d, any_hit=False):
         ray, tmin, st = bvh._start(nodes, o, d, jnp.float32(jnp.inf), jnp.float32(1e-4))
 
         def body(c):
-            s, n = c
-            return bvh._step(nodes, tris, ray, tmin, s, any_hit), n + 1
+            s, n, nl = c
+            lk = lax.bitcast_convert_type(nodes.rows[jnp.maximum(s.node, 0), 12], jnp.int32)
+            return bvh._step(nodes, tris, ray, tmin, s, any_hit), n + 1, nl + (lk < 0)
 
-        return lax.while_loop(lambda c: c[0].node >= 0, body, (st, jnp.int32(0)))[1]
+        _, n, nl = lax.while_loop(lambda c: c[0].node >= 0, body, (st, jnp.int32(0), jnp.int32(0)))
+        return n, nl
 
-    return np.asarray(jax.jit(jax.vmap(one))(o, d))
+    n, nl = jax.jit(jax.vmap(one))(o, d)
+    return np.asarray(n), np.asarray(nl)
 
 
 def stage_model(steps, cfg):
@@ -141,7 +144,11 @@ def main():
         tv = icosphere(sub, radius=2.5).triangles + np.array([0, 3, 0], np.float32)
         b = build_bvh(tv.astype(np.float32))
         nodes, tris = bvh.device_bvh(b, tv)
-        steps = step_counts(nodes, tris, o, d)
+        steps, leaf = step_counts(nodes, tris, o, d)
+        top = steps >= np.percentile(steps, 99.9)
+        print(f"  leaf steps: {leaf.sum() / steps.sum():.1%} of all, "
+              f"{leaf[top].sum() / steps[top].sum():.1%} in the rays of the top 0.1% of step counts",
+              flush=True)
         print(f"tris={len(tv)} depth={b.max_depth} steps: mean {steps.mean():.1f} "
               f"p50 {np.median(steps):.0f} "
               f"p99 {np.percentile(steps, 99):.0f} p99.99 {np.percentile(steps, 99.99):.0f} "
