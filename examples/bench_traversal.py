@@ -38,6 +38,8 @@ CONFIGS = {  # name: (stages, shrink, tail unroll, unroll lanes)
                     stack=24),
     "stack64": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62,
                     stack=64),
+    "w4": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62, width=4),
+    "w4u8": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=8, _UNROLL_LANES=65536, _SORT_NODES=1 << 62, width=4),
     "sort": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=0),
     "sortu4": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=4, _UNROLL_LANES=65536, _SORT_NODES=0),
     "u2": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=2, _UNROLL_LANES=65536),
@@ -82,8 +84,11 @@ def step_counts(nodes, tris, o, d, any_hit=False):
 
         def body(c):
             s, n, nl = c
-            lk = lax.bitcast_convert_type(nodes.rows[jnp.maximum(s.node, 0), 12], jnp.int32)
-            return bvh._step(nodes, tris, ray, tmin, s, any_hit), n + 1, nl + (lk < 0)
+            if nodes.width == 4:
+                leaf = s.node >= nodes.n_inner
+            else:
+                leaf = lax.bitcast_convert_type(nodes.rows[jnp.maximum(s.node, 0), 12], jnp.int32) < 0
+            return bvh._step(nodes, tris, ray, tmin, s, any_hit), n + 1, nl + leaf
 
         _, n, nl = lax.while_loop(lambda c: c[0].node >= 0, body, (st, jnp.int32(0), jnp.int32(0)))
         return n, nl
@@ -130,6 +135,7 @@ def time_trace(nodes, tris, o, d, any_hit, repeat=3):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--rays", type=int, default=1 << 20)
+    ap.add_argument("--width", type=int, default=None, help="BVH width, 2 or 4 (default: jaxpt.bvh.WIDTH)")
     ap.add_argument("--subdivs", default="1,5,8")
     ap.add_argument("--configs", default="base,u2,u4,u8")
     ap.add_argument("--render", default=None, help="RESxSPP, e.g. 400x64: also render the mesh scene")
@@ -143,7 +149,7 @@ def main():
     for sub in (int(x) for x in a.subdivs.split(",")):
         tv = icosphere(sub, radius=2.5).triangles + np.array([0, 3, 0], np.float32)
         b = build_bvh(tv.astype(np.float32))
-        nodes, tris = bvh.device_bvh(b, tv)
+        nodes, tris = bvh.device_bvh(b, tv, a.width)
         steps, leaf = step_counts(nodes, tris, o, d)
         top = steps >= np.percentile(steps, 99.9)
         print(f"  leaf steps: {leaf.sum() / steps.sum():.1%} of all, "
@@ -158,11 +164,15 @@ def main():
         for name in a.configs.split(","):
             cfg = dict(CONFIGS[name])
             stack = cfg.pop("stack", None)
+            width = cfg.pop("width", a.width)
             for k, v in cfg.items():
                 setattr(bvh, k, v)
-            nodes = bvh.BVHNodes(nodes.rows, nodes.root_box, stack or b.max_depth + 1)
+            nodes, tris = bvh.device_bvh(b, tv, width)
+            if stack:
+                nodes = bvh.BVHNodes(nodes.rows, nodes.root_box, stack, nodes.width, nodes.n_inner)
             jax.clear_caches()
-            it, work = stage_model(steps, cfg)
+            st_n = steps if nodes.width == (a.width or bvh.WIDTH) else step_counts(nodes, tris, o, d)[0]
+            it, work = stage_model(st_n, cfg)
             sec, comp, out = time_trace(nodes, tris, o, d, False)
             if a.hlo and ref is None:
                 f = jax.jit(jax.vmap(bvh.intersect_triangles_bvh, in_axes=(None, None, 0, 0)))
@@ -178,17 +188,21 @@ def main():
                   f"| any-hit {sec_s * 1e3:8.2f} ms", flush=True)
     for k, v in base.items():
         setattr(bvh, k, v)
+    width0 = bvh.WIDTH
     if a.render:
         res, spp = (int(x) for x in a.render.split("x"))
         import bench_mesh  # noqa: PLC0415
 
         for name in a.render_configs.split(","):
             for k, v in CONFIGS[name].items():
-                if k != "stack":
+                if k == "width":
+                    bvh.WIDTH = v
+                elif k != "stack":
                     setattr(bvh, k, v)
             jax.clear_caches()
             print(f"# render, config {name}", flush=True)
             bench_mesh.main(["--resolution", str(res), "--spp", str(spp), "--subdivs", a.render_subdivs])
+            bvh.WIDTH = width0
         for k, v in base.items():
             setattr(bvh, k, v)
 

@@ -12,6 +12,7 @@
 # PART 5: the traversal's knobs against mesh size (examples/bench_traversal.py), with and without
 #         XLA's device-side while loops (command buffers), and the seed scene's bench with both.
 # PART 6: the convergence study of the other bundled scenes at 400x400 (examples/convergence_bundled.py).
+# PART 7: parts 5 and 6 cut down for a short device budget.
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
 # .whl (see docs/PERF.md, "How the GPU figures are made").
@@ -67,8 +68,8 @@ if want 4; then
         >>"$log"
 fi
 if want 5; then
-    run timeout 200 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,stack64,u8,sortu4 \
-        --hlo "$out/trav_hlo.txt" --render 400x64 --render-subdivs 1,8 --render-configs base,u8 >>"$log"
+    run timeout 200 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,stack64,u8,w4,w4u8,sortu4 \
+        --hlo "$out/trav_hlo.txt" --render 400x64 --render-subdivs 1,8 --render-configs base,u8,w4u8 >>"$log"
     cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
     echo "### XLA_FLAGS=$cb" >>"$log"
     XLA_FLAGS=$cb run timeout 100 python3 examples/bench_traversal.py --subdivs 1,8 --configs base \
@@ -77,6 +78,15 @@ if want 5; then
         --nee on --mitsuba off >>"$log"
     run timeout 50 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
+fi
+if want 7; then  # a short budget: the traversal's main knobs, then as much of part 6 as fits
+    run timeout 170 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,u8,w4,w4u8 \
+        --render 400x64 --render-subdivs 1,8 --render-configs base,u8,w4u8 >>"$log"
+    XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL run timeout 80 python3 \
+        examples/bench_traversal.py --subdivs 8 --configs base --render 400x64 --render-subdivs 1,8 \
+        --render-configs base >>"$log"
+    run timeout 400 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
+        >"$out/convergence_bundled.md"
 fi
 if want 6; then
     run timeout 480 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \

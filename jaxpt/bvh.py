@@ -78,6 +78,8 @@ class BVHNodes:
     rows: jax.Array
     root_box: jax.Array
     stack_size: int = static_field()
+    width: int = static_field(default=2)
+    n_inner: int = static_field(default=0)
 
 
 class Triangles(NamedTuple):
@@ -88,7 +90,10 @@ class Triangles(NamedTuple):
     v2: jax.Array
 
 
-def device_bvh(bvh, tri_vertices) -> tuple[BVHNodes, Triangles]:
+WIDTH = 2  # children per node of the device layout made by device_bvh (2 or 4)
+
+
+def device_bvh(bvh, tri_vertices, width: int | None = None) -> tuple[BVHNodes, Triangles]:
     """(BVHNodes, Triangles) on the device from a host ``bvh_build.BVH`` with one triangle
     per leaf (``build_bvh(..., max_leaf=1)``, the default) and the ORIGINAL (F, 3, 3)
     triangles (they are reordered here with ``bvh.prim_order``)."""
@@ -97,6 +102,8 @@ def device_bvh(bvh, tri_vertices) -> tuple[BVHNodes, Triangles]:
     if bvh.max_depth >= STACK_SIZE:
         raise ValueError(f"BVH depth {bvh.max_depth} needs a stack deeper than {STACK_SIZE}")
     tv = np.asarray(tri_vertices, np.float32)[np.asarray(bvh.prim_order)]
+    if (width or WIDTH) == 4:
+        return _device_bvh4(bvh, tv), triangles_from_array(tv)
     bmin = np.asarray(bvh.bounds_min, np.float32)
     bmax = np.asarray(bvh.bounds_max, np.float32)
     off = np.asarray(bvh.offset, np.int32)
@@ -116,6 +123,65 @@ def device_bvh(bvh, tri_vertices) -> tuple[BVHNodes, Triangles]:
         stack_size=max(1, int(bvh.max_depth) + 1),
     )
     return nodes, triangles_from_array(tv)
+
+
+def _node_depths(inner, off):
+    """Depth of every node of a binary depth-first BVH (root 0), level by level."""
+    depth = np.zeros(len(off), np.int32)
+    frontier, d = np.array([0]), 0
+    while frontier.size:
+        depth[frontier] = d
+        fi = frontier[inner[frontier]]
+        frontier = np.concatenate([fi + 1, off[fi]])
+        d += 1
+    return depth
+
+
+def _device_bvh4(bvh, tv) -> BVHNodes:
+    """The 4-wide layout: the binary interior nodes at even depth become nodes of four
+    children (their grandchildren; a child that is a leaf stands for itself, with an empty
+    slot beside it), and every triangle gets a row of its own after the nodes.
+
+    rows (n_inner + F, 32) float32. A node's row: columns 0-23 the four children's boxes,
+    component-major (lo x of slots 0-3, lo y, lo z, hi x, hi y, hi z), columns 24-27 the int32
+    bits of the children's row indices (-1: empty slot), 28-31 padding. A triangle's row:
+    columns 0-8 its corners v0, v1, v2. Row r >= n_inner is reordered triangle r - n_inner."""
+    bmin = np.asarray(bvh.bounds_min, np.float32)
+    bmax = np.asarray(bvh.bounds_max, np.float32)
+    off = np.asarray(bvh.offset, np.int64)
+    cnt = np.asarray(bvh.count, np.int64)
+    F = len(tv)
+    inner = cnt == 0
+    if not inner[0]:  # a single leaf: one node holding it
+        sel = np.array([0])
+        slots = np.array([[0, -1, -1, -1]])
+    else:
+        sel = np.flatnonzero(inner & (_node_depths(inner, off) % 2 == 0))
+        c = np.stack([sel + 1, off[sel]], 1)  # (n4, 2) children
+        g = np.full((len(sel), 4), -1, np.int64)
+        for k in range(2):
+            ck = c[:, k]
+            ci = inner[ck]
+            g[:, 2 * k] = np.where(ci, ck + 1, ck)
+            g[:, 2 * k + 1] = np.where(ci, off[ck], -1)
+        slots = g
+    n4 = len(sel)
+    new_id = np.full(len(off), -1, np.int64)
+    new_id[sel] = np.arange(n4)
+    valid = slots >= 0
+    sl = np.where(valid, slots, 0)
+    link = np.where(inner[sl], new_id[sl], n4 + off[sl])
+    link = np.where(valid, link, -1)
+    assert np.all(~valid | (link >= 0))
+    rows = np.zeros((n4 + F, 32), np.float32)
+    for j in range(3):
+        rows[:n4, 4 * j:4 * j + 4] = np.where(valid, bmin[sl, j], 0)
+        rows[:n4, 12 + 4 * j:12 + 4 * j + 4] = np.where(valid, bmax[sl, j], 0)
+    rows[:n4, 24:28] = link.astype(np.int32).view(np.float32)
+    rows[n4:, :9] = tv.reshape(F, 9)
+    depth4 = (int(bvh.max_depth) + 2) // 2  # nodes on the longest root-to-leaf path
+    return BVHNodes(rows=jnp.asarray(rows), root_box=jnp.asarray(np.concatenate([bmin[0], bmax[0]])),
+                    stack_size=3 * depth4 + 3, width=4, n_inner=n4)
 
 
 def triangles_from_array(tri_vertices) -> Triangles:
@@ -250,6 +316,8 @@ def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav, any_hit:
 
     The node's row is read once: as a leaf's triangle (watertight test) and as an interior
     node's two child boxes (slab tests); ``link``'s sign picks which result counts."""
+    if nodes.width == 4:
+        return _step4(nodes, ray, tmin, st, any_hit)
     node, sp, stack, t_best = st.node, st.sp, st.stack, st.t
     act = node >= 0
     nd = jnp.maximum(node, 0)
@@ -290,6 +358,57 @@ def _step(nodes: BVHNodes, tris: Triangles, ray: _Ray, tmin, st: _Trav, any_hit:
         new_node = jnp.where(better, -1, new_node)
     new_node = jnp.where(act, new_node, -1)
     sp = jnp.where(push, sp + 1, jnp.where(go | ~act, sp, jnp.maximum(sp - 1, 0)))
+    return _Trav(new_node, sp, stack, t_new, prim, b1, b2)
+
+
+def _cas(a, b):
+    """Compare-and-swap of two (key, value) pairs: the smaller key first."""
+    sw = b[0] < a[0]
+    return ((jnp.where(sw, b[0], a[0]), jnp.where(sw, b[1], a[1])),
+            (jnp.where(sw, a[0], b[0]), jnp.where(sw, a[1], b[1])))
+
+
+def _step4(nodes: BVHNodes, ray: _Ray, tmin, st: _Trav, any_hit: bool) -> _Trav:
+    """``_step`` on the 4-wide layout (``_device_bvh4``): a node's step tests its four
+    children's boxes, goes to the nearest one hit and pushes the others hit, farthest first;
+    a triangle's step tests the triangle. One row gather per step either way."""
+    node, sp, stack, t_best = st.node, st.sp, st.stack, st.t
+    act = node >= 0
+    r = nodes.rows[jnp.maximum(node, 0)]
+    is_tri = act & (node >= nodes.n_inner)
+    inner = act & (node < nodes.n_inner)
+
+    corners = (tuple(r[j] for j in range(0, 3)), tuple(r[j] for j in range(3, 6)),
+               tuple(r[j] for j in range(6, 9)))
+    h, th, hb1, hb2 = _watertight(ray, corners, tmin, t_best)
+    better = h & is_tri
+    t_new = jnp.where(better, th, t_best)
+    prim = jnp.where(better, node - nodes.n_inner, st.prim)
+    b1 = jnp.where(better, hb1, st.b1)
+    b2 = jnp.where(better, hb2, st.b2)
+
+    ent = []
+    for k in range(4):
+        lk = lax.bitcast_convert_type(r[24 + k], jnp.int32)
+        tn, hk = _slab((r[k], r[4 + k], r[8 + k]), (r[12 + k], r[16 + k], r[20 + k]), ray, tmin, t_best)
+        hk = hk & inner & (lk >= 0)
+        ent.append((jnp.where(hk, tn, jnp.inf), lk, hk))
+    nhit = sum(e[2].astype(jnp.int32) for e in ent)
+    e = [(k, lk) for k, lk, _ in ent]
+    for i, j in ((0, 1), (2, 3), (0, 2), (1, 3), (1, 2)):  # sorting network: nearest first
+        e[i], e[j] = _cas(e[i], e[j])
+    c = [x[1] for x in e]  # hits first (finite keys), nearest first
+    go = nhit > 0
+    # push the hits after the nearest, farthest deepest: stack[sp + i] = c[nhit - 1 - i]
+    push = jnp.stack([jnp.where(nhit == 4, c[3], jnp.where(nhit == 3, c[2], c[1])),
+                      jnp.where(nhit == 4, c[2], c[1]), c[1]])
+    top = stack[jnp.maximum(sp - 1, 0)]
+    stack = lax.dynamic_update_slice(stack, push, (sp,))  # entries from sp up are dead
+    new_node = jnp.where(go, c[0], jnp.where(sp > 0, top, -1))
+    if any_hit:
+        new_node = jnp.where(better, -1, new_node)
+    new_node = jnp.where(act, new_node, -1)
+    sp = jnp.where(go, sp + nhit - 1, jnp.where(act, jnp.maximum(sp - 1, 0), sp))
     return _Trav(new_node, sp, stack, t_new, prim, b1, b2)
 
 

@@ -20,6 +20,15 @@ from jaxpt.bvh import (
 from jaxpt.bvh_build import build_bvh, check_bvh
 from jaxpt.obj import MeshData, MeshError, box_mesh, icosphere, load_obj, write_obj
 
+@pytest.fixture(params=[2, 4], ids=["bvh2", "bvh4"])
+def width(request, monkeypatch):
+    """The traversal tests run on both device layouts (2 and 4 children per node)."""
+    from jaxpt import bvh as B
+
+    monkeypatch.setattr(B, "WIDTH", request.param)
+    return request.param
+
+
 _bvh = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, None)))
 _brute = jax.jit(jax.vmap(intersect_triangles_brute, in_axes=(None, 0, 0, None)))
 _single = jax.jit(jax.vmap(intersect_triangles_brute, in_axes=(0, 0, 0, None)))
@@ -69,7 +78,7 @@ def _rays_at(tv, n, rng, spread=0.5, origin_scale=3.0):
     return o, d
 
 
-def test_random_soup_matches_brute():
+def test_random_soup_matches_brute(width):
     rng = np.random.default_rng(0)
     tv = rng.random((600, 3)) [:, None, :] + rng.normal(size=(600, 3, 3)) * 0.08
     o, d = _rays_at(tv, 3000, rng, spread=0.1)
@@ -80,7 +89,7 @@ def test_random_soup_matches_brute():
     assert np.all(t[np.isfinite(t)] < 2.0)
 
 
-def test_icosphere_matches_brute():
+def test_icosphere_matches_brute(width):
     rng = np.random.default_rng(1)
     tv = icosphere(4).triangles  # 5120 triangles
     o = rng.normal(size=(2000, 3)) * 0.4  # mostly inside
@@ -91,7 +100,7 @@ def test_icosphere_matches_brute():
     assert nhit > 1000
 
 
-def test_axis_parallel_rays():
+def test_axis_parallel_rays(width):
     rng = np.random.default_rng(2)
     tv = box_mesh().triangles
     o = rng.uniform(-0.45, 0.45, (600, 3))
@@ -105,7 +114,7 @@ def test_axis_parallel_rays():
     _compare(tv, o2, d2)
 
 
-def test_degenerate_meshes_match_brute():
+def test_degenerate_meshes_match_brute(width):
     rng = np.random.default_rng(3)
     # many overlapping coplanar triangles in z = 0.25
     n = 800
@@ -168,7 +177,7 @@ def _edge_and_vertex_targets(mesh: MeshData):
 
 
 @pytest.mark.parametrize("name", ["icosphere", "box"])
-def test_watertight_edges_and_vertices(name):
+def test_watertight_edges_and_vertices(name, width):
     mesh = icosphere(3) if name == "icosphere" else box_mesh()
     targets = _edge_and_vertex_targets(mesh)
     origins = [np.zeros(3), np.array([0.1, -0.2, 0.05]), np.array([0.31, 0.17, -0.23]),
@@ -185,7 +194,7 @@ def test_watertight_edges_and_vertices(name):
         assert np.all(np.isfinite(tb))
 
 
-def test_tmin_excludes_origin_surface():
+def test_tmin_excludes_origin_surface(width):
     tv = box_mesh().triangles
     o = np.array([[0.0, 0.0, 0.5], [0.2, 0.1, -0.5]])
     d = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])
@@ -209,6 +218,47 @@ def test_build_invariants_and_depth_fallback():
         build_bvh(np.zeros((0, 3, 3)))
     with pytest.raises(ValueError):
         build_bvh(np.full((2, 3, 3), np.nan))
+
+
+def test_single_triangle_and_two_triangle_meshes(width):
+    """A root that is a leaf (one triangle) and a root with two leaves trace as brute force."""
+    rng = np.random.default_rng(12)
+    for n in (1, 2, 3):
+        tv = rng.random((n, 3, 3)).astype(np.float32)
+        o, d = _rays_at(tv, 500, rng, spread=0.05)
+        _, _, nhit, _ = _compare(tv, o, d)
+        assert nhit > 150
+
+
+def test_bvh4_layout_references_every_triangle_once():
+    """The 4-wide layout: every triangle row is some node's child exactly once, every node
+    but the root is a child exactly once, and each child's box contains what it stands for."""
+    from jaxpt import bvh as B
+
+    tv = icosphere(3).triangles.astype(np.float32)
+    b = build_bvh(tv)
+    nodes, _ = B.device_bvh(b, tv, width=4)
+    rows = np.asarray(nodes.rows)
+    n4, F = nodes.n_inner, len(tv)
+    assert rows.shape == (n4 + F, 32) and nodes.width == 4
+    links = rows[:n4, 24:28].view(np.int32)
+    ref = np.bincount(links[links >= 0], minlength=n4 + F)
+    assert ref[0] == 0 and np.all(ref[1:] == 1)
+    tri = b.reorder(tv)
+    np.testing.assert_array_equal(rows[n4:, :9], tri.reshape(F, 9))
+    for slot in range(4):
+        lk = links[:, slot]
+        lo = rows[:n4, [slot, 4 + slot, 8 + slot]]
+        hi = rows[:n4, [12 + slot, 16 + slot, 20 + slot]]
+        t = lk >= n4
+        assert np.all(tri[lk[t] - n4].min(1) >= lo[t]) and np.all(tri[lk[t] - n4].max(1) <= hi[t])
+        inner = (lk >= 0) & (lk < n4)
+        child = rows[lk[inner]]
+        for k in range(4):  # the child node's own children lie in this slot's box
+            used = child[:, 24 + k].view(np.int32) >= 0
+            assert np.all(child[used][:, [k, 4 + k, 8 + k]] >= lo[inner][used])
+            assert np.all(child[used][:, [12 + k, 16 + k, 20 + k]] <= hi[inner][used])
+    assert nodes.stack_size == 3 * ((b.max_depth + 2) // 2) + 3
 
 
 # ---------------------------------------------------------------- OBJ loading
@@ -290,7 +340,7 @@ def _sphere_rays(n, seed=0):
     return tv, jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
 
 
-def test_compacted_batch_equals_per_ray_loop(monkeypatch):
+def test_compacted_batch_equals_per_ray_loop(monkeypatch, width):
     """The vmap rule (lane compaction) gives bit-identical results to the plain per-ray
     loop, for batched and unbatched tmax, and falls back to a plain vmap over BVHs."""
     from jaxpt import bvh as B
@@ -317,7 +367,7 @@ def test_compacted_batch_equals_per_ray_loop(monkeypatch):
 
 @pytest.mark.parametrize("knobs", [{"_TAIL_UNROLL": 4}, {"_SORT_NODES": 0},
                                    {"_SORT_NODES": 0, "_TAIL_UNROLL": 3}])
-def test_traversal_knobs_keep_the_hits(monkeypatch, knobs):
+def test_traversal_knobs_keep_the_hits(monkeypatch, knobs, width):
     """Several steps per loop iteration in the small stages, and rays traced in Morton order,
     find the same triangles as the per-ray loop, and the same t (to float32 rounding: the
     unrolled program may fuse the division differently)."""
@@ -341,7 +391,7 @@ def test_traversal_knobs_keep_the_hits(monkeypatch, knobs):
             np.testing.assert_allclose(np.asarray(t), np.asarray(t_ref), rtol=1e-6)
 
 
-def test_hit_derivatives():
+def test_hit_derivatives(width):
     """d t / d origin from the replayed hit triangle: finite differences agree, and jvp
     works both outside and inside vmap (same shapes and values)."""
     tv, o, d = _sphere_rays(500, seed=2)
@@ -371,7 +421,7 @@ def test_hit_derivatives():
 
 
 @pytest.mark.parametrize("compact", [False, True])
-def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypatch, compact):
+def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypatch, compact, width):
     """Occlusion queries (``any_hit``, shadow rays): a hit is reported for exactly the rays
     whose nearest hit lies before tmax, never nearer than the nearest, and on a triangle the
     ray really crosses there (the brute-force test on that one triangle agrees)."""
