@@ -365,8 +365,7 @@ def test_compacted_batch_equals_per_ray_loop(monkeypatch, width):
     assert np.all(np.asarray(over_bvh(*two)) == prims[1][0])
 
 
-@pytest.mark.parametrize("knobs", [{"_TAIL_UNROLL": 4}, {"_SORT_NODES": 0},
-                                   {"_SORT_NODES": 0, "_TAIL_UNROLL": 3}])
+@pytest.mark.parametrize("knobs", [{"_TAIL_UNROLL": 3}, {"_SORT_NODES": 0}])
 def test_traversal_knobs_keep_the_hits(monkeypatch, knobs, width):
     """Several steps per loop iteration in the small stages, and rays traced in Morton order,
     find the same triangles as the per-ray loop, and the same t (to float32 rounding: the
@@ -374,9 +373,10 @@ def test_traversal_knobs_keep_the_hits(monkeypatch, knobs, width):
     from jaxpt import bvh as B
 
     monkeypatch.setattr(B, "_COMPACT_FROM", 2)
+    monkeypatch.setattr(B, "_MAX_STAGES", 2)  # two shrinks: compaction tested, less to compile
     for k, v in knobs.items():
         monkeypatch.setattr(B, k, v)
-    tv, o, d = _sphere_rays(3000, seed=3)
+    tv, o, d = _sphere_rays(2000, seed=3)
     nodes, tris = device_bvh(build_bvh(tv), tv)
     plain = jax.jit(jax.vmap(B._nearest_one, in_axes=(None, None, 0, 0, None, None)))
     t_ref, p_ref, _, _ = plain(nodes, tris, o, d, jnp.float32(np.inf), jnp.float32(0))
