@@ -10,6 +10,10 @@ before the loop; a step at an interior node tests both children's boxes (stored 
 in the parent's row), goes to the nearer one hit and pushes the other if it is hit too, so
 missed boxes never cost a step; a leaf step tests its one triangle, stored in the leaf node.
 
+``device_bvh(..., width=4)`` (or ``WIDTH = 4``) builds a 4-wide layout instead: 1.6-1.8x
+fewer steps, each dearer; on the CPU it is 2x slower (docs/PERF.md, session 6), so 2 stays the
+default. ``_TAIL_UNROLL`` and ``_SORT_NODES`` are traversal options for the GPU (off).
+
 Triangle test: Woop, Benthin & Wald, "Watertight Ray/Triangle Intersection", JCGT 2(1)
 2013, without backface culling.  Per ray: ``kz`` = axis of largest ``|d|``, ``kx, ky`` the
 next two (swapped when ``d[kz] < 0`` to keep the winding), shear constants
@@ -73,6 +77,8 @@ class BVHNodes:
     reordered triangle j; columns 13-15 are padding.
     root_box (6,) float32: ``[lo, hi]`` of node 0.
     stack_size: static traversal stack length (tree depth + 1), part of the compiled program.
+    width, n_inner: static; ``width`` 4 is the 4-wide layout of ``_device_bvh4`` (rows of 32
+    floats: ``n_inner`` nodes, then one row per triangle), 2 the layout above.
     """
 
     rows: jax.Array
