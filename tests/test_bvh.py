@@ -22,7 +22,9 @@ from jaxpt.obj import MeshData, MeshError, box_mesh, icosphere, load_obj, write_
 
 @pytest.fixture(params=[2, 4], ids=["bvh2", "bvh4"])
 def width(request, monkeypatch):
-    """The traversal tests run on both device layouts (2 and 4 children per node)."""
+    """The traversal tests run on both device layouts (2 and 4 children per node); the
+    machinery around the step (compaction, any-hit, the replayed derivatives) is shared, and
+    ``test_traversal_knobs_keep_the_hits`` runs it on both."""
     from jaxpt import bvh as B
 
     monkeypatch.setattr(B, "WIDTH", request.param)
@@ -340,7 +342,7 @@ def _sphere_rays(n, seed=0):
     return tv, jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
 
 
-def test_compacted_batch_equals_per_ray_loop(monkeypatch, width):
+def test_compacted_batch_equals_per_ray_loop(monkeypatch):
     """The vmap rule (lane compaction) gives bit-identical results to the plain per-ray
     loop, for batched and unbatched tmax, and falls back to a plain vmap over BVHs."""
     from jaxpt import bvh as B
@@ -391,7 +393,7 @@ def test_traversal_knobs_keep_the_hits(monkeypatch, knobs, width):
             np.testing.assert_allclose(np.asarray(t), np.asarray(t_ref), rtol=1e-6)
 
 
-def test_hit_derivatives(width):
+def test_hit_derivatives():
     """d t / d origin from the replayed hit triangle: finite differences agree, and jvp
     works both outside and inside vmap (same shapes and values)."""
     tv, o, d = _sphere_rays(500, seed=2)
@@ -421,7 +423,7 @@ def test_hit_derivatives(width):
 
 
 @pytest.mark.parametrize("compact", [False, True])
-def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypatch, compact, width):
+def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypatch, compact):
     """Occlusion queries (``any_hit``, shadow rays): a hit is reported for exactly the rays
     whose nearest hit lies before tmax, never nearer than the nearest, and on a triangle the
     ray really crosses there (the brute-force test on that one triangle agrees)."""
