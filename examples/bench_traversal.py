@@ -149,8 +149,16 @@ def main():
     for sub in (int(x) for x in a.subdivs.split(",")):
         tv = icosphere(sub, radius=2.5).triangles + np.array([0, 3, 0], np.float32)
         b = build_bvh(tv.astype(np.float32))
-        nodes, tris = bvh.device_bvh(b, tv, a.width)
-        steps, leaf = step_counts(nodes, tris, o, d)
+        layouts = {}  # width: (nodes, tris, steps per ray), built once per layout
+
+        def layout(width, b=b, tv=tv, layouts=layouts):
+            w = width or bvh.WIDTH
+            if w not in layouts:
+                nd, tr = bvh.device_bvh(b, tv, w)
+                layouts[w] = (nd, tr, step_counts(nd, tr, o, d))
+            return layouts[w]
+
+        _, _, (steps, leaf) = layout(a.width)
         top = steps >= np.percentile(steps, 99.9)
         print(f"  leaf steps: {leaf.sum() / steps.sum():.1%} of all, "
               f"{leaf[top].sum() / steps[top].sum():.1%} in the rays of the top 0.1% of step counts",
@@ -167,11 +175,10 @@ def main():
             width = cfg.pop("width", a.width)
             for k, v in cfg.items():
                 setattr(bvh, k, v)
-            nodes, tris = bvh.device_bvh(b, tv, width)
+            nodes, tris, (st_n, _) = layout(width)
             if stack:
                 nodes = bvh.BVHNodes(nodes.rows, nodes.root_box, stack, nodes.width, nodes.n_inner)
             jax.clear_caches()
-            st_n = steps if nodes.width == (a.width or bvh.WIDTH) else step_counts(nodes, tris, o, d)[0]
             it, work = stage_model(st_n, cfg)
             sec, comp, out = time_trace(nodes, tris, o, d, False)
             if a.hlo and ref is None:

@@ -155,7 +155,6 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
-
     from . import distributed, peer_mitsuba
     from .converge import load_reference
 

@@ -143,7 +143,9 @@ def point_metrics(img: np.ndarray, ref: np.ndarray) -> dict:
     }
 
 
-def _desc_for(scene, resolution, depth):
+def desc_for(scene, resolution=None, depth=None):
+    """(SceneDesc, name) of a scene file or description, with RES ``(w, h)`` and DEPTH
+    replaced where given (validated)."""
     from .description import SceneDesc
     from .scene_file import load_scene
 
@@ -195,7 +197,7 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     pts = [int(p) for p in spp_points]
     if not pts or pts[0] < 1 or any(b <= a for a, b in zip(pts, pts[1:], strict=False)):
         raise ValueError(f"spp points must be positive and strictly increasing, found {pts}")
-    desc, scene_name = _desc_for(scene, resolution, depth)
+    desc, scene_name = desc_for(scene, resolution, depth)
     built = build_scene(desc, frame=frame)
     width, height = desc.camera.width, desc.camera.height
     session_kw = dict(depth=desc.camera.depth, filter=filter, nee=nee, variant=variant, pool_size=pool_size)

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from .build import object_to_world
-from .converge import (REFERENCE_SPP_FACTOR, check_plot_available, fit_slope, format_report,
+from .converge import (REFERENCE_SPP_FACTOR, check_plot_available, desc_for, fit_slope, format_report,
                        load_reference, parse_spp_points, plot_convergence, point_metrics)
 from .description import MaterialDesc, SceneDesc
 from .scene_file import load_scene
@@ -290,14 +290,7 @@ def peer_time_to_error(mi_scene, reference, *, increment: int, target=1e-2, max_
 def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resolution=None, depth=None,
                         variant="llvm_ad_rgb", time_budget=None, threads=None, progress=None) -> dict:
     """The jaxpt ``convergence`` report, measured with Mitsuba 3 on the translated scene."""
-
-    desc = load_scene(scene_path)
-    changes = {}
-    if resolution is not None:
-        changes["width"], changes["height"] = resolution
-    if depth is not None:
-        changes["depth"] = depth
-    desc = desc.with_camera(**changes)
+    desc, _ = desc_for(scene_path, resolution, depth)
     w, h = desc.camera.width, desc.camera.height
     variant, notes = pick_variant(variant)
     import mitsuba as mi
