@@ -13,6 +13,10 @@
 #         XLA's device-side while loops (command buffers), and the seed scene's bench with both.
 # PART 6: the convergence study of the other bundled scenes at 400x400 (examples/convergence_bundled.py).
 # PART 7: parts 5 and 6 cut down for a short device budget.
+# PART 9: short: the mesh series at 80 and 1.31 M triangles and the bundled mesh scene's
+#         convergence, after idle lanes stopped walking the BVH (session 7).
+# PART 8: the mesh series' render cost with the 4-wide layout and XLA's device-side while loops
+#         (command buffers), against the binary layout and the plain loop (issue 4).
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
 # .whl (see docs/PERF.md, "How the GPU figures are made").
@@ -91,5 +95,19 @@ fi
 if want 6; then
     run timeout 480 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
         >"$out/convergence_bundled.md"
+fi
+if want 8; then
+    cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
+    bt="python3 examples/bench_traversal.py --rays 65536 --subdivs 1 --configs base --render 200x16"
+    echo "### XLA_FLAGS=$cb" >>"$log"
+    XLA_FLAGS=$cb run timeout 150 $bt --render-subdivs 1,3,5,7,8 --render-configs w4 >>"$log"
+    XLA_FLAGS=$cb run timeout 70 $bt --render-subdivs 1,8 --render-configs base >>"$log"
+    echo "### XLA_FLAGS unset" >>"$log"
+    run timeout 110 $bt --render-subdivs 1,8 --render-configs w4,base >>"$log"
+fi
+if want 9; then
+    run timeout 110 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,8 >>"$log"
+    run timeout 70 python3 -m jaxpt.cli converge scenes/mesh.txt --resolution 400x400 \
+        --spp 1,2,4,8,16,32,64,128 >>"$log"
 fi
 exit 0

@@ -303,12 +303,21 @@ def _slab(lo, hi, ray: _Ray, tmin, t_best):
 
 def _start(nodes: BVHNodes, o, d, tmax, tmin):
     """(ray, initial state) of one ray: the root box is tested here, so the loop only ever
-    visits nodes whose box the ray hits."""
+    visits nodes whose box the ray hits.
+
+    A ray that cannot hit anything starts done: an empty interval (tmax <= tmin: the
+    wavefront passes tmax 0 for lanes without a path), a non-finite origin or direction, or
+    a zero direction. (Without this, a zero or NaN direction makes every slab test pass,
+    inf <= inf or NaN, and the ray visits a large part of the tree: 2 410 of the 7 679 nodes
+    of scenes/mesh.txt for d = 0 at the origin.)"""
     ray = _prepare_ray(o, d)
     tmin = jnp.asarray(tmin, jnp.float32)
     tmax = jnp.asarray(tmax, jnp.float32)
     rb = nodes.root_box
     _, root_hit = _slab((rb[0], rb[1], rb[2]), (rb[3], rb[4], rb[5]), ray, tmin, tmax)
+    d32 = ray.d
+    root_hit = (root_hit & (tmax > tmin) & jnp.all(jnp.isfinite(ray.o)) & jnp.all(jnp.isfinite(d32))
+                & jnp.any(d32 != 0))
     st = _Trav(node=jnp.where(root_hit, 0, -1).astype(jnp.int32), sp=jnp.int32(0),
                stack=jnp.zeros(nodes.stack_size, jnp.int32), t=tmax, prim=jnp.int32(-1),
                b1=jnp.float32(0), b2=jnp.float32(0))

@@ -119,7 +119,8 @@ def shadow_transmittance(scene, o, w, dist, kind_l, prim_l, m0):
         o, m, acc, tr, done = c
         rem = dist - acc
         far = rem * (1 - 1e-4)  # a hit this far or farther counts as the light
-        h = nearest_hit(scene, o, w, mesh_tmax=far)  # the BVH need not look beyond it
+        # the BVH need not look beyond far; finished lanes skip it (tmax 0)
+        h = nearest_hit(scene, o, w, mesh_tmax=jnp.where(done, 0.0, far))
         sp = surface_point(scene, h, o, w)
         reached = ((h.kind == kind_l) & (h.prim == prim_l)) | (h.t >= far)
         seg = jnp.maximum(jnp.where(reached, rem, h.t), 0.0)

@@ -204,7 +204,10 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     seed = jnp.asarray(seed, jnp.uint32)
 
     cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
-    hit_fn = jax.vmap(lambda o, d: nearest_hit(scene, o, d))
+    if scene.meshes is None:
+        hit_fn = jax.vmap(lambda o, d, live: nearest_hit(scene, o, d))
+    else:  # lanes without a path skip the BVH: tmax 0 (docs/PERF.md, session 7)
+        hit_fn = jax.vmap(lambda o, d, live: nearest_hit(scene, o, d, mesh_tmax=jnp.where(live, jnp.inf, 0.0)))
     surf_fn = jax.vmap(lambda h, o, d: surface_point(scene, h, o, d))
 
     def lane_keys(sid, key, bounce):
@@ -245,7 +248,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
         # Intersect.
         with jax.named_scope("intersect"):
-            hit = hit_fn(o, d)
+            hit = hit_fn(o, d, sid >= 0)
         with jax.named_scope("surface"):
             sp = surf_fn(hit, o, d)
         bounce = bounce + active.astype(jnp.int32)
@@ -324,9 +327,11 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             else:
                 far = ls.dist * (1 - 1e-4)  # a hit this far or farther counts as the light
                 # (mesh_tmax: the BVH need not look beyond it, and any triangle before it
-                # blocks the light, so the first one found will do; unused without meshes)
+                # blocks the light, so the first one found will do; lanes whose shadow ray
+                # does not count skip the BVH with tmax 0; unused without meshes)
+                need = going & ls.valid & cont
                 sh = _scoped("shadow", jax.vmap(lambda o_, d_, f_: nearest_hit(
-                    scene, o_, d_, mesh_tmax=f_, mesh_any_hit=True)))(so, ls.wi, far)
+                    scene, o_, d_, mesh_tmax=f_, mesh_any_hit=True)))(so, ls.wi, jnp.where(need, far, 0.0))
                 visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
                 tr = 1.0
             ok = going & ls.valid & visible & cont

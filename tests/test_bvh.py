@@ -447,3 +447,29 @@ def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypat
     one = jax.vmap(lambda i, a, b: intersect_triangles_brute(
         jax.tree.map(lambda x: x[i][None], tris), a, b)[0])(jnp.asarray(p_a[hit]), o[hit], d[hit])
     np.testing.assert_allclose(np.asarray(one), t_a[hit], rtol=1e-6)
+
+
+def test_rays_that_cannot_hit_start_done(width):
+    """A zero or non-finite direction, a non-finite origin, or an empty interval (tmax <= tmin:
+    what the wavefront passes for lanes without a path) visit no node at all: with a zero
+    direction every slab test reads inf <= inf, and such a ray used to walk a large part of the
+    tree (thousands of steps on the bundled mesh scene's 7 679 nodes, on every idle lane of a
+    pool larger than its pass)."""
+    from jaxpt.bvh import _start
+
+    tv = icosphere(2, radius=1.0).triangles.astype(np.float32)
+    nodes, tris = device_bvh(build_bvh(tv), tv)
+    nan, inf = np.nan, np.inf
+    o = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [nan, 0, 0], [inf, 0, 0], [0, 0, -3], [0, 0, -3]],
+                 np.float32)
+    d = np.array([[0, 0, 0], [nan, 0, 1], [0, inf, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1]],
+                 np.float32)
+    tmax = np.array([inf, inf, inf, inf, inf, 0.0, 1e-4], np.float32)
+    start = jax.vmap(lambda a, b, c: _start(nodes, a, b, c, jnp.float32(1e-4))[2].node)
+    assert np.all(np.asarray(start(jnp.asarray(o), jnp.asarray(d), jnp.asarray(tmax))) == -1)
+    f = jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, 0, None))
+    t, prim, _, _ = f(nodes, tris, jnp.asarray(o), jnp.asarray(d), jnp.asarray(tmax), 1e-4)
+    assert np.all(np.asarray(prim) == -1) and np.all(np.isinf(np.asarray(t)))
+    # the same ray with a proper interval still hits (the unit sphere from z = -3: t ~ 2)
+    t, prim, _, _ = f(nodes, tris, jnp.asarray(o[5:]), jnp.asarray(d[5:]), jnp.full(2, inf, jnp.float32), 1e-4)
+    assert np.all(np.asarray(prim) >= 0) and np.allclose(np.asarray(t), 2.0, atol=0.02)
