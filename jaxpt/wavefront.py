@@ -207,7 +207,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     if scene.meshes is None:
         hit_fn = jax.vmap(lambda o, d, live: nearest_hit(scene, o, d))
     else:  # lanes without a path skip the BVH: tmax 0 (docs/PERF.md, session 7)
-        hit_fn = jax.vmap(lambda o, d, live: nearest_hit(scene, o, d, mesh_tmax=jnp.where(live, jnp.inf, 0.0)))
+        hit_fn = jax.vmap(lambda o, d, live: nearest_hit(scene, o, d,
+                                                         mesh_tmax=jnp.where(live, jnp.inf, 0.0)))
     surf_fn = jax.vmap(lambda h, o, d: surface_point(scene, h, o, d))
 
     def lane_keys(sid, key, bounce):

@@ -471,5 +471,6 @@ def test_rays_that_cannot_hit_start_done(width):
     t, prim, _, _ = f(nodes, tris, jnp.asarray(o), jnp.asarray(d), jnp.asarray(tmax), 1e-4)
     assert np.all(np.asarray(prim) == -1) and np.all(np.isinf(np.asarray(t)))
     # the same ray with a proper interval still hits (the unit sphere from z = -3: t ~ 2)
-    t, prim, _, _ = f(nodes, tris, jnp.asarray(o[5:]), jnp.asarray(d[5:]), jnp.full(2, inf, jnp.float32), 1e-4)
+    t, prim, _, _ = f(nodes, tris, jnp.asarray(o[5:]), jnp.asarray(d[5:]), jnp.full(2, inf, jnp.float32),
+                      1e-4)
     assert np.all(np.asarray(prim) >= 0) and np.allclose(np.asarray(t), 2.0, atol=0.02)

@@ -119,7 +119,8 @@ def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path):
     ``jaxpt.bvh._start``), and paths that ended skip their shadow rays: the image is the
     same, bit for bit, as with a pool smaller than the pass, and with the mask variant."""
     write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
-    sc = _scene(tmp_path, "mesh ball.obj", res=(12, 10), xform="TRANS 0 2.5 0\nROTAT 0 0 0\nSCALE 1.5 1.5 1.5\n")
+    sc = _scene(tmp_path, "mesh ball.obj", res=(12, 10),
+                xform="TRANS 0 2.5 0\nROTAT 0 0 0\nSCALE 1.5 1.5 1.5\n")
     a = render(sc, spp=2, key=3, pool_size=4096, spp_per_pass=8)  # 240 samples, 960 lanes
     b = render(sc, spp=2, key=3, pool_size=97, spp_per_pass=8)
     c = render(sc, spp=2, key=3, pool_size=4096, spp_per_pass=8, variant="mask")
