@@ -9,6 +9,11 @@ a seed of its own (so its noise is independent of the measured runs), then
 sampler, no NEE, and Mitsuba 3 when importable (except media, which the translation does not
 cover). Against a jaxpt reference Mitsuba's curve is the bias check: a Mitsuba relMSE that stops
 falling would mean the two renderers disagree. Prints one summary line per run and scene.
+
+Writes three files to ``--out``, each rewritten after every scene (so a run stopped by a time
+limit keeps the scenes it finished, and the device tool's limit of 8 files back is kept):
+``tables.txt`` (every study's tables), ``studies.json`` (every study's report, by scene) and
+``summary.json`` (one row per run: the last point). References go to ``--ref-dir``.
 """
 
 from __future__ import annotations
@@ -51,31 +56,37 @@ def main(argv=None) -> int:
     p.add_argument("--spp", default="1,2,4,8,16,32,64,128")
     p.add_argument("--scenes", default=",".join(SCENES))
     p.add_argument("--out", default="/tmp/convergence_bundled")
+    p.add_argument("--ref-dir", default="/tmp/convergence_bundled_refs")
     a = p.parse_args(argv)
     w, h = (int(x) for x in a.resolution.lower().split("x"))
     pts = parse_spp_points(a.spp)
-    out = Path(a.out)
+    out, ref_dir = Path(a.out), Path(a.ref_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    ref_dir.mkdir(parents=True, exist_ok=True)
+    rows, studies, tables = [], {}, []
     for name in a.scenes.split(","):
         path = ROOT / "scenes" / f"{name}.txt"
         ref, secs = reference(path, w, h, 16 * pts[-1])
-        ref_path = out / f"{name}.ref.npy"
+        ref_path = ref_dir / f"{name}.ref.npy"
         np.save(ref_path, ref.astype(np.float32))
         print(f"# {name}: reference {16 * pts[-1]} spp in {secs:.1f} s", file=sys.stderr, flush=True)
         buf = io.StringIO()
+        study_json = ref_dir / f"{name}.json"
         with contextlib.redirect_stdout(buf):
             convergence_study.main([str(path), "--reference", str(ref_path), "--resolution", a.resolution,
-                                    "--spp", a.spp, "--json", str(out / f"{name}.json")])
-        (out / f"{name}.txt").write_text(buf.getvalue())
-        rep = json.loads((out / f"{name}.json").read_text())
+                                    "--spp", a.spp, "--json", str(study_json)])
+        rep = json.loads(study_json.read_text())
         for label, r in zip(rep["labels"], rep["reports"], strict=True):
             last = r["points"][-1]
             rows.append({"scene": name, "run": label, "spp": last["spp"], "seconds": last["seconds"],
                          "relmse": last["relmse"], "relmse_spp": last["relmse"] * last["spp"],
                          "slope": r["slope"], "flagged": r["slope_flagged"]})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
+        studies[name] = rep
+        tables.append(f"# {name}\n\n{buf.getvalue()}")
+        (out / "tables.txt").write_text("\n".join(tables))
+        (out / "studies.json").write_text(json.dumps(studies) + "\n")
+        (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
     print("| scene | run | seconds to the last point | relMSE | relMSE x spp | slope |")
     print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
