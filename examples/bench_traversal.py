@@ -38,6 +38,7 @@ CONFIGS = {  # name: (stages, shrink, tail unroll, unroll lanes)
                     stack=24),
     "stack64": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62,
                     stack=64),
+    "w2": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62, width=2),
     "w4": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62, width=4),
     "w4u8": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=8, _UNROLL_LANES=65536, _SORT_NODES=1 << 62, width=4),
     "sort": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=0),
@@ -135,7 +136,8 @@ def time_trace(nodes, tris, o, d, any_hit, repeat=3):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--rays", type=int, default=1 << 20)
-    ap.add_argument("--width", type=int, default=None, help="BVH width, 2 or 4 (default: jaxpt.bvh.WIDTH)")
+    ap.add_argument("--width", type=int, default=None,
+                    help="BVH width, 2 or 4 (default: jaxpt.bvh.default_width())")
     ap.add_argument("--subdivs", default="1,5,8")
     ap.add_argument("--configs", default="base,u2,u4,u8")
     ap.add_argument("--render", default=None, help="RESxSPP, e.g. 400x64: also render the mesh scene")
@@ -152,7 +154,7 @@ def main():
         layouts = {}  # width: (nodes, tris, steps per ray), built once per layout
 
         def layout(width, b=b, tv=tv, layouts=layouts):
-            w = width or bvh.WIDTH
+            w = width or bvh.WIDTH or bvh.default_width()
             if w not in layouts:
                 nd, tr = bvh.device_bvh(b, tv, w)
                 layouts[w] = (nd, tr, step_counts(nd, tr, o, d))

@@ -101,12 +101,12 @@ if want 8; then
     bt="python3 examples/bench_traversal.py --rays 65536 --subdivs 1 --configs base --render 200x16"
     echo "### XLA_FLAGS=$cb" >>"$log"
     XLA_FLAGS=$cb run timeout 150 $bt --render-subdivs 1,3,5,7,8 --render-configs w4 >>"$log"
-    XLA_FLAGS=$cb run timeout 70 $bt --render-subdivs 1,8 --render-configs base >>"$log"
+    XLA_FLAGS=$cb run timeout 70 $bt --render-subdivs 1,8 --render-configs w2 >>"$log"
     echo "### XLA_FLAGS unset" >>"$log"
-    run timeout 110 $bt --render-subdivs 1,8 --render-configs w4,base >>"$log"
+    run timeout 110 $bt --render-subdivs 1,8 --render-configs w4,w2 >>"$log"
 fi
 if want 9; then
-    run timeout 110 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,8 >>"$log"
+    run timeout 110 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,8 >>"$log"  # 4-wide
     run timeout 70 python3 -m jaxpt.cli converge scenes/mesh.txt --resolution 400x400 \
         --spp 1,2,4,8,16,32,64,128 >>"$log"
 fi

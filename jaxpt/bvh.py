@@ -11,8 +11,10 @@ in the parent's row), goes to the nearer one hit and pushes the other if it is h
 missed boxes never cost a step; a leaf step tests its one triangle, stored in the leaf node.
 
 ``device_bvh(..., width=4)`` (or ``WIDTH = 4``) builds a 4-wide layout instead: 1.6-1.8x
-fewer steps, each dearer; on the CPU it is 2x slower (docs/PERF.md, session 6), so 2 stays the
-default. ``_TAIL_UNROLL`` and ``_SORT_NODES`` are traversal options for the GPU (off).
+fewer steps, each dearer. The default (``WIDTH = None``) is per platform, ``default_width()``:
+4 on a GPU, where it traverses 1.36x faster (docs/PERF.md, session 7), 2 elsewhere, since on
+the CPU the 4-wide step is 2x slower (session 6). ``_TAIL_UNROLL`` and ``_SORT_NODES`` are
+traversal options (off; neither paid on the CPU or, at 80 triangles, on the GPU).
 
 Triangle test: Woop, Benthin & Wald, "Watertight Ray/Triangle Intersection", JCGT 2(1)
 2013, without backface culling.  Per ray: ``kz`` = axis of largest ``|d|``, ``kx, ky`` the
@@ -96,7 +98,12 @@ class Triangles(NamedTuple):
     v2: jax.Array
 
 
-WIDTH = 2  # children per node of the device layout made by device_bvh (2 or 4)
+WIDTH: int | None = None  # children per node of the layout device_bvh makes (2 or 4; None: default_width())
+
+
+def default_width() -> int:
+    """The layout's width for the default backend: 4 on a GPU, 2 on a CPU (docs/PERF.md)."""
+    return 4 if jax.default_backend() in ("gpu", "cuda", "rocm") else 2
 
 
 def device_bvh(bvh, tri_vertices, width: int | None = None) -> tuple[BVHNodes, Triangles]:
@@ -108,7 +115,10 @@ def device_bvh(bvh, tri_vertices, width: int | None = None) -> tuple[BVHNodes, T
     if bvh.max_depth >= STACK_SIZE:
         raise ValueError(f"BVH depth {bvh.max_depth} needs a stack deeper than {STACK_SIZE}")
     tv = np.asarray(tri_vertices, np.float32)[np.asarray(bvh.prim_order)]
-    if (width or WIDTH) == 4:
+    width = width or WIDTH or default_width()
+    if width not in (2, 4):
+        raise ValueError(f"BVH width must be 2 or 4, got {width}")
+    if width == 4:
         return _device_bvh4(bvh, tv), triangles_from_array(tv)
     bmin = np.asarray(bvh.bounds_min, np.float32)
     bmax = np.asarray(bvh.bounds_max, np.float32)

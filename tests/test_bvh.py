@@ -474,3 +474,16 @@ def test_rays_that_cannot_hit_start_done(width):
     t, prim, _, _ = f(nodes, tris, jnp.asarray(o[5:]), jnp.asarray(d[5:]), jnp.full(2, inf, jnp.float32),
                       1e-4)
     assert np.all(np.asarray(prim) >= 0) and np.allclose(np.asarray(t), 2.0, atol=0.02)
+
+
+def test_layout_width_default_and_bad_width():
+    """The default layout is per platform (2 on this CPU backend, 4 on a GPU); other widths
+    are refused."""
+    from jaxpt import bvh as B
+
+    tv = box_mesh().triangles.astype(np.float32)
+    b = build_bvh(tv)
+    assert B.WIDTH is None and B.default_width() == (4 if jax.default_backend() == "gpu" else 2)
+    assert device_bvh(b, tv)[0].width == B.default_width()
+    with pytest.raises(ValueError, match="width must be 2 or 4"):
+        device_bvh(b, tv, 3)
