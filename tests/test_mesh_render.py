@@ -126,3 +126,18 @@ def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path):
     c = render(sc, spp=2, key=3, pool_size=4096, spp_per_pass=8, variant="mask")
     assert np.array_equal(a, b) and np.array_equal(a, c)
     assert np.all(np.isfinite(a)) and a.mean() > 0
+
+
+def test_four_wide_layout_renders_the_same_image(tmp_path, monkeypatch):
+    """The 4-wide BVH layout (the default on a GPU) renders what the binary one does: the same
+    nearest hits, so the same paths, up to float rounding in t."""
+    from jaxpt import bvh
+
+    write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
+    imgs = []
+    for width in (2, 4):
+        monkeypatch.setattr(bvh, "WIDTH", width)
+        sc = _scene(tmp_path, "mesh ball.obj", res=(12, 10))
+        assert sc.meshes.nodes.width == width
+        imgs.append(render(sc, spp=4, key=5))
+    np.testing.assert_allclose(imgs[0], imgs[1], rtol=1e-4, atol=1e-5)
