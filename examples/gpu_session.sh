@@ -13,8 +13,9 @@
 #         XLA's device-side while loops (command buffers), and the seed scene's bench with both.
 # PART 6: the convergence study of the other bundled scenes at 400x400 (examples/convergence_bundled.py).
 # PART 7: parts 5 and 6 cut down for a short device budget.
-# PART 9: short: the mesh series at 80 and 1.31 M triangles and the bundled mesh scene's
-#         convergence, after idle lanes stopped walking the BVH (session 7).
+# PART 9: after idle lanes stopped walking the BVH (session 7): the mesh series of issue 4
+#         (80 to 1.31 M triangles, the default layout: 4-wide on a GPU), the binary layout at
+#         the two ends, and issue 7's missing GPU rows (mesh and medium at 400x400). ~6 min.
 # PART 8: the mesh series' render cost with the 4-wide layout and XLA's device-side while loops
 #         (command buffers), against the binary layout and the plain loop (issue 4).
 #
@@ -106,8 +107,10 @@ if want 8; then
     run timeout 110 $bt --render-subdivs 1,8 --render-configs w4,w2 >>"$log"
 fi
 if want 9; then
-    run timeout 110 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,8 >>"$log"  # 4-wide
-    run timeout 70 python3 -m jaxpt.cli converge scenes/mesh.txt --resolution 400x400 \
-        --spp 1,2,4,8,16,32,64,128 >>"$log"
+    run timeout 150 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,3,5,7,8 >>"$log"
+    run timeout 70 python3 examples/bench_traversal.py --rays 65536 --subdivs 1 --configs w2 \
+        --render 200x16 --render-subdivs 1,8 --render-configs w2 >>"$log"
+    run timeout 200 python3 examples/convergence_bundled.py --resolution 400x400 --scenes mesh,medium \
+        --out "$out/conv" >"$out/convergence_mesh_medium.md"
 fi
 exit 0
