@@ -22,9 +22,9 @@ from jaxpt.obj import MeshData, MeshError, box_mesh, icosphere, load_obj, write_
 
 @pytest.fixture(params=[2, 4], ids=["bvh2", "bvh4"])
 def width(request, monkeypatch):
-    """The traversal tests run on both device layouts (2 and 4 children per node); the
-    machinery around the step (compaction, any-hit, the replayed derivatives) is shared, and
-    ``test_traversal_knobs_keep_the_hits`` runs it on both."""
+    """The traversal tests run on both device layouts (2 and 4 children per node), and so do
+    the replayed derivatives; the machinery around the step (compaction, any-hit) is shared,
+    and ``test_traversal_knobs_keep_the_hits`` runs it on both."""
     from jaxpt import bvh as B
 
     monkeypatch.setattr(B, "WIDTH", request.param)
@@ -393,9 +393,10 @@ def test_traversal_knobs_keep_the_hits(monkeypatch, knobs, width):
             np.testing.assert_allclose(np.asarray(t), np.asarray(t_ref), rtol=1e-6)
 
 
-def test_hit_derivatives():
+def test_hit_derivatives(width):
     """d t / d origin from the replayed hit triangle: finite differences agree, and jvp
-    works both outside and inside vmap (same shapes and values)."""
+    works both outside and inside vmap (same shapes and values). On both layouts: the
+    4-wide one is the GPU's default, where the focus-derivative experiments run."""
     tv, o, d = _sphere_rays(500, seed=2)
     nodes, tris = device_bvh(build_bvh(tv), tv)
     rng = np.random.default_rng(3)
