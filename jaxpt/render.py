@@ -38,8 +38,10 @@ def default_pool_size() -> int:
 
 
 def default_spp_per_pass(n_cells: int, spp: int) -> int:
-    """Samples per cell per pass: enough that a pass is several pools long."""
-    target = 4 * default_pool_size()
+    """Samples per cell per pass: enough that a pass is many pools long, so the pass's tail
+    (lanes idle while the last paths finish) is short: 32 pools on a CPU (16 spp per pass
+    instead of 1-4 at 200x200 measured 10-20% faster; docs/PERF.md, session 7), 4 on a GPU."""
+    target = (32 if jax.devices()[0].platform == "cpu" else 4) * default_pool_size()
     return int(max(1, min(spp, 256, math.ceil(target / n_cells))))
 
 
