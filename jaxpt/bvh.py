@@ -325,9 +325,8 @@ def _start(nodes: BVHNodes, o, d, tmax, tmin):
     tmax = jnp.asarray(tmax, jnp.float32)
     rb = nodes.root_box
     _, root_hit = _slab((rb[0], rb[1], rb[2]), (rb[3], rb[4], rb[5]), ray, tmin, tmax)
-    d32 = ray.d
-    root_hit = (root_hit & (tmax > tmin) & jnp.all(jnp.isfinite(ray.o)) & jnp.all(jnp.isfinite(d32))
-                & jnp.any(d32 != 0))
+    root_hit = (root_hit & (tmax > tmin) & jnp.all(jnp.isfinite(ray.o)) & jnp.all(jnp.isfinite(ray.d))
+                & jnp.any(ray.d != 0))
     st = _Trav(node=jnp.where(root_hit, 0, -1).astype(jnp.int32), sp=jnp.int32(0),
                stack=jnp.zeros(nodes.stack_size, jnp.int32), t=tmax, prim=jnp.int32(-1),
                b1=jnp.float32(0), b2=jnp.float32(0))

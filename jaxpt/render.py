@@ -34,14 +34,15 @@ def default_pool_size() -> int:
     """Lanes in the path pool: 8192 on a CPU (the pool's state stays in cache: 4096-8192 was
     fastest on the 2-core test machine, 2x faster than 65536; docs/PERF.md), 1M on an
     accelerator."""
-    return 1 << 13 if jax.devices()[0].platform == "cpu" else 1 << 20
+    return 1 << 13 if device_kind() == "cpu" else 1 << 20
 
 
 def default_spp_per_pass(n_cells: int, spp: int) -> int:
     """Samples per cell per pass: enough that a pass is many pools long, so the pass's tail
-    (lanes idle while the last paths finish) is short: 32 pools on a CPU (16 spp per pass
-    instead of 1-4 at 200x200 measured 10-20% faster; docs/PERF.md, session 7), 4 on a GPU."""
-    target = (32 if jax.devices()[0].platform == "cpu" else 4) * default_pool_size()
+    (lanes idle while the last paths finish) is short: 32 pools on a CPU (at 200x200, 7 spp
+    per pass instead of 1; 4-16 spp per pass measured 10-20% faster than 1: docs/PERF.md,
+    session 7), 4 on an accelerator."""
+    target = (32 if device_kind() == "cpu" else 4) * default_pool_size()
     return int(max(1, min(spp, 256, math.ceil(target / n_cells))))
 
 

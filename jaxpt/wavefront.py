@@ -249,7 +249,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
         # Intersect.
         with jax.named_scope("intersect"):
-            hit = hit_fn(o, d, sid >= 0)
+            hit = hit_fn(o, d, active)
         with jax.named_scope("surface"):
             sp = surf_fn(hit, o, d)
         bounce = bounce + active.astype(jnp.int32)
