@@ -87,10 +87,10 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
-               rng=DEFAULT_RNG):
+               rng=DEFAULT_RNG, light_sampling="area"):
     """One timed render; returns a dict of measurements (compile excluded from rates)."""
     s = RenderSession(scene, spp=spp, key=seed, nee=nee, variant=variant, pool_size=pool_size,
-                      filter=filter, devices=devices, rng=rng)
+                      filter=filter, devices=devices, rng=rng, light_sampling=light_sampling)
     compile_s = s.compile()
     s.step()  # warm-up pass: first execution pays allocation
     warm, warm_spp = s.render_seconds, s.spp_done
@@ -102,7 +102,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     secs = s.render_seconds - warm if more else s.render_seconds
     return {
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
-        "devices": s.n_devices, "rng": rng,
+        "devices": s.n_devices, "rng": rng, "light_sampling": light_sampling,
         "spp_per_pass": s.cfg.k, "spp_per_step": warm_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
@@ -114,11 +114,11 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
-                  seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG):
+                  seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area"):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target."""
     big = 1 << 20
     s = RenderSession(scene, spp=big, key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass,
-                      devices=devices, rng=rng)
+                      devices=devices, rng=rng, light_sampling=light_sampling)
     s.compile()
     trace = []
     while s.render_seconds < max_seconds:
@@ -150,6 +150,8 @@ def main(argv=None) -> int:
                    help="Mitsuba variant (default: cuda_ad_rgb on a GPU, llvm_ad_rgb on a CPU)")
     p.add_argument("--rng", default=DEFAULT_RNG, help="comma list of samplers: sobol (the default, "
                    "Owen-scrambled Sobol), hash (independent, the counter hash), threefry (JAX's)")
+    p.add_argument("--light-sampling", default="area", help="comma list: area (the default), "
+                   "solid_angle (near cube-light faces by solid angle)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--json", action="store_true")
@@ -193,9 +195,9 @@ def main(argv=None) -> int:
         for variant in a.variants.split(","):
             for nee in a.nee.split(","):
                 for pool in pools:
-                    for rng in a.rng.split(","):
+                    for rng, ls in _choices(a):
                         r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
-                                       pool_size=pool, devices=devices, rng=rng)
+                                       pool_size=pool, devices=devices, rng=rng, light_sampling=ls)
                         r["scene"] = path
                         r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
                         out["runs"].append(r)
@@ -204,10 +206,11 @@ def main(argv=None) -> int:
         if a.reference and si == 0:
             ref, _ = load_reference(a.reference, w, h)
             for nee in a.nee.split(","):
-                for rng in a.rng.split(","):
+                for rng, ls in _choices(a):
                     r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
-                                      max_seconds=a.max_seconds, devices=devices, rng=rng)
-                    r.update(scene=path, nee=nee == "on", rng=rng)
+                                      max_seconds=a.max_seconds, devices=devices, rng=rng,
+                                      light_sampling=ls)
+                    r.update(scene=path, nee=nee == "on", rng=rng, light_sampling=ls)
                     out.setdefault("time_to_error", []).append(r)
                     _log(r)
         if use_mi:
@@ -219,6 +222,11 @@ def main(argv=None) -> int:
     if a.json:
         print(json.dumps(out, indent=1))
     return 0
+
+
+def _choices(a):
+    """(rng, light_sampling) pairs of the command line, the first of each first."""
+    return [(r, ls) for r in a.rng.split(",") for ls in a.light_sampling.split(",")]
 
 
 def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
@@ -262,12 +270,14 @@ def ratios(out: dict) -> list[dict]:
         if tte and tte[0]["seconds"] and mt.get("seconds"):
             row["seconds_to_target_ratio"] = tte[0]["seconds"] / mt["seconds"]
             row["rng"] = tte[0].get("rng")
+            row["light_sampling"] = tte[0].get("light_sampling")
         res.append(row)
     return res
 
 
 def _log(r):
-    keys = ("renderer", "scene", "variant", "nee", "rng", "devices", "pool_size", "spp", "compile_seconds",
+    keys = ("renderer", "scene", "variant", "nee", "rng", "light_sampling", "devices", "pool_size", "spp",
+            "compile_seconds",
             "samples_per_second", "segments_per_second", "peak_bytes", "seconds", "relmse",
             "samples_per_second_ratio", "seconds_to_target_ratio")
     line = "  ".join(f"{k}={_fmt(r[k])}" for k in keys if k in r)

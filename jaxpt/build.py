@@ -175,6 +175,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
             material=arr([g["mat"] for g in items], np.int32),
             emit_pmf=arr([g["power"] / total_power if total_power > 0 else 0.0 for g in items]),
             inv_area=arr([1.0 / g["area"] for g in items]),
+            face_area=arr(np.stack([g["faces"] for g in items])),
             world=arr(np.stack([(_world_box if kind == "cube" else _sphere_world)(x) for x in ms])),
             axis_aligned=tuple(g["aligned"] for g in items),
         )
@@ -202,20 +203,17 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
                                 np.zeros(0) if mesh_rows is None else mesh_rows[1]])
         cdf = np.cumsum(power / total_power)
         cdf[-1] = 1.0
-        face_cdf = np.ones((n_prim + n_tri, 6))
         center = np.zeros((n_prim + n_tri, 3))
         radius = np.zeros(n_prim + n_tri)
         for r, (_, _, g) in enumerate(rows):
-            if g["faces"].sum() > 0:
-                face_cdf[r] = np.cumsum(g["faces"]) / g["faces"].sum()
-            face_cdf[r, -1] = 1.0
             center[r] = g["m"][:, 3]
             radius[r] = 0.5 * abs(np.linalg.det(g["m"][:, :3])) ** (1 / 3)
         kind = np.concatenate([np.array([r[0] for r in rows], np.int32), np.full(n_tri, 2, np.int32)])
         prim = np.concatenate([np.array([r[1] for r in rows], np.int32),
                                np.zeros(0, np.int32) if mesh_rows is None else mesh_rows[0]])
         emitters = Emitters(kind=arr(kind, np.int32), prim=arr(prim, np.int32), cdf=arr(cdf),
-                            face_cdf=arr(face_cdf), center=arr(center), radius=arr(radius))
+                            center=arr(center), radius=arr(radius),
+                            single=(int(kind[0]), int(prim[0])) if len(kind) == 1 else None)
 
     # Lobes actually used by some object's material.
     used = {o.material for o in desc.objects}

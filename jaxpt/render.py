@@ -21,7 +21,8 @@ from . import sampling
 from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
 from .camera import exact_film_positions
-from .wavefront import DEFAULT_RNG, RNGS, VARIANTS, PassConfig, _keys, camera_uniforms, run_pass
+from .wavefront import (DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig, _keys, camera_uniforms,
+                        run_pass)
 
 
 def device_kind() -> str:
@@ -156,18 +157,24 @@ class RenderSession:
         comparison). Each keys its numbers by (seed, pixel, sample index, bounce, purpose).
       reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
         then add in device order: bit-identical to ``distributed.partitioned_reference``).
+      light_sampling: how next-event estimation picks a point on a cube light: ``"area"``
+        (default: uniform on the faces the shading point can see) or ``"solid_angle"`` (faces
+        near the point uniform in solid angle, Urena et al. 2013: about 25% fewer samples to an
+        error on the seed scene, but about 30% dearer per sample on the CPU; docs/PERF.md).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
-                 rng: str = DEFAULT_RNG):
+                 rng: str = DEFAULT_RNG, light_sampling: str = "area"):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
         if rng not in RNGS:
             raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
+        if light_sampling not in LIGHT_SAMPLINGS:
+            raise ValueError(f"unknown light_sampling {light_sampling!r}; expected one of {LIGHT_SAMPLINGS}")
         cam = scene.camera
         layout = FilmLayout(cam.width, cam.height, check_filter(filter))
         device_list = None
@@ -189,7 +196,7 @@ class RenderSession:
         self.spp = int(spp)
         self.seed = seed_from_key(key)
         self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
-                              variant=variant, rng=rng)
+                              variant=variant, rng=rng, light_sampling=light_sampling)
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0
@@ -297,7 +304,8 @@ class RenderSession:
 def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
            pool_size: int | None = None, nee: bool = True, variant: str = "regen",
            spp_per_pass: int | None = None, gradient: str = "exact", loop: str = "while",
-           devices=None, reduction: str = "psum", rng: str = DEFAULT_RNG):
+           devices=None, reduction: str = "psum", rng: str = DEFAULT_RNG,
+           light_sampling: str = "area"):
     """Render one built frame. Returns (H, W, 3) float32 linear radiance.
 
     See :class:`RenderSession` for most arguments. Differentiable: when ``scene`` holds
@@ -327,7 +335,7 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
     if not traced and loop == "while":
         s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
                           pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass,
-                          devices=devices, reduction=reduction, rng=rng)
+                          devices=devices, reduction=reduction, rng=rng, light_sampling=light_sampling)
         for _ in s.passes():
             pass
         return s.image()
@@ -340,7 +348,7 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
             "filter (its weights are discontinuous): use filter='tent' or filter='gaussian', or "
             "gradient='naive' for the per-ray derivative")
     base = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
-                         pool_size=pool_size, variant=variant, rng=rng,
+                         pool_size=pool_size, variant=variant, rng=rng, light_sampling=light_sampling,
                          spp_per_pass=spp_per_pass or (1 if loop == "scan" else None))
     cfg = dataclasses.replace(base.cfg, loop=loop,
                               gradient="exact" if (gradient == "exact" and filter != "box") else "none")

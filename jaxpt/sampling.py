@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .vecmath import sincos_quarter
+
 __all__ = [
     "concentric_disk",
     "concentric_disk_pdf",
@@ -74,6 +76,7 @@ def _dir_from_cos_sin(cos_t, sin_t, phi):
     return jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), cos_t])
 
 
+
 # --------------------------------------------------------------------------- disk / hemisphere
 
 
@@ -91,9 +94,11 @@ def concentric_disk(u):
     safe_a = jnp.where(a == _ZERO, _ONE, a)
     safe_b = jnp.where(b == _ZERO, _ONE, b)
     r = jnp.where(first, a, b)
-    phi = jnp.where(first, _PI_OVER_4 * (b / safe_a), _PI_OVER_2 - _PI_OVER_4 * (a / safe_b))
+    # phi = pi/4 b/a, or pi/2 - pi/4 a/b: one angle t in [-pi/4, pi/4] either way, and
+    # (cos, sin)(pi/2 - t) = (sin, cos)(t).
+    s, c = sincos_quarter(_PI_OVER_4 * jnp.where(first, b / safe_a, a / safe_b))
     # a == b == 0 gives r == 0: the point is the origin whatever phi is.
-    return jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi)])
+    return jnp.stack([r * jnp.where(first, c, s), r * jnp.where(first, s, c)])
 
 
 def concentric_disk_pdf(p=None):

@@ -73,7 +73,8 @@ class Shapes:
     to_world (N,3,4) object-to-world affine [L | T]; to_object (N,3,4) its inverse;
     normal_mat (N,3,3) inverse transpose of L; material (N,) int32;
     emit_pmf (N,) probability that light sampling picks this primitive (0: not an emitter);
-    inv_area (N,) 1 / world surface area; world (N,6) the primitive in world space: a cube's
+    inv_area (N,) 1 / world surface area; face_area (N,6) a cube's world face areas in the order
+    +x, -x, +y, -y, +z, -z (zeros for spheres); world (N,6) the primitive in world space: a cube's
     box ``[lo, hi]``, a sphere's centre and radius ``[c, r, r, r]``; axis_aligned (static,
     one bool per primitive): a cube whose image is the box ``world`` (rotated by multiples of
     90 degrees), a sphere scaled uniformly, in every frame: these are tested in world space,
@@ -86,6 +87,7 @@ class Shapes:
     material: jax.Array
     emit_pmf: jax.Array
     inv_area: jax.Array
+    face_area: jax.Array
     world: jax.Array
     axis_aligned: tuple[bool, ...] = static_field(default=())
 
@@ -134,16 +136,18 @@ class Emitters:
 
     kind (E,) int32 (0 cube, 1 sphere, 2 mesh triangle); prim (E,) index into that kind's
     arrays (for meshes: the triangle in BVH order);
-    cdf (E,) cumulative pick probabilities (by power); face_cdf (E,6) cumulative face-area
-    probabilities (cubes; unused for spheres); center (E,3), radius (E,) (spheres).
+    cdf (E,) cumulative pick probabilities (by power); center (E,3), radius (E,) (spheres).
+    A cube's face is picked per shading point among the faces it can see (``Shapes.face_area``).
+    single (static): (kind, prim) of the only emitter, or None when there are several; with one
+    emitter, light sampling and its pdf use constant indices (no search, no per-lane gathers).
     """
 
     kind: jax.Array
     prim: jax.Array
     cdf: jax.Array
-    face_cdf: jax.Array
     center: jax.Array
     radius: jax.Array
+    single: tuple[int, int] | None = static_field(default=None)
 
 
 @pytree_dataclass

@@ -54,6 +54,8 @@ class PassConfig:
     gradient: str = "none"  # camera derivative: "none", "exact" (film reparametrisation), "naive"
     rng: str = "sobol"  # "sobol" (Owen-scrambled Sobol, per-pixel dimension pairs; the default),
     # "hash" (independent uniforms from the triple32 counter hash) or "threefry" (JAX's, for comparison)
+    light_sampling: str = "area"  # cube lights: "area" or "solid_angle" (spherical rectangles
+    # for near faces; fewer samples to an error, dearer per sample on the CPU: docs/PERF.md)
 
 
 class PoolState(NamedTuple):
@@ -114,6 +116,7 @@ def _keys(cfg: PassConfig, sid, pass_index):
 
 
 RNGS = ("sobol", "hash", "threefry")
+LIGHT_SAMPLINGS = ("area", "solid_angle")
 DEFAULT_RNG = "sobol"  # docs/PERF.md, session 5: 16% fewer samples to equal error on the seed scene
 
 
@@ -198,6 +201,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     dt = scene.camera.eye.dtype
     mats = scene.materials
     do_nee = cfg.nee and scene.emitters is not None
+    by_angle = cfg.light_sampling == "solid_angle"
     nee_lobes = ("diffuse" in feats.lobes) or ("glossy" in feats.lobes)
     med = feats.media
     media = scene.media
@@ -287,7 +291,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             else:
                 o_l, t_l = o, jnp.where(miss, 1.0, hit.t)
             p_light = _scoped("light_pdf", jax.vmap(
-                lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_)))(
+                lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_, by_angle)))(
                 hit.kind, hit.prim, o_l, d, t_l, sp.n)
             w_e = jnp.where(delta_prev, 1.0, power_heuristic(pdf_prev, p_light))
             le = le * w_e[:, None]
@@ -304,7 +308,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             u_face = rand(P_FACE, 1)[:, 0]
             u_l = rand(P_LIGHT, 2)
             p_v = jnp.where(scat[:, None], x_s, sp.p) if med else sp.p
-            ls = _scoped("sample_light", jax.vmap(lambda p_, a, b, c: sample_light(scene, p_, a, b, c)))(
+            ls = _scoped("sample_light", jax.vmap(
+                lambda p_, a, b, c: sample_light(scene, p_, a, b, c, by_angle)))(
                 p_v, u_pick, u_face, u_l)
             if nee_lobes:
                 f_cos, p_b = _scoped("eval_bsdf", jax.vmap(

@@ -103,21 +103,24 @@ def reference_100():
     return np.load(REF_100)
 
 
-def test_seed_scene_matches_independent_reference(reference_100):
+@pytest.mark.parametrize("light_sampling", ["area", "solid_angle"])
+def test_seed_scene_matches_independent_reference(reference_100, light_sampling):
     """The seed scene at 100x100 (the 800x800 Mitsuba reference, 8x8-averaged), 2x32 spp,
     10x10-pixel blocks (300 block-channels): the ratio T of squared block errors to the
     two-seed noise estimate follows roughly F(300, 300) when unbiased; we require T below its
-    99.9% quantile (~1.45), and the image mean within 1% per channel."""
+    99.9% quantile (~1.45), and the image mean within 1% per channel. Both ways of sampling
+    the cube light (its faces that the point sees by area; near faces by solid angle)."""
     sc = build_scene(seed_desc(100))
     ref_b = block_means(reference_100, 10)
-    t, m, a, c = _two_seed_stat(lambda s: render(sc, spp=32, key=s), ref_b, 10)
+    t, m, a, c = _two_seed_stat(lambda s: render(sc, spp=32, key=s, light_sampling=light_sampling), ref_b, 10)
     limit = stats.f.ppf(0.999, ref_b.size, ref_b.size)
     assert t < limit, (t, limit)
     mean = (a + c).mean(axis=(0, 1)) / 2
     np.testing.assert_allclose(mean, reference_100.mean(axis=(0, 1)), rtol=0.01)
-    # The same test must catch a biased estimator: truncating paths at depth 4.
-    t_bad, *_ = _two_seed_stat(lambda s: render(sc, spp=32, key=s, depth=4), ref_b, 10)
-    assert t_bad > 3 * limit, t_bad
+    if light_sampling == "area":
+        # The same test must catch a biased estimator: truncating paths at depth 4.
+        t_bad, *_ = _two_seed_stat(lambda s: render(sc, spp=32, key=s, depth=4), ref_b, 10)
+        assert t_bad > 3 * limit, t_bad
 
 
 def test_nee_and_plain_pt_agree_and_nee_wins(reference_100):
@@ -262,12 +265,14 @@ def test_program_leaves_out_unused_features(rng, ratio):
     assert len(full) > ratio * len(diffuse), (len(full), len(diffuse))
 
 
-def test_float64_mode_matches_float32():
-    """A float64 build renders the same estimator (same random numbers) within 1e-4."""
+@pytest.mark.parametrize("light_sampling", ["area", "solid_angle"])
+def test_float64_mode_matches_float32(light_sampling):
+    """A float64 build renders the same estimator (same random numbers) within 2e-3 (float64
+    takes XLA's atan2 where float32 takes the polynomial one)."""
     with jax.enable_x64(True):
         sc64 = build_scene(parse_scene(box_scene(res=(8, 8), spp=2)), dtype=np.float64)
-        img64 = render(sc64, spp=2, key=4)
-    img32 = render(scene_of(box_scene(res=(8, 8), spp=2)), spp=2, key=4)
+        img64 = render(sc64, spp=2, key=4, light_sampling=light_sampling)
+    img32 = render(scene_of(box_scene(res=(8, 8), spp=2)), spp=2, key=4, light_sampling=light_sampling)
     assert img64.dtype == np.float32  # images are returned as float32
     np.testing.assert_allclose(img32, img64, rtol=2e-3, atol=2e-3)
 
