@@ -16,6 +16,10 @@
 # PART 9: after idle lanes stopped walking the BVH (session 7): the mesh series of issue 4
 #         (80 to 1.31 M triangles, the default layout: 4-wide on a GPU), the binary layout at
 #         the two ends, and issue 7's missing GPU rows (mesh and medium at 400x400). ~6 min.
+# PART 10: session 8's changes on the seed scene (800x800, 256 spp): the batched nearest hit
+#         and one-emitter constants (throughput against sessions 5 and 7), and cube-light NEE by
+#         area (faces the point sees) against solid angle, each with its seconds to relMSE 1e-2,
+#         beside Mitsuba cuda_ad_rgb. ~2 min.
 # PART 8: the mesh series' render cost with the 4-wide layout and XLA's device-side while loops
 #         (command buffers), against the binary layout and the plain loop (issue 4).
 #
@@ -112,5 +116,10 @@ if want 9; then
         --render 200x16 --render-subdivs 1,8 --render-configs w2 >>"$log"
     run timeout 200 python3 examples/convergence_bundled.py --resolution 400x400 --scenes mesh,medium \
         --out "$out/conv" >"$out/convergence_mesh_medium.md"
+fi
+if want 10; then
+    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
+        --light-sampling area,solid_angle --reference $ref --max-seconds 20 --mitsuba auto \
+        --json >"$out/bench_light_sampling.json"
 fi
 exit 0

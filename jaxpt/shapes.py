@@ -199,6 +199,73 @@ def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool = Fals
                b1=jnp.where(is_mesh, b1, 0.0), b2=jnp.where(is_mesh, b2, 0.0))
 
 
+def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool = False) -> Hit:
+    """``nearest_hit`` of a batch of rays (o, d: (P, 3); ``mesh_tmax`` scalar or (P,)), with
+    the same result bit for bit, for the wavefront's hot loop.
+
+    The per-primitive distances come out of the vmap as separate (P,) rows, are stacked into
+    one (N, P) array behind an optimization barrier, and the nearest is a min over rows plus a
+    chain of row compares for its index. Reducing along the lanes' axis vectorizes on the
+    CPU; the per-lane form's (P, N) concatenate and argmin over the minor axis did not, and
+    without the barrier XLA recomputes every primitive test inside each consumer. Seed
+    scene, 8 192 rays: 589 -> 152 us (docs/PERF.md, session 8)."""
+    def lane(o1, d1, tmax1):
+        rows = []
+        for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
+            if shapes is None:
+                continue
+            with jax.named_scope(f"shape_{_NAMES[kind]}"):
+                t = intersect_kind(shapes, kind, o1, d1, tmin)
+            rows += [t[j] for j in range(t.shape[0])] if t.shape[0] <= _UNROLL else [t]
+        mesh = ()
+        if scene.meshes is not None:
+            with jax.named_scope("shape_mesh"):
+                from .bvh import intersect_triangles_bvh
+
+                m = scene.meshes
+                mesh = intersect_triangles_bvh(m.nodes, m.tris, o1.astype(jnp.float32),
+                                               d1.astype(jnp.float32), tmax=tmax1, tmin=tmin,
+                                               any_hit=mesh_any_hit)
+        return rows, mesh
+
+    tmax = jnp.full(o.shape[:1], jnp.inf, jnp.float32) if mesh_tmax is None else \
+        jnp.broadcast_to(jnp.asarray(mesh_tmax, jnp.float32), o.shape[:1])
+    rows, mesh = jax.vmap(lane)(o, d, tmax)
+    kinds = [(KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)]
+    counts = [(k, sh.material.shape[0]) for k, sh in kinds if sh is not None]
+    rows = [r[None] if r.ndim == 1 else r.T for r in rows]
+    b1 = b2 = jnp.zeros(o.shape[:1], d.dtype)
+    if mesh:
+        tm, pm, b1, b2 = mesh
+        rows.append(tm.astype(d.dtype)[None])
+        b1, b2 = b1.astype(d.dtype), b2.astype(d.dtype)
+    if not rows:  # an empty scene: every ray escapes
+        z = jnp.zeros(o.shape[:1], d.dtype)
+        return Hit(t=jnp.full(o.shape[:1], jnp.inf, d.dtype), kind=jnp.full(o.shape[:1], -1, jnp.int32),
+                   prim=jnp.full(o.shape[:1], -1, jnp.int32), b1=z, b2=z)
+    T = jax.lax.optimization_barrier(jnp.concatenate(rows, axis=0))
+    n = T.shape[0]
+    t = finite_tangent(jnp.min(T, axis=0))
+    if n <= _UNROLL:  # the first row holding the minimum, as argmin picks it
+        i = jnp.full(t.shape, n - 1, jnp.int32)
+        for j in range(n - 2, -1, -1):
+            i = jnp.where(T[j] == t, j, i)
+    else:
+        i = jnp.argmin(T, axis=0).astype(jnp.int32)
+    miss = ~jnp.isfinite(t)
+    kind = jnp.full(t.shape, KIND_MESH, jnp.int32)
+    prim = pm if mesh else jnp.zeros(t.shape, jnp.int32)
+    start = sum(c for _, c in counts)
+    for k, c in reversed(counts):
+        start -= c
+        mine = (i >= start) & (i < start + c)
+        kind = jnp.where(mine, k, kind)
+        prim = jnp.where(mine, i - start, prim)
+    is_mesh = kind == KIND_MESH
+    return Hit(t=t, kind=jnp.where(miss, -1, kind), prim=jnp.where(miss, -1, prim),
+               b1=jnp.where(is_mesh, b1, 0.0), b2=jnp.where(is_mesh, b2, 0.0))
+
+
 class SurfacePoint(NamedTuple):
     """Where a ray hit: world point, outward unit geometric normal, error bound (>= 0, world
     units) for spawning, material id, unit shading normal (= n except on meshes with vertex

@@ -22,7 +22,7 @@ from .camera import generate_ray
 from .film import FilmLayout, film_point
 from .lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
 from .materials import eval_bsdf, has_continuous, sample_bsdf
-from .shapes import nearest_hit, offset_origin, surface_point
+from .shapes import nearest_hit_lanes, offset_origin, surface_point
 from .vecmath import dot
 
 VARIANTS = ("regen", "mask", "compact", "sort")
@@ -209,10 +209,11 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
     cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
     if scene.meshes is None:
-        hit_fn = jax.vmap(lambda o, d, live: nearest_hit(scene, o, d))
+        def hit_fn(o, d, live):
+            return nearest_hit_lanes(scene, o, d)
     else:  # lanes without a path skip the BVH: tmax 0 (docs/PERF.md, session 7)
-        hit_fn = jax.vmap(lambda o, d, live: nearest_hit(scene, o, d,
-                                                         mesh_tmax=jnp.where(live, jnp.inf, 0.0)))
+        def hit_fn(o, d, live):
+            return nearest_hit_lanes(scene, o, d, mesh_tmax=jnp.where(live, jnp.inf, 0.0))
     surf_fn = jax.vmap(lambda h, o, d: surface_point(scene, h, o, d))
 
     def lane_keys(sid, key, bounce):
@@ -336,8 +337,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
                 # blocks the light, so the first one found will do; lanes whose shadow ray
                 # does not count skip the BVH with tmax 0; unused without meshes)
                 need = going & ls.valid & cont
-                sh = _scoped("shadow", jax.vmap(lambda o_, d_, f_: nearest_hit(
-                    scene, o_, d_, mesh_tmax=f_, mesh_any_hit=True)))(so, ls.wi, jnp.where(need, far, 0.0))
+                sh = _scoped("shadow", lambda o_, d_, f_: nearest_hit_lanes(
+                    scene, o_, d_, mesh_tmax=f_, mesh_any_hit=True))(so, ls.wi, jnp.where(need, far, 0.0))
                 visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
                 tr = 1.0
             ok = going & ls.valid & visible & cont

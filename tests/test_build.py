@@ -4,10 +4,12 @@ the inverse transpose, frames share one compilation, and Features name what is u
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from conftest import box_scene
 from jaxpt.build import build_scene
@@ -216,3 +218,48 @@ def test_uniform_spheres_are_world_spheres_with_the_same_hits():
     tiny = np.asarray(a.prim)[n:] == len(aligned) - 1
     assert 0.3 < tiny.mean() < 0.95  # the far tiny sphere is hit by some of the rays at it
     assert np.array_equal(tiny, np.asarray(b.prim)[n:] == len(aligned) - 1)
+
+
+@pytest.mark.parametrize("case", ["box", "many_spheres_vmapped", "mesh", "mesh_any_hit"])
+def test_batched_nearest_hit_matches_the_per_lane_one_bit_for_bit(case, monkeypatch):
+    """``nearest_hit_lanes`` (the wavefront's: per-primitive rows stacked lane-major, min over
+    rows) returns the per-lane ``nearest_hit``'s (t, kind, prim, b1, b2) exactly: unrolled and
+    vmapped primitive tests, meshes with per-ray ``mesh_tmax`` (0 for some rays) and any-hit
+    queries, rays from inside the box in every direction (some miss through zero-size gaps,
+    none here: the box is closed) and rays with a zero or NaN direction."""
+    import jaxpt.shapes as shapes
+    from jaxpt.shapes import nearest_hit_lanes
+
+    rng = np.random.default_rng(11)
+    n = 700
+    if case == "box":
+        objs = ("\nOBJECT 7\nsphere\nmaterial 0\nframe 0\nTRANS 1 3 0\nROTAT 0 0 0\nSCALE 2 2 2\n"
+                "\nOBJECT 8\ncube\nmaterial 0\nframe 0\nTRANS -2 2 1\nROTAT 10 20 30\nSCALE 1 2 1\n")
+        sc = build_scene(parse_scene(box_scene(res=(4, 4), extra_objects=objs)))
+    elif case == "many_spheres_vmapped":
+        c = rng.uniform(-3, 3, size=(70, 3)) + [0, 5, 0]
+        objs = "".join(f"\nOBJECT {7 + i}\nsphere\nmaterial 0\nframe 0\nTRANS {x} {y} {z}\n"
+                       "ROTAT 0 0 0\nSCALE 0.5 0.5 0.5\n" for i, (x, y, z) in enumerate(c))
+        sc = build_scene(parse_scene(box_scene(res=(4, 4), extra_objects=objs)))
+        monkeypatch.setattr(shapes, "_UNROLL", 8)
+    else:
+        from jaxpt.scene_file import load_scene
+
+        sc = build_scene(load_scene(Path(__file__).resolve().parents[1] / "scenes" / "mesh.txt"))
+    o = jnp.asarray(rng.uniform([-4, 0.5, -4], [4, 9.5, 4], (n, 3)), jnp.float32)
+    d = rng.normal(size=(n, 3))
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    d[:3] = 0.0
+    d[3] = np.nan
+    d = jnp.asarray(d, jnp.float32)
+    tmax = None
+    any_hit = case == "mesh_any_hit"
+    if case.startswith("mesh"):
+        tmax = jnp.asarray(np.where(rng.random(n) < 0.2, 0.0, rng.uniform(0.5, 20, n)), jnp.float32)
+    ref = jax.jit(jax.vmap(lambda a, b, m: nearest_hit(sc, a, b, mesh_tmax=m, mesh_any_hit=any_hit)))(
+        o, d, jnp.full(n, jnp.inf) if tmax is None else tmax)
+    got = jax.jit(lambda a, b, m: nearest_hit_lanes(sc, a, b, mesh_tmax=m, mesh_any_hit=any_hit))(
+        o, d, tmax)
+    for name, a, b in zip(ref._fields, ref, got, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    assert (np.asarray(got.kind) >= 0).mean() > 0.5
