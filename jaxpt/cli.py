@@ -3,7 +3,7 @@
     jaxpt render [SCENE] [--spp N] [--depth D] [--resolution WxH] [--frame K | --all-frames]
                  [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
                  [--pool-size N] [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry]
-                 [--json] [--quiet]
+                 [--light-sampling area|solid_angle] [--json] [--quiet]
                  [--devices N|all] [--reduction psum|ordered] [--spp-per-pass K]
                  [--coordinator HOST:PORT --num-processes N --process-id I]
     jaxpt info [SCENE] [--json]
@@ -54,7 +54,7 @@ from .errors import SceneError
 from .image import output_path, write_image
 from .render import RenderSession, device_kind
 from .scene_file import load_scene
-from .wavefront import DEFAULT_RNG, RNGS
+from .wavefront import DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS
 
 __all__ = ["main"]
 
@@ -133,6 +133,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
                    help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
                         "(independent uniforms), threefry (JAX's generator)")
+    r.add_argument("--light-sampling", choices=LIGHT_SAMPLINGS, default="area",
+                   help="cube lights: area (default; the faces the point sees, by area) or solid_angle "
+                        "(near faces uniformly in solid angle: fewer samples, dearer ones on a CPU)")
     r.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no summary line")
     r.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
@@ -390,7 +393,8 @@ def _render(args) -> int:
         session = RenderSession(scene, spp=cam.iterations, key=args.seed, depth=cam.depth,
                                 filter=args.filter, nee=args.nee, pool_size=args.pool_size,
                                 variant=args.variant, spp_per_pass=args.spp_per_pass,
-                                devices=device_list, reduction=args.reduction, rng=args.rng)
+                                devices=device_list, reduction=args.reduction, rng=args.rng,
+                                light_sampling=args.light_sampling)
         label = f"frame {f}" if args.all_frames else "render"
         if n_dev > 1:
             label += f" ({n_dev} devices)"
@@ -463,6 +467,7 @@ def _render(args) -> int:
             "nonfinite_samples": sum(r["nonfinite_samples"] for r in runs),
             "variant": args.variant,
             "rng": args.rng,
+            "light_sampling": args.light_sampling,
             "pool_size": runs[0]["pool_size"],
             "filter": args.filter,
             "nee": args.nee,

@@ -68,6 +68,7 @@ def facing_faces(cubes, cp, p):
             for i in range(6)]
     return seen, sum(seen[1:], seen[0])  # a chain of adds, not a reduction (which ends a fusion)
 
+
 # Below this solid angle (sr) a face is sampled by area: the spherical rectangle's solid angle is
 # a sum of four angles less 2 pi, and in float32 its rounding (~1e-6 sr) must stay a small
 # fraction of it; a face that small or far is nearly constant over its area anyway.

@@ -80,7 +80,7 @@ def run_cli(*args: str, cwd: Path, timeout: float = 240) -> subprocess.Completed
 def test_render_json_scene_form_and_bmp_to_png(tmp_path):
     (tmp_path / "box.txt").write_text(box_scene("out/box.bmp", res="8 8", spp=1))
     r = run_cli("render", "scene=box.txt", "--resolution", "16x12", "--spp", "2", "--depth", "3",
-                "--seed", "3", "--json", "--quiet", cwd=tmp_path)
+                "--seed", "3", "--light-sampling", "solid_angle", "--json", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     rep = json.loads(r.stdout)  # stdout holds the JSON object and nothing else
@@ -93,6 +93,7 @@ def test_render_json_scene_form_and_bmp_to_png(tmp_path):
         16, 12, 2, 3, 3, 0)
     assert rep["output"] == str(Path("out") / "box.png")
     assert rep["variant"] == "regen" and rep["filter"] == "box" and rep["nee"] is True
+    assert rep["light_sampling"] == "solid_angle"
     assert isinstance(rep["pool_size"], int) and rep["pool_size"] >= 1
     assert isinstance(rep["device"], str) and rep["device"]
     assert {"shape:cube", "shape:sphere", "lobe:diffuse", "emitter:cube"} <= set(rep["features"])
@@ -193,7 +194,8 @@ def test_bad_arguments_exit_2(tmp_path):
                        (["--spp", "0"], "--spp"),
                        (["--frame", "1", "--all-frames"], "--all-frames"),
                        (["--frame", "7"], "frame 7 does not exist"),
-                       (["--filter", "lanczos"], "--filter")):
+                       (["--filter", "lanczos"], "--filter"),
+                       (["--light-sampling", "cone"], "--light-sampling")):
         r = run_cli("render", "box.txt", *args, cwd=tmp_path)
         assert r.returncode == 2, (args, r.stderr)
         assert what in r.stderr, (args, r.stderr)
