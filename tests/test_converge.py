@@ -7,10 +7,12 @@ test below checks. Tolerances, on a 16x16 closed box (tests/conftest.py ``box_sc
 NEE on), spp points 1, 2, 4, ..., 64 of one progressive session, against a 1024 spp render with
 another seed:
 
-- relMSE*spp stays within a factor 2 across the points (max / min <= 2). Measured: 1.64 for
-  seed 0. With 256 pixels the relMSE of one image is itself noisy, and heavy-tailed samples make
-  low-spp relMSE typically fall below its expectation, so a tighter bound would be fragile.
-- the slope of log relMSE against log spp lies in [-1.25, -0.8]. Measured: -1.08.
+- relMSE*spp, averaged over seeds 0, 1 and 2, stays within a factor 2 across the points
+  (max / min <= 2). Measured: 1.44. With 256 pixels the relMSE of one image is itself noisy
+  and heavy-tailed: one seed alone gave 1.64-2.62 over seeds 0-5 (session 8, after the light
+  sampling changed), so the bound is on the mean of three.
+- the slope of log relMSE against log spp lies in [-1.25, -0.8] for each of the three seeds.
+  Measured: -1.21, -1.03, -0.91.
 - biased estimators are flagged (slope flatter than -0.8): a per-sample clamped estimator (every
   1-spp sample clamped at 1.0, as firefly clamping does; measured slope -0.60) and a constant
   offset of 10% of the mean (-0.72).
@@ -98,16 +100,20 @@ def test_box_downsample_is_block_mean():
 
 def test_unbiased_relmse_times_spp_is_flat(box):
     desc, _, ref = box
-    rep = convergence(desc, spp_points=PTS, reference=ref, seed=0, rng="hash")
-    assert rep["rng"] == "hash"
-    assert [p["spp"] for p in rep["points"]] == PTS
-    prod = np.array([p["relmse_spp"] for p in rep["points"]])
-    assert np.allclose(prod, [p["relmse"] * p["spp"] for p in rep["points"]])
+    prods = []
+    for seed in (0, 1, 2):
+        rep = convergence(desc, spp_points=PTS, reference=ref, seed=seed, rng="hash")
+        assert rep["rng"] == "hash"
+        assert [p["spp"] for p in rep["points"]] == PTS
+        prod = np.array([p["relmse_spp"] for p in rep["points"]])
+        assert np.allclose(prod, [p["relmse"] * p["spp"] for p in rep["points"]])
+        assert SLOPE_RANGE[0] <= rep["slope"] <= SLOPE_RANGE[1], (seed, rep["slope"])
+        assert not rep["slope_flagged"]
+        secs = [p["seconds"] for p in rep["points"]]
+        assert all(b >= a for a, b in zip(secs, secs[1:], strict=False)) and secs[0] > 0
+        prods.append(prod)
+    prod = np.mean(prods, axis=0)  # one seed's 256-pixel relMSE is too heavy-tailed alone
     assert prod.max() / prod.min() <= FLAT_FACTOR, prod
-    assert SLOPE_RANGE[0] <= rep["slope"] <= SLOPE_RANGE[1], rep["slope"]
-    assert not rep["slope_flagged"]
-    secs = [p["seconds"] for p in rep["points"]]
-    assert all(b >= a for a, b in zip(secs, secs[1:], strict=False)) and secs[0] > 0
     assert rep["reference"] == "<array>" and rep["reference_seed"] is None
     text = format_report(rep)
     assert "relMSE*spp" in text and "slope of log relMSE against log spp" in text
