@@ -160,7 +160,7 @@ class RenderSession:
       light_sampling: how next-event estimation picks a point on a cube light: ``"area"``
         (default: uniform on the faces the shading point can see) or ``"solid_angle"`` (faces
         near the point uniform in solid angle, Urena et al. 2013: about 25% fewer samples to an
-        error on the seed scene, but about 30% dearer per sample on the CPU; docs/PERF.md).
+        error on the seed scene, but 1.5-1.7x the time per sample on the CPU; docs/PERF.md).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
