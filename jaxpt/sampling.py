@@ -76,7 +76,6 @@ def _dir_from_cos_sin(cos_t, sin_t, phi):
     return jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), cos_t])
 
 
-
 # --------------------------------------------------------------------------- disk / hemisphere
 
 

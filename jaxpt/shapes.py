@@ -151,6 +151,27 @@ def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
     return jax.vmap(lambda m: _ray_prim(m, kind, o3, d3, tmin))(shapes.to_object)
 
 
+def _candidates(scene, o, d, tmin, mesh_tmax, mesh_any_hit):
+    """One ray's distances to the primitives of each kind the scene has, as ((kind, t (N,)), ...)
+    in the order cubes, spheres, and the mesh's (t, prim, b1, b2) (or () without meshes)."""
+    per_kind = []
+    for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
+        if shapes is None:
+            continue
+        with jax.named_scope(f"shape_{_NAMES[kind]}"):
+            per_kind.append((kind, intersect_kind(shapes, kind, o, d, tmin)))
+    mesh = ()
+    if scene.meshes is not None:
+        with jax.named_scope("shape_mesh"):
+            from .bvh import intersect_triangles_bvh
+
+            m = scene.meshes
+            tmax = jnp.inf if mesh_tmax is None else jnp.asarray(mesh_tmax, jnp.float32)
+            mesh = intersect_triangles_bvh(m.nodes, m.tris, o.astype(jnp.float32), d.astype(jnp.float32),
+                                           tmax=tmax, tmin=tmin, any_hit=mesh_any_hit)
+    return per_kind, mesh
+
+
 def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool = False) -> Hit:
     """Nearest hit of one world ray over every primitive kind the scene has.
 
@@ -159,28 +180,16 @@ def nearest_hit(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool = Fals
     any hit counts as the light anyway, so visibility is unchanged. ``mesh_any_hit`` (static):
     the BVH stops at the first triangle it finds before ``mesh_tmax`` instead of the nearest
     (an occlusion query: which occluder blocks a shadow ray does not matter)."""
-    ts, kinds, prims = [], [], []
-    for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
-        if shapes is None:
-            continue
-        with jax.named_scope(f"shape_{_NAMES[kind]}"):
-            t = intersect_kind(shapes, kind, o, d, tmin)
-        ts.append(t)
-        kinds.append(jnp.full(t.shape, kind, jnp.int32))
-        prims.append(jnp.arange(t.shape[0], dtype=jnp.int32))
+    per_kind, mesh = _candidates(scene, o, d, tmin, mesh_tmax, mesh_any_hit)
+    ts = [t for _, t in per_kind]
+    kinds = [jnp.full(t.shape, kind, jnp.int32) for kind, t in per_kind]
+    prims = [jnp.arange(t.shape[0], dtype=jnp.int32) for _, t in per_kind]
     b1 = b2 = jnp.zeros((), d.dtype)
-    if not ts and scene.meshes is None:  # an empty scene: every ray escapes
+    if not ts and not mesh:  # an empty scene: every ray escapes
         z = jnp.zeros((), d.dtype)
         return Hit(t=jnp.asarray(jnp.inf, d.dtype), kind=jnp.int32(-1), prim=jnp.int32(-1), b1=z, b2=z)
-    if scene.meshes is not None:
-        with jax.named_scope("shape_mesh"):
-            from .bvh import intersect_triangles_bvh
-
-            m = scene.meshes
-            tmax = jnp.inf if mesh_tmax is None else jnp.asarray(mesh_tmax, jnp.float32)
-            tm, pm, b1, b2 = intersect_triangles_bvh(m.nodes, m.tris, o.astype(jnp.float32),
-                                                     d.astype(jnp.float32), tmax=tmax, tmin=tmin,
-                                                     any_hit=mesh_any_hit)
+    if mesh:
+        tm, pm, b1, b2 = mesh
         ts.append(tm.astype(d.dtype)[None])
         kinds.append(jnp.full((1,), KIND_MESH, jnp.int32))
         prims.append(pm[None])
@@ -210,29 +219,17 @@ def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool 
     without the barrier XLA recomputes every primitive test inside each consumer. Seed
     scene, 8 192 rays: 589 -> 152 us (docs/PERF.md, session 8)."""
     def lane(o1, d1, tmax1):
-        rows = []
-        for kind, shapes in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)):
-            if shapes is None:
-                continue
-            with jax.named_scope(f"shape_{_NAMES[kind]}"):
-                t = intersect_kind(shapes, kind, o1, d1, tmin)
-            rows += [t[j] for j in range(t.shape[0])] if t.shape[0] <= _UNROLL else [t]
-        mesh = ()
-        if scene.meshes is not None:
-            with jax.named_scope("shape_mesh"):
-                from .bvh import intersect_triangles_bvh
-
-                m = scene.meshes
-                mesh = intersect_triangles_bvh(m.nodes, m.tris, o1.astype(jnp.float32),
-                                               d1.astype(jnp.float32), tmax=tmax1, tmin=tmin,
-                                               any_hit=mesh_any_hit)
+        per_kind, mesh = _candidates(scene, o1, d1, tmin, tmax1, mesh_any_hit)
+        # one (P,) row per unrolled primitive; a vmapped kind stays one (P, N) block
+        rows = [r for _, t in per_kind for r in ([t[j] for j in range(t.shape[0])]
+                                                  if t.shape[0] <= _UNROLL else [t])]
         return rows, mesh
 
     tmax = jnp.full(o.shape[:1], jnp.inf, jnp.float32) if mesh_tmax is None else \
         jnp.broadcast_to(jnp.asarray(mesh_tmax, jnp.float32), o.shape[:1])
+    counts = [(k, sh.material.shape[0]) for k, sh in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres))
+              if sh is not None]
     rows, mesh = jax.vmap(lane)(o, d, tmax)
-    kinds = [(KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres)]
-    counts = [(k, sh.material.shape[0]) for k, sh in kinds if sh is not None]
     rows = [r[None] if r.ndim == 1 else r.T for r in rows]
     b1 = b2 = jnp.zeros(o.shape[:1], d.dtype)
     if mesh:
