@@ -5,11 +5,12 @@ reference and spp points, measured back to back.
 
     PYTHONPATH=. python examples/convergence_study.py scenes/cornell.txt --reference REF \\
         --resolution 200x200 --spp 1,2,4,...,256 [--variants regen,mask,compact,sort] \\
-        [--mi-variant llvm_ad_rgb] [--plot out.png] [--json out.json]
+        [--mi-variant llvm_ad_rgb] [--devices all|N|none] [--plot out.png] [--json out.json]
 
 Prints one table per run (``jaxpt converge``'s format) and a summary: seconds to each spp point
-for every run side by side. The errors of the four variants are identical (the image is
-bit-identical for any variant); only their seconds differ.
+for every run side by side. jaxpt runs on every device by default: on a CPU, one XLA device per
+core (as ``jaxpt render`` does), beside Mitsuba's one thread per core. The errors of the four
+variants are identical (the image is bit-identical for any variant); only their seconds differ.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxpt import converge as cv  # noqa: E402
+from jaxpt import distributed  # noqa: E402
 from jaxpt import peer_mitsuba  # noqa: E402
 from jaxpt.render import device_kind  # noqa: E402
 
@@ -38,7 +40,11 @@ def main(argv=None) -> int:
     p.add_argument("--no-hash", action="store_true", help="skip the independent-sampler run")
     p.add_argument("--plot", default=None)
     p.add_argument("--json", default=None, help="write all reports to this file")
+    p.add_argument("--devices", default="all", help="jaxpt's devices: all (default), a count, or none "
+                   "(the single-device path)")
     a = p.parse_args(argv)
+    distributed.use_cpu_cores()  # before JAX starts: one CPU device per core
+    devices = None if a.devices == "none" else (a.devices if a.devices == "all" else int(a.devices))
     w, h = (int(x) for x in a.resolution.lower().split("x"))
     pts = cv.parse_spp_points(a.spp)
     reports, labels = [], []
@@ -50,15 +56,15 @@ def main(argv=None) -> int:
 
     for variant in a.variants.split(","):
         rep = cv.convergence(a.scene, spp_points=pts, reference=a.reference, resolution=(w, h),
-                             variant=variant, nee=True)
-        show(rep, f"jaxpt {variant} NEE ({rep['device']})")
+                             variant=variant, nee=True, devices=devices)
+        show(rep, f"jaxpt {variant} NEE ({rep['device']}{cv.devices_note(rep)})")
     if not a.no_hash:
         rep = cv.convergence(a.scene, spp_points=pts, reference=a.reference, resolution=(w, h),
-                             variant="regen", nee=True, rng="hash")
-        show(rep, f"jaxpt regen NEE, independent sampler ({rep['device']})")
+                             variant="regen", nee=True, rng="hash", devices=devices)
+        show(rep, f"jaxpt regen NEE, independent sampler ({rep['device']}{cv.devices_note(rep)})")
     rep = cv.convergence(a.scene, spp_points=pts, reference=a.reference, resolution=(w, h),
-                         variant="regen", nee=False)
-    show(rep, f"jaxpt regen no NEE ({rep['device']})")
+                         variant="regen", nee=False, devices=devices)
+    show(rep, f"jaxpt regen no NEE ({rep['device']}{cv.devices_note(rep)})")
     if not a.no_mitsuba and peer_mitsuba.mitsuba_available():
         mv = a.mi_variant or peer_mitsuba.default_variant(device_kind())
         try:

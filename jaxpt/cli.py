@@ -10,7 +10,7 @@
     jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
                    [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
                    [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry] [--depth D]
-                   [--filter box|tent|gaussian]
+                   [--filter box|tent|gaussian] [--devices N|all]
     jaxpt grad [SCENE] --wrt focal|fovy [--spp N] [--seed S] [--method exact|naive]
                [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
     jaxpt bench ...     (delegates to jaxpt.bench; see ``jaxpt bench --help``)
@@ -198,6 +198,9 @@ def _parser() -> argparse.ArgumentParser:
                         "(independent uniforms), threefry (JAX's generator)")
     c.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
                    help="samples per pixel per pass (default from the image size and device)")
+    c.add_argument("--devices", type=_devices, metavar="N|all",
+                   help="split each pass across N devices (or all); default as for render: on a CPU, "
+                        "one device per core")
     c.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
                    "(default per device)")
     c.add_argument("--quiet", "-q", action="store_true", help="no per-point progress on stderr")
@@ -528,6 +531,17 @@ def _info(args) -> int:
     return EXIT_OK
 
 
+def _converge_devices(args):
+    """``--devices`` of converge (one process): as for render without the multi-host flags."""
+    from . import distributed
+
+    devices = args.devices if args.devices is not None else distributed.default_devices()
+    try:
+        return distributed.resolve_devices(devices)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
 def _converge(args) -> int:
     from . import converge as cv
 
@@ -551,7 +565,7 @@ def _converge(args) -> int:
             desc, spp_points=args.spp or list(cv.DEFAULT_SPP_POINTS), reference=args.reference,
             seed=args.seed, nee=args.nee, depth=args.depth, filter=args.filter, variant=args.variant,
             resolution=args.resolution, time_budget=args.time_budget, spp_per_pass=args.spp_per_pass,
-            pool_size=args.pool_size, rng=args.rng, progress=progress)
+            pool_size=args.pool_size, rng=args.rng, devices=_converge_devices(args), progress=progress)
     except ValueError as e:
         if isinstance(e, SceneError):
             raise

@@ -45,6 +45,7 @@ __all__ = [
     "box_downsample",
     "check_plot_available",
     "convergence",
+    "devices_note",
     "fit_slope",
     "format_report",
     "load_reference",
@@ -167,7 +168,7 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
                 resolution: tuple[int, int] | None = None, time_budget: float | None = None,
                 spp_per_pass: int | None = None, pool_size: int | None = None, frame: int = 0,
                 rng: str | None = None, reference_factor: int = REFERENCE_SPP_FACTOR,
-                progress: Callable[[dict], None] | None = None) -> dict:
+                devices=None, progress: Callable[[dict], None] | None = None) -> dict:
     """Measure error against spp and render time; returns the JSON-shaped report.
 
     Args:
@@ -180,6 +181,9 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
       nee, depth, filter, variant, pool_size, spp_per_pass, rng: passed to :class:`RenderSession`
         (``rng`` None: its default sampler).
       resolution: (width, height) replacing the scene's RES.
+      devices: as for :class:`RenderSession`: None (one device) or the devices each pass is
+        split across (``"all"``, a count, a list); the rendered reference uses the same ones.
+        Every point is still reached exactly: the passes left are planned anew at each point.
       time_budget: stop adding points once the cumulative render seconds exceed it (the point
         that crossed it is kept).
       progress: called with each point's dict as it is measured.
@@ -200,7 +204,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     desc, scene_name = desc_for(scene, resolution, depth)
     built = build_scene(desc, frame=frame)
     width, height = desc.camera.width, desc.camera.height
-    session_kw = dict(depth=desc.camera.depth, filter=filter, nee=nee, variant=variant, pool_size=pool_size)
+    session_kw = dict(depth=desc.camera.depth, filter=filter, nee=nee, variant=variant, pool_size=pool_size,
+                      devices=devices)
     if rng is not None:
         session_kw["rng"] = rng
 
@@ -252,6 +257,7 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
         "scene": scene_name,
         "reference": ref_label,
         "device": device_kind(),
+        "devices": session.n_devices,
         "compile_seconds": compile_s,
         "slope": None if math.isnan(fit.slope) else fit.slope,
         "slope_flagged": fit.flagged,
@@ -309,11 +315,16 @@ def slope_line(report: dict) -> str:
     return f"slope of log relMSE against log spp: {s:.3f}  {verdict}"
 
 
+def devices_note(report: dict) -> str:
+    n = report.get("devices") or 1
+    return f" x {n} devices" if n > 1 else ""
+
+
 def format_report(report: dict) -> str:
     """The human-readable report: what was measured, the table, the slope line."""
     head = [f"scene: {report['scene']} ({report.get('width')}x{report.get('height')})",
             f"reference: {report['reference']}",
-            f"device: {report['device']}; renderer: {report.get('renderer', 'jaxpt')}"]
+            f"device: {report['device']}{devices_note(report)}; renderer: {report.get('renderer', 'jaxpt')}"]
     if report.get("renderer", "jaxpt") == "jaxpt":
         head.append(f"nee {'on' if report.get('nee', True) else 'off'}, depth {report.get('depth')}, "
                     f"variant {report.get('variant')}, filter {report.get('filter')}, "

@@ -183,9 +183,12 @@ def num_global_passes(spp: int, k: int, n_devices: int) -> int:
     return math.ceil(math.ceil(spp / k) / n_devices)
 
 
-def plan(spp: int, k: int, n_devices: int) -> list[list[tuple[int, int]]]:
-    """Per global pass, per device: (sub-pass index q, samples per cell k_valid)."""
-    return [[(g * n_devices + d, sub_pass_valid(spp, k, g * n_devices + d)) for d in range(n_devices)]
+def plan(spp: int, k: int, n_devices: int, start: int = 0) -> list[list[tuple[int, int]]]:
+    """Per global pass, per device: (sub-pass index q, samples per cell k_valid), for ``spp``
+    more samples per cell from global pass ``start`` on (sub-passes ``q < start * n_devices``
+    are taken: a progressive session that raises its spp continues with fresh sample indices)."""
+    q0 = start * n_devices
+    return [[(q0 + g * n_devices + d, sub_pass_valid(spp, k, g * n_devices + d)) for d in range(n_devices)]
             for g in range(num_global_passes(spp, k, n_devices))]
 
 
@@ -277,6 +280,10 @@ class ShardedState:
     seed: object
     plan: list  # per global pass: [(q, k_valid)] per device
     device_spp: list  # samples per cell done, per device
+
+    def replan(self, start: int, remaining: int, k: int) -> None:
+        """Hand out ``remaining`` more samples per cell from global pass ``start`` on."""
+        self.plan = self.plan[:start] + plan(remaining, k, len(self.devices), start)
 
     def pass_args(self, g: int):
         entries = self.plan[g]

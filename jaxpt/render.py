@@ -218,7 +218,7 @@ class RenderSession:
         if depth < 0:
             raise ValueError(f"depth must be >= 0, got {depth}")
         self.scene = scene
-        self.spp = int(spp)
+        self._spp = int(spp)
         self.seed = seed_from_key(key)
         self._platform = (device_list or jax.devices())[0].platform  # where the pass runs
         fences = self._platform == "cpu" if fences is None else bool(fences)
@@ -239,11 +239,27 @@ class RenderSession:
         else:
             from . import distributed
 
-            self._sharded = distributed.sharded_state(scene, self.cfg, self.seed, self.spp, device_list,
+            self._sharded = distributed.sharded_state(scene, self.cfg, self.seed, self._spp, device_list,
                                                       reduction)
             self._total = distributed.zeros_replicated((cam.height, cam.width, 3),
                                                        np.dtype(scene.camera.eye.dtype),
                                                        self._sharded.mesh)
+
+    @property
+    def spp(self) -> int:
+        """Samples per pixel the session renders in all. It may be raised between passes (a
+        progressive render: :func:`jaxpt.converge.convergence` stops at each of its points),
+        or lowered as far as ``spp_done``; the passes still to run are planned anew."""
+        return self._spp
+
+    @spp.setter
+    def spp(self, value: int) -> None:
+        value = int(value)
+        if value < max(1, self.spp_done):
+            raise ValueError(f"spp must be >= {max(1, self.spp_done)} (the samples done), got {value}")
+        self._spp = value
+        if self._sharded is not None:
+            self._sharded.replan(self._pass_index, value - self.spp_done, self.cfg.k)
 
     @property
     def n_devices(self) -> int:

@@ -174,6 +174,7 @@ def test_cli_converge_json_and_table(tmp_path):
     rep = json.loads(r.stdout)
     for key in ("scene", "reference", "device", "compile_seconds", "slope", "points"):
         assert key in rep
+    assert rep["devices"] == (os.cpu_count() or 1)  # as for render: one CPU device per core
     assert (rep["width"], rep["height"]) == (16, 16)
     assert [p["spp"] for p in rep["points"]] == [1, 2, 4]
     for p in rep["points"]:

@@ -57,6 +57,23 @@ fur = build_scene(parse_scene(box_scene(res=(12, 12), spp=8, depth=1, wall_rgb="
 f4 = RenderSession(fur, spp=7, key=1, nee=False, spp_per_pass=1, devices="all")
 for _ in f4.passes():
     pass
+# Progressive on 4 devices: the spp raised between passes (the plan is made anew), by hand and
+# through jaxpt.converge; same configuration as f4, so nothing more to compile.
+from jaxpt.converge import convergence
+fur_desc = parse_scene(box_scene(res=(12, 12), spp=8, depth=1, wall_rgb="0.5 0.5 0.5", wall_emit=1.0,
+                                 light=False, eye="0 5 8"))
+prog = RenderSession(fur, spp=1, key=1, nee=False, spp_per_pass=1, devices="all")
+prog_pts = []
+for p in (1, 2, 3, 5, 7):
+    prog.spp = p
+    for _ in prog.passes():
+        pass
+    prog_pts.append(dict(spp_done=prog.spp_done, device_spp=prog.device_spp,
+                         err=float(np.abs(prog.image() - 0.5).max())))
+conv = convergence(fur_desc, spp_points=[1, 2, 3, 5, 7], reference=np.full((12, 12, 3), 0.5),
+                   nee=False, spp_per_pass=1, devices="all", seed=1)
+out["progressive"] = dict(points=prog_pts, conv_devices=conv["devices"],
+                          conv=[(q["spp"], q["relmse"]) for q in conv["points"]])
 # Statistics: 4 devices (seed 1) against 1 device (seed 2), and a biased 4-device render.
 stat_a = [render(sc, spp=16, key=key, devices=4) for key in (1, 3)]
 stat_b = [render(sc, spp=16, key=key) for key in (2, 4)]
@@ -160,6 +177,38 @@ def test_sample_counts_add_up(child):
     f = child["furnace"]
     assert f["devices"] == 4 and f["device_spp"] == [2, 2, 2, 1]
     np.testing.assert_allclose(f["image"], 0.5, rtol=1e-6)  # zero variance: exact only if counted right
+
+
+def test_progressive_spp_on_four_devices(child):
+    """Raising a 4-device session's spp between passes (what jaxpt converge does at each of its
+    points) stops exactly at each point, and every sample is counted: the zero-variance
+    furnace is exact at every point, by hand and through convergence(devices="all")."""
+    pr = child["progressive"]
+    assert [q["spp_done"] for q in pr["points"]] == [1, 2, 3, 5, 7]
+    assert all(sum(q["device_spp"]) == q["spp_done"] for q in pr["points"])
+    assert pr["points"][-1]["device_spp"] != [7, 0, 0, 0]  # the later passes are split
+    assert max(q["err"] for q in pr["points"]) < 1e-6
+    assert pr["conv_devices"] == 4
+    assert [s for s, _ in pr["conv"]] == [1, 2, 3, 5, 7] and max(e for _, e in pr["conv"]) < 1e-10
+
+
+def test_replanned_passes_take_fresh_sample_indices():
+    """plan(start=...) continues a progressive session: the sub-pass indices of the new plan
+    follow the ones already run, so no sample index of a cell is used twice, and the new
+    passes hand out exactly the samples asked for."""
+    for k in (1, 2, 3, 8):
+        for n in (1, 2, 4):
+            done_q, spp_done, passes = set(), 0, []
+            for target in (1, 2, 5, 8, 13, 40):
+                new = dist.plan(target - spp_done, k, n, start=len(passes))
+                passes += new
+                for entries in new:
+                    for q, kv in entries:
+                        assert q not in done_q
+                        done_q.add(q)
+                        spp_done += kv
+                assert spp_done == target, (k, n, target)
+            assert [q for e in passes for q, _ in e] == list(range(len(passes) * n))
 
 
 def test_second_render_compiles_nothing(child):
