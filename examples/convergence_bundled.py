@@ -58,6 +58,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="/tmp/convergence_bundled")
     p.add_argument("--ref-dir", default="/tmp/convergence_bundled_refs")
     a = p.parse_args(argv)
+    convergence_study.distributed.use_cpu_cores()  # before JAX starts: one CPU device per core
     w, h = (int(x) for x in a.resolution.lower().split("x"))
     pts = parse_spp_points(a.spp)
     out, ref_dir = Path(a.out), Path(a.ref_dir)

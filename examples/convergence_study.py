@@ -5,7 +5,7 @@ reference and spp points, measured back to back.
 
     PYTHONPATH=. python examples/convergence_study.py scenes/cornell.txt --reference REF \\
         --resolution 200x200 --spp 1,2,4,...,256 [--variants regen,mask,compact,sort] \\
-        [--mi-variant llvm_ad_rgb] [--devices all|N|none] [--plot out.png] [--json out.json]
+        [--mi-variant llvm_ad_rgb] [--devices auto|all|N|none] [--plot out.png] [--json out.json]
 
 Prints one table per run (``jaxpt converge``'s format) and a summary: seconds to each spp point
 for every run side by side. jaxpt runs on every device by default: on a CPU, one XLA device per
@@ -40,11 +40,16 @@ def main(argv=None) -> int:
     p.add_argument("--no-hash", action="store_true", help="skip the independent-sampler run")
     p.add_argument("--plot", default=None)
     p.add_argument("--json", default=None, help="write all reports to this file")
-    p.add_argument("--devices", default="all", help="jaxpt's devices: all (default), a count, or none "
-                   "(the single-device path)")
+    p.add_argument("--devices", default="auto", help="jaxpt's devices: auto (default: all of them when "
+                   "there are several, else the single-device path), all, a count, or none")
     a = p.parse_args(argv)
     distributed.use_cpu_cores()  # before JAX starts: one CPU device per core
-    devices = None if a.devices == "none" else (a.devices if a.devices == "all" else int(a.devices))
+    if a.devices == "auto":
+        import jax
+
+        devices = "all" if jax.local_device_count() > 1 else None
+    else:
+        devices = None if a.devices == "none" else (a.devices if a.devices == "all" else int(a.devices))
     w, h = (int(x) for x in a.resolution.lower().split("x"))
     pts = cv.parse_spp_points(a.spp)
     reports, labels = [], []
