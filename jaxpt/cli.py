@@ -355,6 +355,14 @@ def _init_devices(args):
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     except ValueError as e:
         raise UsageError(f"jax.distributed: {e}") from None
+    return _pick_devices(args)
+
+
+def _pick_devices(args):
+    """``--devices``, or without it what a command-line render uses (``default_devices``), as a
+    device list (``None``: the plain single-device path); a bad value is a usage error."""
+    from . import distributed
+
     devices = args.devices if args.devices is not None else distributed.default_devices()
     try:
         return distributed.resolve_devices(devices)
@@ -531,17 +539,6 @@ def _info(args) -> int:
     return EXIT_OK
 
 
-def _converge_devices(args):
-    """``--devices`` of converge (one process): as for render without the multi-host flags."""
-    from . import distributed
-
-    devices = args.devices if args.devices is not None else distributed.default_devices()
-    try:
-        return distributed.resolve_devices(devices)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-
-
 def _converge(args) -> int:
     from . import converge as cv
 
@@ -565,7 +562,7 @@ def _converge(args) -> int:
             desc, spp_points=args.spp or list(cv.DEFAULT_SPP_POINTS), reference=args.reference,
             seed=args.seed, nee=args.nee, depth=args.depth, filter=args.filter, variant=args.variant,
             resolution=args.resolution, time_budget=args.time_budget, spp_per_pass=args.spp_per_pass,
-            pool_size=args.pool_size, rng=args.rng, devices=_converge_devices(args), progress=progress)
+            pool_size=args.pool_size, rng=args.rng, devices=_pick_devices(args), progress=progress)
     except ValueError as e:
         if isinstance(e, SceneError):
             raise

@@ -52,16 +52,15 @@ ref, ref_nf, ref_seg = dist.partitioned_reference(sc, spp=13, n_devices=4, spp_p
 uneven, uneven_seen = run(spp=5, devices=4)
 uneven_plain, _ = run(spp=5, spp_per_pass=uneven.cfg.k)
 # Zero-variance furnace (no NEE, depth 1): any miscount of samples shows in the image.
-fur = build_scene(parse_scene(box_scene(res=(12, 12), spp=8, depth=1, wall_rgb="0.5 0.5 0.5",
-                                         wall_emit=1.0, light=False, eye="0 5 8")))
+fur_desc = parse_scene(box_scene(res=(12, 12), spp=8, depth=1, wall_rgb="0.5 0.5 0.5", wall_emit=1.0,
+                                 light=False, eye="0 5 8"))
+fur = build_scene(fur_desc)
 f4 = RenderSession(fur, spp=7, key=1, nee=False, spp_per_pass=1, devices="all")
 for _ in f4.passes():
     pass
 # Progressive on 4 devices: the spp raised between passes (the plan is made anew), by hand and
 # through jaxpt.converge; same configuration as f4, so nothing more to compile.
 from jaxpt.converge import convergence
-fur_desc = parse_scene(box_scene(res=(12, 12), spp=8, depth=1, wall_rgb="0.5 0.5 0.5", wall_emit=1.0,
-                                 light=False, eye="0 5 8"))
 prog = RenderSession(fur, spp=1, key=1, nee=False, spp_per_pass=1, devices="all")
 prog_pts = []
 for p in (1, 2, 3, 5, 7):

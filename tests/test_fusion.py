@@ -128,13 +128,12 @@ def test_most_fences_survive_in_the_pass_program():
     would make fences a no-op: this test says so."""
     import re
 
-    from jaxpt.render import _pass_step
-
     sc = build_scene(parse_scene(box_scene(res=(8, 8), spp=1, extra_materials=_SPHERES[0],
                                            extra_objects=_SPHERES[1])))
     counts = []
     for on in (False, True):
         s = RenderSession(sc, spp=1, fences=on)
-        txt = _pass_step.lower(*s._args(1), cfg=s.cfg).compile(compiler_options("cpu")).as_text()
+        s.compile()  # with the session's compiler options, as a render compiles it
+        txt = s._compiled.as_text()
         counts.append(len(re.findall(r"= \w+\[[\d,]+\]\S* divide\(", txt)))
     assert counts[1] >= counts[0] + 25, counts
