@@ -4,7 +4,7 @@
                  [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
                  [--pool-size N] [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry]
                  [--light-sampling area|solid_angle] [--json] [--quiet]
-                 [--devices N|all] [--reduction psum|ordered] [--spp-per-pass K]
+                 [--devices N|all | --workers N] [--reduction psum|ordered] [--spp-per-pass K]
                  [--coordinator HOST:PORT --num-processes N --process-id I]
     jaxpt info [SCENE] [--json]
     jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
@@ -146,6 +146,11 @@ def _parser() -> argparse.ArgumentParser:
                       help="split the samples across N devices (or all), one image reduction per pass; "
                            "default: all devices when several processes run; on a CPU, one device per core "
                            "(JAXPT_CPU_DEVICES=1: one device); else one device")
+    dist.add_argument("--workers", type=_int_at_least(1), metavar="N",
+                      help="on a CPU: N worker processes, each pinned to its own cores with one device, "
+                           "their images summed once at the end (1.2x the samples/s of one process's "
+                           "devices at 800x800 on a 2-core CPU; each worker compiles the pass program "
+                           "itself; docs/DISTRIBUTED.md)")
     dist.add_argument("--reduction", choices=("psum", "ordered"), default="psum",
                       help="how the devices' images are summed each pass: psum (all-reduce, default) "
                            "or ordered (gathered and added in device order: bit-identical to one "
@@ -372,8 +377,19 @@ def _pick_devices(args):
 
 def _render(args) -> int:
     t_start = time.perf_counter()
-    device_list = _init_devices(args)
+    if args.workers is not None and (args.devices is not None or args.coordinator or args.num_processes
+                                     or args.process_id is not None):
+        raise UsageError("--workers runs its own processes: it does not combine with --devices or the "
+                         "multi-host flags")
+    if args.workers is not None and args.all_frames:
+        raise UsageError("--workers renders one frame (its workers would compile again for every frame): "
+                         "use --frame K, or --devices with --all-frames")
+    device_list = None if args.workers is not None else _init_devices(args)
     import jax
+
+    if args.workers is not None and jax.default_backend() != "cpu":
+        raise UsageError(f"--workers renders on CPU cores; JAX's default device here is "
+                         f"{jax.default_backend()} (use --devices)")
 
     writer = jax.process_index() == 0  # multi-host: process 0 writes and prints
     if not writer:
@@ -394,21 +410,26 @@ def _render(args) -> int:
         if out.is_dir():
             raise UsageError(f"output {str(out)!r} is a directory")
         outputs.append(out)
-    n_dev = 1 if device_list is None else len(device_list)
+    n_dev = args.workers or (1 if device_list is None else len(device_list))
 
     show = not args.quiet and sys.stderr.isatty()
     pixels = cam.width * cam.height
     runs = []
     interrupted = False
+    options = dict(key=args.seed, depth=cam.depth, filter=args.filter, nee=args.nee,
+                   pool_size=args.pool_size, variant=args.variant, spp_per_pass=args.spp_per_pass,
+                   rng=args.rng, light_sampling=args.light_sampling)
     for f, scene, out in zip(frames, scenes, outputs, strict=True):
-        session = RenderSession(scene, spp=cam.iterations, key=args.seed, depth=cam.depth,
-                                filter=args.filter, nee=args.nee, pool_size=args.pool_size,
-                                variant=args.variant, spp_per_pass=args.spp_per_pass,
-                                devices=device_list, reduction=args.reduction, rng=args.rng,
-                                light_sampling=args.light_sampling)
         label = f"frame {f}" if args.all_frames else "render"
         if n_dev > 1:
-            label += f" ({n_dev} devices)"
+            label += f" ({n_dev} {'workers' if args.workers else 'devices'})"
+        if args.workers is not None:
+            from .workers import WorkerSession
+
+            session = WorkerSession(scene, spp=cam.iterations, workers=args.workers, **options)
+        else:
+            session = RenderSession(scene, spp=cam.iterations, devices=device_list, reduction=args.reduction,
+                                    **options)
         with _StopAfterPass() as stop:
             try:
                 session.compile()
@@ -426,6 +447,9 @@ def _render(args) -> int:
                         bar.close()
             except KeyboardInterrupt:  # a second Ctrl-C, or one during compilation
                 stop.requested = True
+            finally:
+                if args.workers is not None:
+                    session.stop()  # after a break: the workers finish their current pass
         interrupted = stop.requested
         if interrupted and session.spp_done == 0:
             _note("interrupted before the first pass finished; nothing written")
@@ -471,6 +495,7 @@ def _render(args) -> int:
             "device": device_kind(),
             "devices": n_dev,
             "processes": jax.process_count(),
+            "workers": args.workers,
             "reduction": args.reduction if n_dev > 1 else None,
             "spp_per_pass": runs[0]["spp_per_pass"],
             "spp_per_device": runs[0]["spp_per_device"] if one else None,

@@ -1,0 +1,333 @@
+"""Rendering on a multi-core CPU with one worker process per core.
+
+XLA's CPU client runs a program's independent kernels concurrently on one intra-op thread pool
+of ``max(cores, devices)`` threads, shared by every device of the process. One render on one
+device is then spread over all cores at well under one core's pace, and two devices' renders
+interleave on the same threads. On the 2-core test machine, two processes pinned to a core each
+traced 1.2-1.25x the samples/s of one process with two devices at 800x800 (docs/PERF.md,
+session 11).
+
+:func:`render_workers` starts ``workers`` processes (``spawn``). Each is pinned to its own
+cores before its JAX starts, so its pool has one thread per core it owns. Each runs the
+single-device pass program on its share of the sub-passes of :func:`jaxpt.distributed.plan`.
+That is the partition ``devices=`` uses: worker ``w`` takes the sub-passes device ``w`` would.
+Each worker keeps its own running sum. The parent adds the workers' sums once, at the end, in
+worker order. So no collective runs per pass, and the estimator is the single-device one with
+the same ``spp_per_pass``: the same samples and the same random numbers. Against that render,
+the image differs only by the order of the additions.
+
+Scripts that call this must guard their top level with ``if __name__ == "__main__":``, as
+``multiprocessing``'s spawn start method requires.
+"""
+
+from __future__ import annotations
+
+import os
+import queue as queue_mod
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_POLL_S = 0.2  # how often the parent checks that its workers are alive
+
+
+@dataclass
+class WorkersResult:
+    """What :func:`render_workers` returns.
+
+    ``image`` (H, W, 3) float32 linear radiance; ``spp_done`` samples per pixel traced in all
+    (less than asked when stopped early); ``worker_spp`` per worker; ``compile_seconds`` the
+    slowest worker's compile; ``render_seconds`` from the first pass's start to the last pass's
+    end (the parent's clock, compiles excluded); ``seconds`` the whole call."""
+
+    image: np.ndarray
+    spp_done: int
+    worker_spp: list[int]
+    nonfinite_samples: int
+    segments: int
+    compile_seconds: float
+    render_seconds: float
+    seconds: float
+    spp_per_pass: int
+    stopped: bool = False
+    cpus: list[list[int]] = field(default_factory=list)
+    features: tuple[str, ...] = ()
+    pool_size: int = 0
+
+
+def default_workers() -> int:
+    """One worker per core this process may run on."""
+    return len(_cpus())
+
+
+def _cpus() -> list[int]:
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def _cpu_sets(n: int) -> list[list[int]]:
+    """The cores of this process dealt out to ``n`` workers (each gets at least one)."""
+    cpus = _cpus()
+    if n <= len(cpus):
+        return [cpus[i::n] for i in range(n)]
+    return [[cpus[i % len(cpus)]] for i in range(n)]
+
+
+class WorkerSession:
+    """A render on CPU worker processes, with :class:`jaxpt.RenderSession`'s progressive
+    interface: ``compile()`` starts the workers and waits for their programs, ``passes()``
+    yields a :class:`jaxpt.render.PassInfo` after each worker's pass, and ``image()`` adds the
+    workers' sums. Leaving ``passes()`` early (``break``) stops every worker after its current
+    pass; the image then holds the samples done.
+
+    Args:
+      scene: a built :class:`jaxpt.Scene` (sent to the workers as numpy arrays).
+      spp, key, spp_per_pass: as for :class:`jaxpt.RenderSession`; ``spp_per_pass`` defaults to
+        the multi-device choice (:func:`jaxpt.distributed.balanced_spp_per_pass`).
+      workers: processes (default: one per core this process may run on).
+      session_kw: the other :class:`RenderSession` options (depth, filter, nee, pool_size,
+        variant, rng, light_sampling, fences); ``devices`` is not allowed.
+
+    A worker that fails raises ``RuntimeError`` with its error, and the other workers are
+    ended. The workers ignore SIGINT: a Ctrl-C reaches this process alone. One during
+    ``compile()`` ends the workers at once. One during ``passes()`` stops them after their
+    current pass, as ``break`` does, and a further one while they finish ends them at once.
+    """
+
+    def __init__(self, scene, *, spp: int, workers: int | None = None, key=0,
+                 spp_per_pass: int | None = None, **session_kw):
+        import jax
+
+        from . import distributed
+        from .render import RenderSession
+
+        if "devices" in session_kw:
+            raise ValueError("render_workers: each worker renders on one CPU device; devices= is not allowed")
+        n = default_workers() if workers is None else int(workers)
+        if n < 1:
+            raise ValueError(f"workers must be >= 1, got {n}")
+        # Every option is validated here, before anything starts (this compiles nothing).
+        probe = RenderSession(scene, spp=spp, key=key, spp_per_pass=spp_per_pass or 1, **session_kw)
+        k = spp_per_pass or distributed.balanced_spp_per_pass(probe.cfg.layout.n_cells, spp, n)
+        if k != probe.cfg.k:  # the workers' own configuration (its pool size is reported)
+            probe = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
+        self.spp, self.n_workers, self.cfg, self.features = int(spp), n, probe.cfg, probe.features
+        self._plan = [[entries[w] for entries in distributed.plan(spp, k, n)] for w in range(n)]
+        self._args = (jax.tree_util.tree_map(np.asarray, scene), spp, key, k, session_kw)
+        self.cpus = _cpu_sets(n)
+        self.spp_done = self.nonfinite_samples = self.segments = 0
+        self.device_spp = [0] * n
+        self.compile_seconds = None
+        self.render_seconds = 0.0
+        self.stopped = False
+        self._procs = []
+        self._totals: dict[int, np.ndarray] = {}
+        self._first = self._last = None
+        self._failed = False
+
+    @property
+    def done(self) -> bool:
+        return len(self._totals) == self.n_workers
+
+    def compile(self) -> float:
+        """Start the workers (once) and wait until each has compiled; the slowest's seconds."""
+        if self.compile_seconds is not None:
+            return self.compile_seconds
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._messages, self._stop = ctx.Queue(), ctx.Event()
+        scene_np, spp, key, k, session_kw = self._args
+        self._procs = [ctx.Process(target=_worker, name=f"jaxpt-worker-{w}", daemon=True,
+                                   args=(w, self.cpus[w], scene_np, spp, key, k, self._plan[w], session_kw,
+                                         self._messages, self._stop))
+                       for w in range(self.n_workers)]
+        try:
+            _start_ignoring_sigint(self._procs)
+            ready: dict[int, float] = {}
+            while len(ready) < self.n_workers:
+                msg = self._next()
+                if msg[0] == "compiled":
+                    ready[msg[1]] = msg[2]
+                else:  # a worker with no sub-pass may be done before another has compiled
+                    self._handle(msg)
+        except BaseException:
+            self.close()
+            raise
+        self.compile_seconds = max(ready.values())
+        return self.compile_seconds
+
+    def passes(self):
+        """Yield a PassInfo after each worker's pass, until every worker is done."""
+        from .render import PassInfo
+
+        self.compile()
+        finished = False
+        try:
+            while not self.done:
+                info = self._handle(self._next())
+                if info is not None:
+                    yield PassInfo(self.spp_done, info[0], info[1])
+            finished = True
+        finally:
+            if not finished:  # break, or KeyboardInterrupt: stop after the current passes
+                self.stop()
+
+    def stop(self) -> None:
+        """Stop every worker after its current pass and collect their sums; a KeyboardInterrupt
+        meanwhile ends them at once."""
+        if self.done or not self._procs or self._failed:
+            return
+        self.stopped = True
+        self._stop.set()
+        try:
+            while not self.done:
+                self._handle(self._next())
+        except BaseException:
+            self.close()
+            raise
+        self.close()
+
+    def close(self) -> None:
+        """End the workers (at once, if still running)."""
+        for p in self._procs:
+            if p.is_alive() and (self.done or p.exitcode is None):
+                p.join(timeout=5 if self.done else 0)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+
+    def image(self) -> np.ndarray:
+        """The estimate of the samples done, (H, W, 3) float32: the workers' sums added in worker
+        order (stops the workers first if they are still running)."""
+        if not self.done:
+            if self._procs:
+                self.stop()
+            else:
+                raise RuntimeError("no pass has run: call compile() and passes() first")
+        if not self.done:
+            raise RuntimeError("the workers were ended before they returned their images")
+        acc = self._totals[0]
+        for w in range(1, self.n_workers):
+            acc = acc + self._totals[w]
+        if self.spp_done == 0:
+            return np.zeros(acc.shape, np.float32)
+        return (acc / acc.dtype.type(self.spp_done)).astype(np.float32)
+
+    def _next(self):
+        while True:
+            try:
+                msg = self._messages.get(timeout=_POLL_S)
+            except queue_mod.Empty:
+                dead = [w for w, p in enumerate(self._procs) if w not in self._totals and not p.is_alive()]
+                if dead:
+                    self._failed = True
+                    w = dead[0]
+                    raise RuntimeError(f"render worker {w} exited with status {self._procs[w].exitcode} "
+                                       f"before returning its image") from None
+                continue
+            if msg[0] == "error":
+                self._failed = True
+                self.close()
+                raise RuntimeError(f"render worker {msg[1]} failed:\n{msg[2]}")
+            return msg
+
+    def _handle(self, msg):
+        """Book one message; returns (nonfinite, seconds) for a pass, else None."""
+        kind, w = msg[0], msg[1]
+        if kind == "pass":
+            _, _, kv, nf, seg, t0, t1 = msg
+            self._first = t0 if self._first is None else min(self._first, t0)
+            self._last = t1 if self._last is None else max(self._last, t1)
+            self.render_seconds = self._last - self._first
+            self.spp_done += kv
+            self.device_spp[w] += kv
+            self.nonfinite_samples += nf
+            self.segments += seg
+            return nf, t1 - t0
+        if kind == "done":
+            self._totals[w] = msg[2]
+        return None
+
+
+def render_workers(scene, *, spp: int, workers: int | None = None, key=0, spp_per_pass: int | None = None,
+                   progress=None, **session_kw) -> WorkersResult:
+    """Render one built frame on ``workers`` CPU worker processes (default: one per core); see
+    :class:`WorkerSession` for the arguments.
+
+    ``progress``: optional callable, called with the samples per pixel done so far after each
+    worker's pass; if it returns True, the workers stop after their current pass and the result
+    holds the image of the samples done (``stopped``)."""
+    t_start = time.perf_counter()
+    s = WorkerSession(scene, spp=spp, workers=workers, key=key, spp_per_pass=spp_per_pass, **session_kw)
+    try:
+        s.compile()
+        for info in s.passes():
+            if progress is not None and progress(info.spp_done):
+                break
+        image = s.image()
+    finally:
+        s.close()
+    return WorkersResult(
+        image=image, spp_done=s.spp_done, worker_spp=list(s.device_spp),
+        nonfinite_samples=s.nonfinite_samples, segments=s.segments, compile_seconds=s.compile_seconds,
+        render_seconds=s.render_seconds, seconds=time.perf_counter() - t_start, spp_per_pass=s.cfg.k,
+        stopped=s.stopped, cpus=s.cpus, features=s.features, pool_size=s.cfg.pool)
+
+
+def _start_ignoring_sigint(procs) -> None:
+    """Start the workers with SIGINT ignored, which they inherit through ``exec``: a Ctrl-C
+    while a worker's Python starts up cannot kill it."""
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        for p in procs:
+            p.start()
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, old)
+
+
+def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop):
+    """One worker: pin, start a one-device CPU JAX, run its sub-passes, send back its sum."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    try:
+        if hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, cpus)  # before JAX starts: its pool gets one thread per core here
+        flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+                 if "xla_force_host_platform_device_count" not in f]
+        os.environ["XLA_FLAGS"] = " ".join(flags)
+        os.environ.pop("JAX_NUM_CPU_DEVICES", None)
+        import jax
+
+        jax.config.update("jax_platforms", "cpu")
+        jax.config.update("jax_num_cpu_devices", 1)
+        if np.dtype(scene_np.camera.eye.dtype) == np.float64:
+            jax.config.update("jax_enable_x64", True)
+        import jax.numpy as jnp
+
+        from .render import RenderSession
+
+        scene = jax.tree_util.tree_map(jnp.asarray, scene_np)
+        s = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
+        messages.put(("compiled", w, s.compile()))
+        total = s._total
+        seed = np.uint32(s.seed)
+        for q, kv in passes:
+            if kv == 0 or stop.is_set():
+                continue
+            t0 = time.perf_counter()
+            total, nf, seg = s._compiled(scene, total, seed, np.int32(q), np.int32(kv))
+            total.block_until_ready()
+            messages.put(("pass", w, kv, int(nf), int(seg), t0, time.perf_counter()))
+        messages.put(("done", w, np.asarray(total)))
+    except BaseException:  # noqa: BLE001 -- reported to the parent, which raises it
+        messages.put(("error", w, traceback.format_exc()))

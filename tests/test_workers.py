@@ -1,0 +1,124 @@
+"""CPU worker processes (jaxpt.workers): the single-device estimator, its sub-passes split over
+processes pinned to their own cores, the sums added once at the end."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import box_scene
+from jaxpt.build import build_scene
+from jaxpt.image import read_image
+from jaxpt.render import RenderSession
+from jaxpt.scene_file import parse_scene
+from jaxpt.workers import _cpu_sets, render_workers
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _scene():
+    return build_scene(parse_scene(box_scene(res=(16, 12), spp=4, extra_materials="""
+MATERIAL 2
+RGB 0.9 0.9 0.9
+REFL 1
+""", extra_objects="""
+OBJECT 7
+sphere
+material 2
+frame 0
+TRANS 1 3 0
+ROTAT 0 0 0
+SCALE 3 3 3
+""")))
+
+
+def test_workers_trace_the_single_device_samples():
+    """Two workers trace sub-passes 0, 2, 4 and 1, 3 of the single-device render with the same
+    spp_per_pass: the same samples, so the same path segments and the same image up to the
+    order of the additions (float32: a few ulp)."""
+    sc = _scene()
+    r = render_workers(sc, spp=9, workers=2, key=5, spp_per_pass=2)
+    s = RenderSession(sc, spp=9, key=5, spp_per_pass=2)
+    for _ in s.passes():
+        pass
+    assert (r.spp_done, r.worker_spp, r.spp_per_pass, r.stopped) == (9, [5, 4], 2, False)
+    assert r.segments == s.segments and r.nonfinite_samples == s.nonfinite_samples == 0
+    ref = s.image()
+    assert r.image.dtype == np.float32 and r.image.shape == ref.shape
+    np.testing.assert_allclose(r.image, ref, rtol=2e-6, atol=1e-7)
+    assert not np.array_equal(r.image, np.zeros_like(ref))
+    assert r.compile_seconds > 0 and 0 < r.render_seconds <= r.seconds
+
+
+def test_stopping_keeps_the_samples_done():
+    """A progress callback that asks to stop at its first call: each worker finishes the pass it
+    is in and no other (a worker that compiled first may have run several passes while the other
+    compiled: those count), and the image is the estimate of the samples done."""
+    sc = _scene()
+    seen = []
+
+    def progress(spp_now):
+        seen.append(spp_now)
+        return True
+
+    r = render_workers(sc, spp=400, workers=2, key=7, spp_per_pass=2, progress=progress)
+    assert r.stopped and len(seen) == 1
+    assert r.spp_done == sum(r.worker_spp) and seen[0] <= r.spp_done <= seen[0] + 2 * 2 < 400
+    assert all(n % 2 == 0 for n in r.worker_spp)
+    assert np.all(np.isfinite(r.image)) and r.image.mean() > 0
+    assert r.segments > 0 and r.nonfinite_samples == 0
+
+
+def test_bad_arguments_fail_before_any_worker_starts():
+    sc = _scene()
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        render_workers(sc, spp=4, workers=0)
+    with pytest.raises(ValueError, match="devices= is not allowed"):
+        render_workers(sc, spp=4, workers=2, devices="all")
+    with pytest.raises(ValueError, match="unknown variant"):
+        render_workers(sc, spp=4, workers=2, variant="nope")
+
+
+def test_cores_are_dealt_out_without_overlap():
+    sets = _cpu_sets(2)
+    assert len(sets) == 2 and all(sets)
+    flat = [c for s in sets for c in s]
+    if len(flat) == len(set(flat)):  # at least two cores: disjoint shares covering them all
+        assert sorted(flat) == sorted(set(flat))
+
+
+def _cli(*args, cwd):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return subprocess.run([sys.executable, "-m", "jaxpt", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_cli_workers_render_and_report(tmp_path):
+    """``jaxpt render --workers 2``: the report names the workers and each one's samples, and
+    the image is the single-device render's with the same spp per pass (up to the additions'
+    order); ``--workers`` with ``--devices`` is a usage error that writes nothing."""
+    text = box_scene(res=(12, 8), spp=7, depth=4)
+    (tmp_path / "box.txt").write_text(text)
+    p = _cli("box.txt", "--workers", "2", "--spp-per-pass", "2", "--json", "--out", "w.exr", "--seed", "3",
+             cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout[p.stdout.index("{\n"):])
+    assert (rep["workers"], rep["devices"], rep["spp"], rep["spp_per_device"]) == (2, 2, 7, [4, 3])
+    assert rep["interrupted"] is False and rep["nonfinite_samples"] == 0
+    s = RenderSession(build_scene(parse_scene(text)), spp=7, key=3, spp_per_pass=2, depth=4)
+    for _ in s.passes():
+        pass
+    assert rep["segments"] == s.segments
+    np.testing.assert_allclose(read_image(tmp_path / "w.exr"), s.image(), rtol=2e-6, atol=1e-7)
+
+    bad = _cli("box.txt", "--workers", "2", "--devices", "2", "--out", "bad.exr", cwd=tmp_path)
+    assert bad.returncode == 2 and "--workers" in bad.stderr and not (tmp_path / "bad.exr").exists()
+    bad = _cli("box.txt", "--workers", "2", "--all-frames", "--out", "bad.exr", cwd=tmp_path)
+    assert bad.returncode == 2 and "one frame" in bad.stderr and not (tmp_path / "bad.exr").exists()
