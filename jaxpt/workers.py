@@ -105,7 +105,7 @@ class WorkerSession:
         from .render import RenderSession
 
         if "devices" in session_kw:
-            raise ValueError("render_workers: each worker renders on one CPU device; devices= is not allowed")
+            raise ValueError("CPU workers render on one CPU device each; devices= is not allowed")
         n = default_workers() if workers is None else int(workers)
         if n < 1:
             raise ValueError(f"workers must be >= 1, got {n}")
@@ -116,7 +116,8 @@ class WorkerSession:
             probe = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
         self.spp, self.n_workers, self.cfg, self.features = int(spp), n, probe.cfg, probe.features
         self._plan = [[entries[w] for entries in distributed.plan(spp, k, n)] for w in range(n)]
-        self._args = (jax.tree_util.tree_map(np.asarray, scene), spp, key, k, session_kw)
+        # numpy leaves and an int seed: nothing the workers unpickle may start their JAX early
+        self._args = (jax.tree_util.tree_map(np.asarray, scene), spp, probe.seed, k, session_kw)
         self.cpus = _cpu_sets(n)
         self.spp_done = self.nonfinite_samples = self.segments = 0
         self.device_spp = [0] * n
@@ -127,6 +128,7 @@ class WorkerSession:
         self._totals: dict[int, np.ndarray] = {}
         self._first = self._last = None
         self._failed = False
+        self._check_at = 0.0
 
     @property
     def done(self) -> bool:
@@ -194,11 +196,11 @@ class WorkerSession:
     def close(self) -> None:
         """End the workers (at once, if still running)."""
         for p in self._procs:
-            if p.is_alive() and (self.done or p.exitcode is None):
-                p.join(timeout=5 if self.done else 0)
+            if self.done:  # they exit once their sums are read
+                p.join(timeout=5)
             if p.is_alive():
                 p.terminate()
-                p.join(timeout=5)
+            p.join(timeout=5)
 
     def image(self) -> np.ndarray:
         """The estimate of the samples done, (H, W, 3) float32: the workers' sums added in worker
@@ -218,22 +220,41 @@ class WorkerSession:
         return (acc / acc.dtype.type(self.spp_done)).astype(np.float32)
 
     def _next(self):
+        """The next message; raises if a worker failed or died without sending its sum."""
         while True:
+            now = time.monotonic()
+            if now >= self._check_at:  # also while messages flow: a dead worker sends none
+                self._check_at = now + 1.0
+                self._check_alive()
             try:
                 msg = self._messages.get(timeout=_POLL_S)
             except queue_mod.Empty:
-                dead = [w for w, p in enumerate(self._procs) if w not in self._totals and not p.is_alive()]
-                if dead:
-                    self._failed = True
-                    w = dead[0]
-                    raise RuntimeError(f"render worker {w} exited with status {self._procs[w].exitcode} "
-                                       f"before returning its image") from None
+                self._check_alive()
                 continue
-            if msg[0] == "error":
-                self._failed = True
-                self.close()
-                raise RuntimeError(f"render worker {msg[1]} failed:\n{msg[2]}")
-            return msg
+            return self._checked(msg)
+
+    def _checked(self, msg):
+        if msg[0] == "error":
+            self._failed = True
+            self.close()
+            raise RuntimeError(f"render worker {msg[1]} failed:\n{msg[2]}")
+        return msg
+
+    def _check_alive(self) -> None:
+        dead = [w for w, p in enumerate(self._procs) if w not in self._totals and not p.is_alive()]
+        if not dead:
+            return
+        while True:  # a worker exits right after sending its sum: read what it sent first
+            try:
+                self._handle(self._checked(self._messages.get(timeout=_POLL_S)))
+            except queue_mod.Empty:
+                break
+        dead = [w for w in dead if w not in self._totals]
+        if dead:
+            self._failed = True
+            self.close()
+            raise RuntimeError(f"render worker {dead[0]} exited with status {self._procs[dead[0]].exitcode} "
+                               f"before returning its image")
 
     def _handle(self, msg):
         """Book one message; returns (nonfinite, seconds) for a pass, else None."""
@@ -309,7 +330,10 @@ def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop):
         import jax
 
         jax.config.update("jax_platforms", "cpu")
-        jax.config.update("jax_num_cpu_devices", 1)
+        try:
+            jax.config.update("jax_num_cpu_devices", 1)
+        except AttributeError:  # an older JAX: one CPU device is its default anyway
+            pass
         if np.dtype(scene_np.camera.eye.dtype) == np.float64:
             jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp

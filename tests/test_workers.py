@@ -38,28 +38,11 @@ SCALE 3 3 3
 """)))
 
 
-def test_workers_trace_the_single_device_samples():
-    """Two workers trace sub-passes 0, 2, 4 and 1, 3 of the single-device render with the same
-    spp_per_pass: the same samples, so the same path segments and the same image up to the
-    order of the additions (float32: a few ulp)."""
-    sc = _scene()
-    r = render_workers(sc, spp=9, workers=2, key=5, spp_per_pass=2)
-    s = RenderSession(sc, spp=9, key=5, spp_per_pass=2)
-    for _ in s.passes():
-        pass
-    assert (r.spp_done, r.worker_spp, r.spp_per_pass, r.stopped) == (9, [5, 4], 2, False)
-    assert r.segments == s.segments and r.nonfinite_samples == s.nonfinite_samples == 0
-    ref = s.image()
-    assert r.image.dtype == np.float32 and r.image.shape == ref.shape
-    np.testing.assert_allclose(r.image, ref, rtol=2e-6, atol=1e-7)
-    assert not np.array_equal(r.image, np.zeros_like(ref))
-    assert r.compile_seconds > 0 and 0 < r.render_seconds <= r.seconds
-
-
 def test_stopping_keeps_the_samples_done():
-    """A progress callback that asks to stop at its first call: each worker finishes the pass it
-    is in and no other (a worker that compiled first may have run several passes while the other
-    compiled: those count), and the image is the estimate of the samples done."""
+    """A progress callback that asks to stop at its first call: the workers stop early (a worker
+    that compiled first may have run many passes while the other compiled, and passes run on
+    while the parent reads their reports: those count), each after a whole pass, and the image
+    is the estimate of the samples done."""
     sc = _scene()
     seen = []
 
@@ -67,12 +50,27 @@ def test_stopping_keeps_the_samples_done():
         seen.append(spp_now)
         return True
 
-    r = render_workers(sc, spp=400, workers=2, key=7, spp_per_pass=2, progress=progress)
+    r = render_workers(sc, spp=4000, workers=2, key=7, spp_per_pass=2, progress=progress)
     assert r.stopped and len(seen) == 1
-    assert r.spp_done == sum(r.worker_spp) and seen[0] <= r.spp_done <= seen[0] + 2 * 2 < 400
+    assert r.spp_done == sum(r.worker_spp) and seen[0] <= r.spp_done < 4000
     assert all(n % 2 == 0 for n in r.worker_spp)
     assert np.all(np.isfinite(r.image)) and r.image.mean() > 0
-    assert r.segments > 0 and r.nonfinite_samples == 0
+    assert r.segments > 0 and r.nonfinite_samples == 0 and r.image.dtype == np.float32
+    assert r.compile_seconds > 0 and 0 < r.render_seconds <= r.seconds
+
+
+def test_a_worker_that_dies_fails_the_render_and_ends_the_others():
+    """A worker killed mid-render (as the OOM killer would): iterating the passes raises with
+    its exit status, and no worker is left running."""
+    from jaxpt.workers import WorkerSession
+
+    s = WorkerSession(_scene(), spp=4000, workers=2, key=1, spp_per_pass=2)
+    s.compile()
+    s._procs[1].kill()
+    with pytest.raises(RuntimeError, match="render worker 1 exited with status -9"):
+        for _ in s.passes():
+            pass
+    assert not any(p.is_alive() for p in s._procs)
 
 
 def test_bad_arguments_fail_before_any_worker_starts():
@@ -101,9 +99,11 @@ def _cli(*args, cwd):
 
 
 def test_cli_workers_render_and_report(tmp_path):
-    """``jaxpt render --workers 2``: the report names the workers and each one's samples, and
-    the image is the single-device render's with the same spp per pass (up to the additions'
-    order); ``--workers`` with ``--devices`` is a usage error that writes nothing."""
+    """``jaxpt render --workers 2``: worker 0 traces sub-passes 0 and 2, worker 1 sub-passes 1
+    and 3 of the single-device render with the same spp per pass: the same samples, so the same
+    path segments and the same image up to the order of the additions (float32: a few ulp).
+    The report names the workers and each one's samples. ``--workers`` with ``--devices`` or
+    ``--all-frames`` is a usage error that writes nothing."""
     text = box_scene(res=(12, 8), spp=7, depth=4)
     (tmp_path / "box.txt").write_text(text)
     p = _cli("box.txt", "--workers", "2", "--spp-per-pass", "2", "--json", "--out", "w.exr", "--seed", "3",
