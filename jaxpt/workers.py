@@ -127,7 +127,7 @@ class WorkerSession:
         self._procs = []
         self._totals: dict[int, np.ndarray] = {}
         self._first = self._last = None
-        self._failed = False
+        self._ended = False  # close() has run: no sums will come
         self._check_at = 0.0
 
     @property
@@ -148,7 +148,7 @@ class WorkerSession:
                                          self._messages, self._stop))
                        for w in range(self.n_workers)]
         try:
-            _start_ignoring_sigint(self._procs)
+            _start_blocking_sigint(self._procs)
             ready: dict[int, float] = {}
             while len(ready) < self.n_workers:
                 msg = self._next()
@@ -181,7 +181,7 @@ class WorkerSession:
     def stop(self) -> None:
         """Stop every worker after its current pass and collect their sums; a KeyboardInterrupt
         meanwhile ends them at once."""
-        if self.done or not self._procs or self._failed:
+        if self.done or not self._procs or self._ended:
             return
         self.stopped = True
         self._stop.set()
@@ -201,6 +201,7 @@ class WorkerSession:
             if p.is_alive():
                 p.terminate()
             p.join(timeout=5)
+        self._ended = bool(self._procs)
 
     def image(self) -> np.ndarray:
         """The estimate of the samples done, (H, W, 3) float32: the workers' sums added in worker
@@ -235,7 +236,6 @@ class WorkerSession:
 
     def _checked(self, msg):
         if msg[0] == "error":
-            self._failed = True
             self.close()
             raise RuntimeError(f"render worker {msg[1]} failed:\n{msg[2]}")
         return msg
@@ -251,7 +251,6 @@ class WorkerSession:
                 break
         dead = [w for w in dead if w not in self._totals]
         if dead:
-            self._failed = True
             self.close()
             raise RuntimeError(f"render worker {dead[0]} exited with status {self._procs[dead[0]].exitcode} "
                                f"before returning its image")
@@ -299,27 +298,30 @@ def render_workers(scene, *, spp: int, workers: int | None = None, key=0, spp_pe
         stopped=s.stopped, cpus=s.cpus, features=s.features, pool_size=s.cfg.pool)
 
 
-def _start_ignoring_sigint(procs) -> None:
-    """Start the workers with SIGINT ignored, which they inherit through ``exec``: a Ctrl-C
-    while a worker's Python starts up cannot kill it."""
+def _start_blocking_sigint(procs) -> None:
+    """Start the workers with SIGINT blocked in this thread. The mask is inherited through
+    ``exec``, so a Ctrl-C while a worker's Python starts up cannot kill it. This process still
+    gets its SIGINT, through its other threads or once the mask is restored."""
     import signal
-    import threading
 
-    main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    if not hasattr(signal, "pthread_sigmask"):
+        for p in procs:
+            p.start()
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         for p in procs:
             p.start()
     finally:
-        if main:
-            signal.signal(signal.SIGINT, old)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop):
     """One worker: pin, start a one-device CPU JAX, run its sub-passes, send back its sum."""
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop (SIGINT is
+    # also still blocked, from the parent's mask)
     try:
         if hasattr(os, "sched_setaffinity"):
             os.sched_setaffinity(0, cpus)  # before JAX starts: its pool gets one thread per core here
