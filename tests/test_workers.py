@@ -102,8 +102,7 @@ def test_cli_workers_render_and_report(tmp_path):
     """``jaxpt render --workers 2``: worker 0 traces sub-passes 0 and 2, worker 1 sub-passes 1
     and 3 of the single-device render with the same spp per pass: the same samples, so the same
     path segments and the same image up to the order of the additions (float32: a few ulp).
-    The report names the workers and each one's samples. ``--workers`` with ``--devices`` or
-    ``--all-frames`` is a usage error that writes nothing."""
+    The report names the workers and each one's samples."""
     text = box_scene(res=(12, 8), spp=7, depth=4)
     (tmp_path / "box.txt").write_text(text)
     p = _cli("box.txt", "--workers", "2", "--spp-per-pass", "2", "--json", "--out", "w.exr", "--seed", "3",
@@ -118,7 +117,13 @@ def test_cli_workers_render_and_report(tmp_path):
     assert rep["segments"] == s.segments
     np.testing.assert_allclose(read_image(tmp_path / "w.exr"), s.image(), rtol=2e-6, atol=1e-7)
 
-    bad = _cli("box.txt", "--workers", "2", "--devices", "2", "--out", "bad.exr", cwd=tmp_path)
-    assert bad.returncode == 2 and "--workers" in bad.stderr and not (tmp_path / "bad.exr").exists()
-    bad = _cli("box.txt", "--workers", "2", "--all-frames", "--out", "bad.exr", cwd=tmp_path)
-    assert bad.returncode == 2 and "one frame" in bad.stderr and not (tmp_path / "bad.exr").exists()
+
+def test_cli_workers_refuses_devices_and_all_frames(tmp_path, monkeypatch, capsys):
+    from jaxpt.cli import main
+
+    (tmp_path / "box.txt").write_text(box_scene(res=(4, 4), spp=1))
+    monkeypatch.chdir(tmp_path)
+    for extra, words in ((["--devices", "2"], "--workers runs its own processes"),
+                         (["--all-frames"], "renders one frame")):
+        assert main(["box.txt", "--workers", "2", "--out", "bad.exr", *extra]) == 2
+        assert words in capsys.readouterr().err and not (tmp_path / "bad.exr").exists()
