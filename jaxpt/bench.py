@@ -87,14 +87,24 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
-               rng=DEFAULT_RNG, light_sampling="area", fences=None):
-    """One timed render; returns a dict of measurements (compile excluded from rates)."""
-    s = RenderSession(scene, spp=spp, key=seed, nee=nee, variant=variant, pool_size=pool_size,
-                      filter=filter, devices=devices, rng=rng, light_sampling=light_sampling,
-                      fences=fences)
+               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None):
+    """One timed render; returns a dict of measurements (compile excluded from rates).
+    ``workers``: on CPU worker processes (:mod:`jaxpt.workers`) instead of ``devices``; their
+    rate is that of the whole render (the workers report no warm-up pass apart)."""
+    kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
+              light_sampling=light_sampling, fences=fences)
+    if workers:
+        from .workers import WorkerSession
+
+        s = WorkerSession(scene, spp=spp, workers=workers, **kw)
+    else:
+        s = RenderSession(scene, spp=spp, devices=devices, **kw)
     compile_s = s.compile()
-    s.step()  # warm-up pass: first execution pays allocation
-    warm, warm_spp = s.render_seconds, s.spp_done
+    if workers:
+        warm = warm_spp = 0
+    else:
+        s.step()  # warm-up pass: first execution pays allocation
+        warm, warm_spp = s.render_seconds, s.spp_done
     for _ in s.passes():
         pass
     n_pix = scene.camera.width * scene.camera.height
@@ -103,13 +113,14 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     secs = s.render_seconds - warm if more else s.render_seconds
     return {
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
-        "devices": s.n_devices, "rng": rng, "light_sampling": light_sampling, "fences": s.cfg.fences,
+        "devices": s.n_workers if workers else s.n_devices, "workers": workers, "rng": rng,
+        "light_sampling": light_sampling, "fences": s.cfg.fences,
         "spp_per_pass": s.cfg.k, "spp_per_step": warm_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
         "segments_per_sample": s.segments / (n_pix * s.spp_done),
         "segments_per_second": s.segments / (n_pix * s.spp_done) * n_pix * timed_spp / secs,
-        "nonfinite_samples": s.nonfinite_samples, "peak_bytes": _peak_bytes(),
+        "nonfinite_samples": s.nonfinite_samples, "peak_bytes": None if workers else _peak_bytes(),
         "image_mean": [float(x) for x in s.image().mean(axis=(0, 1))],
     }
 
@@ -158,8 +169,13 @@ def main(argv=None) -> int:
                    "on, off (fusion fences, jaxpt.fusion)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="throughput runs on N CPU worker processes (jaxpt.workers) instead of the "
+                        "devices; time-to-error stays on the devices (it needs the image after each pass)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
+    if a.workers is not None and a.workers < 1:
+        p.error(f"--workers {a.workers}: expected at least 1")
     for f in a.fences.split(","):
         if f not in _FENCES:
             p.error(f"--fences {f!r}: expected auto, on or off")
@@ -205,7 +221,7 @@ def main(argv=None) -> int:
                     for rng, ls, fe in _choices(a):
                         r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
                                        pool_size=pool, devices=devices, rng=rng, light_sampling=ls,
-                                       fences=fe)
+                                       fences=fe, workers=a.workers)
                         r["scene"] = path
                         r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
                         out["runs"].append(r)

@@ -101,6 +101,21 @@ def test_bench_json_report(capsys):
     assert "mitsuba" not in out
 
 
+def test_bench_on_workers(capsys):
+    """``--workers 2``: the throughput run goes through two CPU worker processes, and the same
+    samples give the same image as on the devices (to the additions' order)."""
+    args = ["--resolution", "16x16", "--spp", "4", "--variants", "regen", "--nee", "on", "--mitsuba", "off",
+            "--json"]
+    assert bench.main([*args, "--workers", "2"]) == 0
+    (w,) = json.loads(capsys.readouterr().out)["runs"]
+    assert w["workers"] == 2 and w["devices"] == 2 and w["spp"] == 4 and w["samples_per_second"] > 0
+    assert bench.main([*args, "--devices", "one"]) == 0
+    (d,) = json.loads(capsys.readouterr().out)["runs"]
+    assert d["workers"] is None and w["spp_per_pass"] == 2 and d["spp_per_pass"] == 4
+    assert w["segments_per_sample"] == pytest.approx(d["segments_per_sample"], rel=1e-12)
+    np.testing.assert_allclose(w["image_mean"], d["image_mean"], rtol=1e-5)
+
+
 # ---------------------------------------------------------------------------------------------
 # The Mitsuba translation (dicts only)
 # ---------------------------------------------------------------------------------------------
