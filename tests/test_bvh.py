@@ -49,8 +49,39 @@ def _trace(tv, o, d, tmax=np.inf):
     return t, orig, b1, b2
 
 
+def _t_bound(tri, o, d):
+    """Rounding bound on the watertight test's float32 ``t`` (pbrt-v3, section 3.9.6: Woop et
+    al.'s test with the errors of the shear, the edge functions and the division), evaluated
+    in float64 for triangles ``tri`` (N, 3, 3) and rays ``o``, ``d`` (N, 3). Two programs that
+    compute the same formula each land within it of the exact value, however their compiler
+    contracts or orders the operations."""
+    tri, o, d = (np.asarray(x, np.float32).astype(np.float64) for x in (tri, o, d))
+    n = np.arange(len(d))
+    kz = np.argmax(np.abs(d), axis=1)
+    kx, ky = (kz + 1) % 3, (kz + 2) % 3
+    dz = d[n, kz]
+    sx, sy, sz = d[n, kx] / dz, d[n, ky] / dz, 1.0 / dz
+
+    def shear(c):
+        a = c - o
+        return a[n, kx] - sx * a[n, kz], a[n, ky] - sy * a[n, kz], sz * a[n, kz]
+
+    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = (shear(tri[:, i]) for i in range(3))
+
+    def gamma(k):
+        return k * 2.0**-24 / (1 - k * 2.0**-24)
+
+    max_x, max_y, max_z = (np.max(np.abs(v), axis=0) for v in ((ax, bx, cx), (ay, by, cy), (az, bz, cz)))
+    dx, dy, dz_err = gamma(5) * (max_x + max_z), gamma(5) * (max_y + max_z), gamma(3) * max_z
+    de = 2 * (gamma(2) * max_x * max_y + dy * max_x + dx * max_y)
+    e = np.array([bx * cy - by * cx, cx * ay - cy * ax, ax * by - ay * bx])
+    max_e = np.max(np.abs(e), axis=0)
+    return 3 * (gamma(3) * max_e * max_z + de * max_z + dz_err * max_e) / np.abs(e.sum(axis=0))
+
+
 def _compare(tv, o, d, tmax=np.inf):
-    """BVH nearest hit == brute-force nearest hit, up to exact ties."""
+    """BVH nearest hit == brute-force nearest hit, up to exact ties; the distances agree within
+    twice the rounding bound of the intersection formula (both evaluate it in float32)."""
     tv = np.asarray(tv, np.float32)
     t, prim, b1, b2 = _trace(tv, o, d, tmax)
     tb, pb, _, _ = (np.asarray(x) for x in _brute(triangles_from_array(tv), jnp.asarray(o, jnp.float32),
@@ -58,14 +89,15 @@ def _compare(tv, o, d, tmax=np.inf):
     assert np.array_equal(np.isfinite(t), np.isfinite(tb))
     assert np.array_equal(prim < 0, pb < 0)
     hit = pb >= 0
-    np.testing.assert_allclose(t[hit], tb[hit], rtol=1e-5)
+    bound = 2 * _t_bound(tv[pb[hit]], o[hit], d[hit])
+    assert np.all(np.abs(t[hit] - tb[hit]) <= bound), np.max(np.abs(t[hit] - tb[hit]) / bound)
     diff = np.flatnonzero(hit & (prim != pb))
     if len(diff):  # ties: the BVH's triangle must be hit at the same distance
         one = tv[prim[diff]]
         ts, ps, _, _ = _single(Triangles(*(jnp.asarray(one[:, k, None, :]) for k in range(3))),
                                jnp.asarray(o[diff], jnp.float32), jnp.asarray(d[diff], jnp.float32),
                                jnp.float32(tmax))
-        np.testing.assert_allclose(np.asarray(ts), tb[diff], rtol=1e-5)
+        assert np.all(np.abs(np.asarray(ts) - tb[diff]) <= 2 * _t_bound(one, o[diff], d[diff]))
     assert np.all((b1[hit] >= -1e-5) & (b2[hit] >= -1e-5) & (b1[hit] + b2[hit] <= 1 + 1e-5))
     return t, prim, int(hit.sum()), len(diff)
 
