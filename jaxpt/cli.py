@@ -447,9 +447,6 @@ def _render(args) -> int:
                         bar.close()
             except KeyboardInterrupt:  # a second Ctrl-C, or one during compilation
                 stop.requested = True
-            finally:
-                if args.workers is not None:
-                    session.stop()  # after a break: the workers finish their current pass
         interrupted = stop.requested
         if interrupted and session.spp_done == 0:
             _note("interrupted before the first pass finished; nothing written")

@@ -283,12 +283,14 @@ class RenderSession:
     def done(self) -> bool:
         return self.spp_done >= self.spp
 
-    def _args(self, k_valid):
+    def _args(self, k_valid, index=None):
+        """The pass program's arguments for pass ``index`` (default: the next one): a global
+        pass with devices, else single-device pass ``q = index``."""
+        index = self._pass_index if index is None else index
         if self._sharded is not None:
-            q, kv = self._sharded.pass_args(self._pass_index)
+            q, kv = self._sharded.pass_args(index)
             return (self._sharded.scene, self._total, self._sharded.seed, q, kv)
-        return (self.scene, self._total, np.uint32(self.seed), np.int32(self._pass_index),
-                np.int32(k_valid))
+        return (self.scene, self._total, np.uint32(self.seed), np.int32(index), np.int32(k_valid))
 
     def compile(self) -> float:
         """Compile the pass program (once); returns the seconds it took."""
@@ -306,23 +308,34 @@ class RenderSession:
         """Run the next pass (blocking until it is done)."""
         if self.done:
             raise RuntimeError("all samples are done")
-        self.compile()
         if self._sharded is not None:
-            entries = self._sharded.plan[self._pass_index]
-            k_valid = sum(kv for _, kv in entries)
+            k_valid = sum(kv for _, kv in self._sharded.plan[self._pass_index])
         else:
             k_valid = min(self.cfg.k, self.spp - self.spp_done)
+        info = self._run(self._pass_index, k_valid)
+        self._pass_index += 1
+        return info
+
+    def run_sub_pass(self, q: int, k_valid: int) -> PassInfo:
+        """Single-device sessions: run pass ``q`` (sample indices ``q*k ...``) with ``k_valid``
+        samples per cell into the running sum, outside the order 0, 1, 2, ... that ``step``
+        follows; for another split of the passes (:mod:`jaxpt.workers`)."""
+        if self._sharded is not None:
+            raise ValueError("run_sub_pass: single-device sessions only (devices=None)")
+        return self._run(q, k_valid)
+
+    def _run(self, index: int, k_valid: int) -> PassInfo:
+        self.compile()
         t0 = time.perf_counter()
-        total, nonfinite, segments = self._compiled(*self._args(k_valid))
+        total, nonfinite, segments = self._compiled(*self._args(k_valid, index))
         total.block_until_ready()
         dt = time.perf_counter() - t0
         self._total = total
-        self._pass_index += 1
         self.spp_done += k_valid
         if self._sharded is not None:
             from .distributed import host_value
 
-            for d, (_, kv) in enumerate(entries):
+            for d, (_, kv) in enumerate(self._sharded.plan[index]):
                 self._sharded.device_spp[d] += kv
             nonfinite, segments = host_value(nonfinite), host_value(segments)
         nf = int(nonfinite)
@@ -336,13 +349,19 @@ class RenderSession:
         while not self.done:
             yield self.step()
 
+    def _host_total(self):
+        return self._total.addressable_data(0) if self._sharded is not None else self._total
+
+    def running_sum(self) -> np.ndarray:
+        """The film's running sum, (H, W, 3) in the scene's dtype: the image times ``spp_done``
+        (with devices: this host's copy of the replicated sum)."""
+        return np.asarray(self._host_total())
+
     def image(self) -> np.ndarray:
         """The current estimate, (H, W, 3) float32 linear radiance (zeros before any pass)."""
         if self.spp_done == 0:
             return np.zeros(self._total.shape, np.float32)
-        if self._sharded is not None:  # replicated: this host's copy
-            return np.asarray(self._total.addressable_data(0) / self.spp_done, np.float32)
-        return np.asarray(self._total / self.spp_done, np.float32)
+        return np.asarray(self._host_total() / self.spp_done, np.float32)
 
 
 def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",

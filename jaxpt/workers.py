@@ -345,15 +345,13 @@ def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop):
         scene = jax.tree_util.tree_map(jnp.asarray, scene_np)
         s = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
         messages.put(("compiled", w, s.compile()))
-        total = s._total
-        seed = np.uint32(s.seed)
         for q, kv in passes:
             if kv == 0 or stop.is_set():
                 continue
-            t0 = time.perf_counter()
-            total, nf, seg = s._compiled(scene, total, seed, np.int32(q), np.int32(kv))
-            total.block_until_ready()
-            messages.put(("pass", w, kv, int(nf), int(seg), t0, time.perf_counter()))
-        messages.put(("done", w, np.asarray(total)))
+            segments = s.segments
+            info = s.run_sub_pass(q, kv)
+            t1 = time.perf_counter()
+            messages.put(("pass", w, kv, info.nonfinite, s.segments - segments, t1 - info.seconds, t1))
+        messages.put(("done", w, s.running_sum()))
     except BaseException:  # noqa: BLE001 -- reported to the parent, which raises it
         messages.put(("error", w, traceback.format_exc()))
