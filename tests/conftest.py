@@ -2,8 +2,21 @@
 
 from __future__ import annotations
 
-import jax
-import pytest
+import os
+
+# The suite compiles about 200 distinct pass programs, and compiling is most of its time. XLA's
+# legacy CPU fusion emitters compile them in 35-45% less time than the default (newer) ones,
+# from the same optimized HLO; the images agree to float rounding (test_codegen.py checks
+# that, and renders the default codegen against the reference). JAXPT_TEST_CODEGEN=default
+# runs the whole suite with XLA's default instead. Set here, before JAX starts, so that the
+# CLI's subprocesses inherit it.
+FAST_CODEGEN_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if (os.environ.get("JAXPT_TEST_CODEGEN", "fast") == "fast"
+        and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "")):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_CODEGEN_FLAG).strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")

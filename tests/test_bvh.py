@@ -427,8 +427,10 @@ def test_traversal_knobs_keep_the_hits(monkeypatch, knobs, width):
 
 def test_hit_derivatives(width):
     """d t / d origin from the replayed hit triangle: finite differences agree, and jvp
-    works both outside and inside vmap (same shapes and values). On both layouts: the
-    4-wide one is the GPU's default, where the focus-derivative experiments run."""
+    works both outside and inside vmap (same shapes, and values to float32 rounding: the two
+    are different programs, which XLA may fuse and round differently; 7% of them differed by
+    up to 1.2e-5 relative with XLA's legacy CPU emitters). On both layouts: the 4-wide one is
+    the GPU's default, where the focus-derivative experiments run."""
     tv, o, d = _sphere_rays(500, seed=2)
     nodes, tris = device_bvh(build_bvh(tv), tv)
     rng = np.random.default_rng(3)
@@ -441,7 +443,7 @@ def test_hit_derivatives(width):
     inner = jax.jit(jax.vmap(lambda a, b, v: jax.jvp(
         lambda a_: intersect_triangles_bvh(nodes, tris, a_, b)[0], (a,), (v,))[1]))(o, d, do)
     assert inner.shape == dt.shape
-    np.testing.assert_array_equal(np.asarray(inner), np.asarray(dt))
+    np.testing.assert_allclose(np.asarray(inner), np.asarray(dt), rtol=1e-4, atol=1e-6)
     h = 1e-3
     with np.errstate(invalid="ignore"):  # inf - inf for misses
         fd = (np.asarray(t_of(o + h * do), np.float64) - np.asarray(t_of(o - h * do), np.float64)) / (2 * h)
