@@ -121,6 +121,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="render every frame, frame N written as name.N.ext")
     r.add_argument("--out", metavar="PATH", help="output image, relative to the current directory "
                    "(replaces FILE)")
+    r.add_argument("--write-every", type=_positive_float, metavar="SECONDS",
+                   help="also write the image so far after the first pass to end SECONDS or more after "
+                        "the last write (each write replaces the whole file at once)")
     r.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     r.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
                    help="pixel reconstruction filter (default box)")
@@ -416,6 +419,7 @@ def _render(args) -> int:
     pixels = cam.width * cam.height
     runs = []
     interrupted = False
+    checkpoints = 0
     options = dict(key=args.seed, depth=cam.depth, filter=args.filter, nee=args.nee,
                    pool_size=args.pool_size, variant=args.variant, spp_per_pass=args.spp_per_pass,
                    rng=args.rng, light_sampling=args.light_sampling)
@@ -436,12 +440,20 @@ def _render(args) -> int:
                 bar = _progress(pixels * session.spp, label, show)
                 try:
                     done = 0
+                    last_write = time.perf_counter()
                     for info in session.passes():
                         if bar is not None:
                             bar.update(pixels * (info.spp_done - done))
                         done = info.spp_done
                         if stop.requested:
                             break
+                        if (args.write_every is not None and not session.done
+                                and time.perf_counter() - last_write >= args.write_every):
+                            so_far = session.snapshot().image if args.workers is not None else session.image()
+                            if writer:
+                                write_image(out, so_far)
+                            checkpoints += 1
+                            last_write = time.perf_counter()
                 finally:
                     if bar is not None:
                         bar.close()
@@ -505,6 +517,7 @@ def _render(args) -> int:
             "filter": args.filter,
             "nee": args.nee,
             "interrupted": interrupted,
+            "checkpoints": checkpoints,
             "version": __version__,
         }
         if not one:

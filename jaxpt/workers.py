@@ -27,6 +27,7 @@ import queue as queue_mod
 import time
 import traceback
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -57,6 +58,14 @@ class WorkersResult:
     pool_size: int = 0
 
 
+class Snapshot(NamedTuple):
+    """What :meth:`WorkerSession.snapshot` returns: the image of the samples that the workers'
+    sums held (``worker_spp`` per worker, in worker order)."""
+
+    image: np.ndarray
+    worker_spp: list[int]
+
+
 def default_workers() -> int:
     """One worker per core this process may run on."""
     return len(_cpus())
@@ -81,7 +90,9 @@ class WorkerSession:
     interface: ``compile()`` starts the workers and waits for their programs, ``passes()``
     yields a :class:`jaxpt.render.PassInfo` after each worker's pass, and ``image()`` adds the
     workers' sums. Leaving ``passes()`` early (``break``) stops every worker after its current
-    pass; the image then holds the samples done.
+    pass; the image then holds the samples done. ``snapshot()`` (between passes) asks every
+    worker for its sum after its current pass and returns the image so far, without stopping
+    them.
 
     Args:
       scene: a built :class:`jaxpt.Scene` (sent to the workers as numpy arrays).
@@ -141,11 +152,11 @@ class WorkerSession:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        self._messages, self._stop = ctx.Queue(), ctx.Event()
+        self._messages, self._stop, self._snap = ctx.Queue(), ctx.Event(), ctx.Value("i", 0)
         scene_np, spp, key, k, session_kw = self._args
         self._procs = [ctx.Process(target=_worker, name=f"jaxpt-worker-{w}", daemon=True,
                                    args=(w, self.cpus[w], scene_np, spp, key, k, self._plan[w], session_kw,
-                                         self._messages, self._stop))
+                                         self._messages, self._stop, self._snap))
                        for w in range(self.n_workers)]
         try:
             _start_blocking_sigint(self._procs)
@@ -213,12 +224,32 @@ class WorkerSession:
                 raise RuntimeError("no pass has run: call compile() and passes() first")
         if not self.done:
             raise RuntimeError("the workers were ended before they returned their images")
-        acc = self._totals[0]
-        for w in range(1, self.n_workers):
-            acc = acc + self._totals[w]
-        if self.spp_done == 0:
-            return np.zeros(acc.shape, np.float32)
-        return (acc / acc.dtype.type(self.spp_done)).astype(np.float32)
+        return _estimate([self._totals[w] for w in range(self.n_workers)], self.spp_done)
+
+    def snapshot(self) -> Snapshot:
+        """The estimate of the samples done so far, (H, W, 3) float32, while the workers go on:
+        each running worker sends its sum after its current pass (a finished one's final sum
+        counts as it is). The sums are added in worker order and divided by their samples."""
+        self.compile()
+        if self.done or self._ended:
+            return Snapshot(self.image(), list(self.device_spp))
+        with self._snap.get_lock():
+            self._snap.value += 1
+            gen = self._snap.value
+        got: dict[int, tuple[np.ndarray, int]] = {}
+        try:
+            while any(w not in self._totals and w not in got for w in range(self.n_workers)):
+                msg = self._next()
+                if msg[0] == "sum":
+                    if msg[2] == gen:
+                        got[msg[1]] = (msg[3], msg[4])
+                else:
+                    self._handle(msg)
+        except BaseException:
+            self.close()
+            raise
+        parts = [got[w] if w in got else (self._totals[w], self.device_spp[w]) for w in range(self.n_workers)]
+        return Snapshot(_estimate([t for t, _ in parts], sum(n for _, n in parts)), [n for _, n in parts])
 
     def _next(self):
         """The next message; raises if a worker failed or died without sending its sum."""
@@ -273,6 +304,16 @@ class WorkerSession:
         return None
 
 
+def _estimate(sums, spp: int) -> np.ndarray:
+    """The workers' running sums added in worker order, divided by their samples: float32."""
+    acc = sums[0]
+    for total in sums[1:]:
+        acc = acc + total
+    if spp == 0:
+        return np.zeros(acc.shape, np.float32)
+    return (acc / acc.dtype.type(spp)).astype(np.float32)
+
+
 def render_workers(scene, *, spp: int, workers: int | None = None, key=0, spp_per_pass: int | None = None,
                    progress=None, **session_kw) -> WorkersResult:
     """Render one built frame on ``workers`` CPU worker processes (default: one per core); see
@@ -316,8 +357,9 @@ def _start_blocking_sigint(procs) -> None:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop):
-    """One worker: pin, start a one-device CPU JAX, run its sub-passes, send back its sum."""
+def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop, snap):
+    """One worker: pin, start a one-device CPU JAX, run its sub-passes, send back its sum (and,
+    after a pass, its sum so far when the parent has asked for a snapshot: ``snap`` grew)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop (SIGINT is
@@ -345,6 +387,7 @@ def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop):
         scene = jax.tree_util.tree_map(jnp.asarray, scene_np)
         s = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
         messages.put(("compiled", w, s.compile()))
+        seen = 0
         for q, kv in passes:
             if kv == 0 or stop.is_set():
                 continue
@@ -352,6 +395,10 @@ def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop):
             info = s.run_sub_pass(q, kv)
             t1 = time.perf_counter()
             messages.put(("pass", w, kv, info.nonfinite, s.segments - segments, t1 - info.seconds, t1))
+            gen = snap.value
+            if gen > seen:
+                seen = gen
+                messages.put(("sum", w, gen, s.running_sum(), s.spp_done))
         messages.put(("done", w, s.running_sum()))
     except BaseException:  # noqa: BLE001 -- reported to the parent, which raises it
         messages.put(("error", w, traceback.format_exc()))

@@ -114,17 +114,21 @@ def test_cpu_render_uses_one_device_per_core(tmp_path, monkeypatch):
     """XLA runs one program on one core: the CLI gives JAX one CPU device per core and renders
     one pool per device; JAXPT_CPU_DEVICES=1 (or a host device count the user forced) keeps one
     device. The image is the same to float re-association (each sample's radiance is identical;
-    only the order of the sums differs)."""
+    only the order of the sums differs), and writing the image so far after each pass
+    (``--write-every``) leaves it as it is."""
     (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=4))
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     reps, imgs = {}, {}
     for n in ("3", "1"):
         monkeypatch.setenv("JAXPT_CPU_DEVICES", n)
-        r = run_cli("render", "box.txt", "--json", "--quiet", "--out", f"b{n}.exr", cwd=tmp_path)
+        r = run_cli("render", "box.txt", "--json", "--quiet", "--out", f"b{n}.exr", "--write-every", "1e-9",
+                    "--spp-per-pass", "1", cwd=tmp_path)
         assert r.returncode == 0, r.stderr
         reps[n], imgs[n] = json.loads(r.stdout), read_image(tmp_path / f"b{n}.exr")
     assert reps["3"]["devices"] == 3 and sum(reps["3"]["spp_per_device"]) == 4
+    for n, devices in (("3", 3), ("1", 1)):  # --write-every: the image so far after every pass but the last
+        assert reps[n]["checkpoints"] == -(-4 // devices) - 1, reps[n]  # passes: 1 spp per device
     assert reps["1"]["devices"] == 1
     np.testing.assert_allclose(imgs["3"], imgs["1"], rtol=1e-5, atol=1e-6)
     monkeypatch.setenv("JAXPT_CPU_DEVICES", "two")
@@ -251,6 +255,51 @@ class _FakeSession:
 
     def image(self):
         return np.full(self.shape, 0.25 * self.spp_done, np.float32)
+
+
+class _PassSession(_FakeSession):
+    """One-spp passes, no Ctrl-C; each pass ends 0.6 s (of a fake clock) after the last."""
+
+    @property
+    def done(self):
+        return self.spp_done >= self.spp
+
+    def passes(self):
+        while self.spp_done < self.spp:
+            self.spp_done += 1
+            _CLOCK[0] += 0.6
+            yield SimpleNamespace(spp_done=self.spp_done, nonfinite=0, seconds=0.6)
+
+
+_CLOCK = [0.0]
+
+
+def test_write_every_writes_the_image_so_far(tmp_path, monkeypatch, capsys):
+    """``--write-every 1``: after the first pass to end at least a second after the last write
+    (passes end every 0.6 s: after passes 2, 4 and 6 of 8), the image so far replaces the
+    output; then the final image. Without the flag only the final one is written."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=8))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cli, "RenderSession", _PassSession)
+    monkeypatch.setattr(cli.time, "perf_counter", lambda: _CLOCK[0])
+    writes = []
+    real_write = cli.write_image
+
+    def spy(path, img):
+        writes.append(float(np.mean(img)))
+        return real_write(path, img)
+
+    monkeypatch.setattr(cli, "write_image", spy)
+    assert cli.main(["render", "box.txt", "--json", "--write-every", "1"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert writes == [0.5, 1.0, 1.5, 2.0] and rep["checkpoints"] == 3
+    assert np.allclose(read_image(tmp_path / "box.exr"), 2.0)
+    writes.clear()
+    assert cli.main(["render", "box.txt", "--json"]) == 0
+    assert writes == [2.0] and json.loads(capsys.readouterr().out)["checkpoints"] == 0
+    for bad in ("0", "-1", "x"):
+        assert cli.main(["render", "box.txt", "--write-every", bad]) == 2
+        assert "--write-every" in capsys.readouterr().err
 
 
 def test_ctrl_c_writes_the_passes_done(tmp_path, monkeypatch, capsys):

@@ -73,6 +73,46 @@ def test_a_worker_that_dies_fails_the_render_and_ends_the_others():
     assert not any(p.is_alive() for p in s._procs)
 
 
+def test_snapshot_is_the_image_of_the_sub_passes_done():
+    """``snapshot()`` between passes: every worker's sum after its current pass. Its image is
+    that of exactly the sub-passes the workers had done by then (a prefix of each worker's
+    share of the plan), to the order of the additions; the workers go on after it, and the image
+    after stopping holds the samples of both snapshots and more."""
+    from jaxpt.workers import WorkerSession
+
+    sc = _scene()
+    spp = 4000
+    s = WorkerSession(sc, spp=spp, workers=2, key=5, spp_per_pass=2)
+    snaps = []
+    for i, _ in enumerate(s.passes()):
+        if i in (0, 3):
+            snaps.append(s.snapshot())
+        if i == 5:
+            break
+    final = s.image()
+    assert len(snaps) == 2 and s.stopped
+
+    def image_of(worker_spp):
+        ref = RenderSession(sc, spp=spp, key=5, spp_per_pass=2)
+        for w, n in enumerate(worker_spp):
+            done = 0
+            for q, kv in s._plan[w]:
+                if done >= n:
+                    break
+                if kv:
+                    ref.run_sub_pass(q, kv)
+                    done += kv
+            assert done == n
+        return ref.image()
+
+    for snap in snaps:
+        assert 2 <= sum(snap.worker_spp) < spp and all(n % 2 == 0 for n in snap.worker_spp)
+        np.testing.assert_allclose(snap.image, image_of(snap.worker_spp), rtol=2e-6, atol=1e-7)
+    assert all(a <= b for a, b in zip(snaps[0].worker_spp, snaps[1].worker_spp, strict=True))
+    assert all(a <= b for a, b in zip(snaps[1].worker_spp, s.device_spp, strict=True))
+    np.testing.assert_allclose(final, image_of(s.device_spp), rtol=2e-6, atol=1e-7)
+
+
 def test_bad_arguments_fail_before_any_worker_starts():
     sc = _scene()
     with pytest.raises(ValueError, match="workers must be >= 1"):
@@ -102,15 +142,17 @@ def test_cli_workers_render_and_report(tmp_path):
     """``jaxpt render --workers 2``: worker 0 traces sub-passes 0 and 2, worker 1 sub-passes 1
     and 3 of the single-device render with the same spp per pass: the same samples, so the same
     path segments and the same image up to the order of the additions (float32: a few ulp).
-    The report names the workers and each one's samples."""
+    The report names the workers and each one's samples. With ``--write-every`` (images so far
+    written from the workers' snapshots on the way)."""
     text = box_scene(res=(12, 8), spp=7, depth=4)
     (tmp_path / "box.txt").write_text(text)
     p = _cli("box.txt", "--workers", "2", "--spp-per-pass", "2", "--json", "--out", "w.exr", "--seed", "3",
-             cwd=tmp_path)
+             "--write-every", "1e-9", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout[p.stdout.index("{\n"):])
     assert (rep["workers"], rep["devices"], rep["spp"], rep["spp_per_device"]) == (2, 2, 7, [4, 3])
     assert rep["interrupted"] is False and rep["nonfinite_samples"] == 0
+    assert rep["checkpoints"] >= 1  # --write-every: snapshots on the way leave the image as it is
     s = RenderSession(build_scene(parse_scene(text)), spp=7, key=3, spp_per_pass=2, depth=4)
     for _ in s.passes():
         pass
