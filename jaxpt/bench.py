@@ -127,8 +127,15 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
                   seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
-                  fences=None):
-    """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target."""
+                  fences=None, workers=None):
+    """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target. ``workers``:
+    on CPU worker processes: the error of each snapshot (:meth:`WorkerSession.snapshot`, taken
+    while the workers go on), timed at the end of the last pass that the snapshot holds."""
+    if workers:
+        return _time_to_error_workers(scene, reference, target=target, max_seconds=max_seconds,
+                                      workers=workers, key=seed, nee=nee, variant=variant,
+                                      spp_per_pass=spp_per_pass, rng=rng, light_sampling=light_sampling,
+                                      fences=fences)
     big = 1 << 20
     s = RenderSession(scene, spp=big, key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass,
                       devices=devices, rng=rng, light_sampling=light_sampling, fences=fences)
@@ -143,6 +150,28 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
                     "fences": s.cfg.fences, "trace": trace[-5:]}
     return {"target": target, "seconds": None, "spp": s.spp_done, "relmse": trace[-1][2],
             "fences": s.cfg.fences, "trace": trace[-5:], "note": f"not reached in {max_seconds} s"}
+
+
+def _time_to_error_workers(scene, reference, *, target, max_seconds, workers, **kw):
+    from .workers import WorkerSession
+
+    s = WorkerSession(scene, spp=1 << 16, workers=workers, **kw)
+    try:
+        s.compile()
+        trace = []
+        while True:
+            snap = s.snapshot()
+            spp = sum(snap.worker_spp)
+            e = relmse(snap.image, reference)
+            trace.append((spp, round(snap.render_seconds, 3), e))
+            found = {"target": target, "spp": spp, "relmse": e, "fences": s.cfg.fences, "workers": workers,
+                     "trace": trace[-5:]}
+            if e <= target:
+                return {**found, "seconds": snap.render_seconds}
+            if snap.render_seconds >= max_seconds or s.done:
+                return {**found, "seconds": None, "note": f"not reached in {max_seconds} s"}
+    finally:
+        s.close()
 
 
 def main(argv=None) -> int:
@@ -170,8 +199,8 @@ def main(argv=None) -> int:
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="throughput runs on N CPU worker processes (jaxpt.workers) instead of the "
-                        "devices; time-to-error stays on the devices (it needs the image after each pass)")
+                   help="render on N CPU worker processes (jaxpt.workers) instead of the devices; "
+                        "time-to-error reads the workers' snapshots as they go on")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.workers is not None and a.workers < 1:
@@ -233,7 +262,7 @@ def main(argv=None) -> int:
                 for rng, ls, fe in _choices(a):
                     r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
                                       max_seconds=a.max_seconds, devices=devices, rng=rng,
-                                      light_sampling=ls, fences=fe)
+                                      light_sampling=ls, fences=fe, workers=a.workers)
                     r.update(scene=path, nee=nee == "on", rng=rng, light_sampling=ls)
                     out.setdefault("time_to_error", []).append(r)
                     _log(r)

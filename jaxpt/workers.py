@@ -60,10 +60,12 @@ class WorkersResult:
 
 class Snapshot(NamedTuple):
     """What :meth:`WorkerSession.snapshot` returns: the image of the samples that the workers'
-    sums held (``worker_spp`` per worker, in worker order)."""
+    sums held (``worker_spp`` per worker, in worker order), and ``render_seconds`` from the first
+    pass's start to the end of the last pass those sums hold."""
 
     image: np.ndarray
     worker_spp: list[int]
+    render_seconds: float
 
 
 def default_workers() -> int:
@@ -138,6 +140,7 @@ class WorkerSession:
         self._procs = []
         self._totals: dict[int, np.ndarray] = {}
         self._first = self._last = None
+        self._ends = [0.0] * n  # each worker's last pass end (the workers' perf_counter clock)
         self._ended = False  # close() has run: no sums will come
         self._check_at = 0.0
 
@@ -232,7 +235,7 @@ class WorkerSession:
         counts as it is). The sums are added in worker order and divided by their samples."""
         self.compile()
         if self.done or self._ended:
-            return Snapshot(self.image(), list(self.device_spp))
+            return Snapshot(self.image(), list(self.device_spp), self.render_seconds)
         with self._snap.get_lock():
             self._snap.value += 1
             gen = self._snap.value
@@ -242,14 +245,18 @@ class WorkerSession:
                 msg = self._next()
                 if msg[0] == "sum":
                     if msg[2] == gen:
-                        got[msg[1]] = (msg[3], msg[4])
+                        got[msg[1]] = (msg[3], msg[4], msg[5])
                 else:
                     self._handle(msg)
         except BaseException:
             self.close()
             raise
-        parts = [got[w] if w in got else (self._totals[w], self.device_spp[w]) for w in range(self.n_workers)]
-        return Snapshot(_estimate([t for t, _ in parts], sum(n for _, n in parts)), [n for _, n in parts])
+        parts = [got[w] if w in got else (self._totals[w], self.device_spp[w], self._ends[w])
+                 for w in range(self.n_workers)]
+        spp = [n for _, n, _ in parts]
+        ends = [t for _, n, t in parts if n]
+        return Snapshot(_estimate([t for t, _, _ in parts], sum(spp)), spp,
+                        max(ends) - self._first if ends else 0.0)
 
     def _next(self):
         """The next message; raises if a worker failed or died without sending its sum."""
@@ -294,6 +301,7 @@ class WorkerSession:
             self._first = t0 if self._first is None else min(self._first, t0)
             self._last = t1 if self._last is None else max(self._last, t1)
             self.render_seconds = self._last - self._first
+            self._ends[w] = t1
             self.spp_done += kv
             self.device_spp[w] += kv
             self.nonfinite_samples += nf
@@ -398,7 +406,7 @@ def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop, 
             gen = snap.value
             if gen > seen:
                 seen = gen
-                messages.put(("sum", w, gen, s.running_sum(), s.spp_done))
+                messages.put(("sum", w, gen, s.running_sum(), s.spp_done, t1))
         messages.put(("done", w, s.running_sum()))
     except BaseException:  # noqa: BLE001 -- reported to the parent, which raises it
         messages.put(("error", w, traceback.format_exc()))

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -114,6 +115,22 @@ def test_bench_on_workers(capsys):
     assert d["workers"] is None and w["spp_per_pass"] == 2 and d["spp_per_pass"] == 4
     assert w["segments_per_sample"] == pytest.approx(d["segments_per_sample"], rel=1e-12)
     np.testing.assert_allclose(w["image_mean"], d["image_mean"], rtol=1e-5)
+
+
+def test_time_to_error_on_workers(capsys):
+    """``--workers 2 --reference``: the error is read from the workers' snapshots while they go
+    on. The target is reached, and the trace's samples and seconds grow from snapshot to
+    snapshot (each snapshot holds every pass of the one before)."""
+    ref = Path(__file__).resolve().parent / "data" / "sampleScene.ref.100x100.npy"
+    assert bench.main(["--resolution", "20x20", "--spp", "2", "--variants", "regen", "--nee", "on",
+                       "--mitsuba", "off", "--workers", "2", "--reference", str(ref), "--target", "0.002",
+                       "--max-seconds", "60", "--json"]) == 0
+    (t,) = json.loads(capsys.readouterr().out)["time_to_error"]
+    assert t["workers"] == 2 and t["seconds"] is not None and 0 < t["seconds"] <= 60
+    assert t["relmse"] <= 0.002 and t["spp"] > 0 and len(t["trace"]) >= 2
+    spp, secs, err = zip(*t["trace"], strict=True)
+    assert list(spp) == sorted(spp) and list(secs) == sorted(secs) and err[-1] == t["relmse"]
+    assert spp[-1] == t["spp"] and secs[-1] == pytest.approx(t["seconds"], abs=1e-3)
 
 
 # ---------------------------------------------------------------------------------------------
