@@ -102,9 +102,11 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     compile_s = s.compile()
     if workers:
         warm = warm_spp = 0
+        step_spp = s.cfg.k * s.n_workers  # one sub-pass per worker: a devices= pass
     else:
         s.step()  # warm-up pass: first execution pays allocation
         warm, warm_spp = s.render_seconds, s.spp_done
+        step_spp = warm_spp
     for _ in s.passes():
         pass
     n_pix = scene.camera.width * scene.camera.height
@@ -115,7 +117,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
         "devices": s.n_workers if workers else s.n_devices, "workers": workers, "rng": rng,
         "light_sampling": light_sampling, "fences": s.cfg.fences,
-        "spp_per_pass": s.cfg.k, "spp_per_step": warm_spp, "compile_seconds": round(compile_s, 3),
+        "spp_per_pass": s.cfg.k, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
         "segments_per_sample": s.segments / (n_pix * s.spp_done),
@@ -301,7 +303,7 @@ def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
     _log({"renderer": "mitsuba", **rec})
     if ref is not None:
         # The same increment as jaxpt's passes, so both are checked as often.
-        inc = next((r["spp_per_step"] for r in out["runs"] if r["scene"] == path), 1)
+        inc = max(1, next((r["spp_per_step"] for r in out["runs"] if r["scene"] == path), 1))
         t = peer.peer_time_to_error(mi_scene, ref, increment=inc, target=a.target,
                                     max_seconds=a.max_seconds)
         rec["time_to_error"] = {**t, "increment": inc}

@@ -239,7 +239,7 @@ class WorkerSession:
         with self._snap.get_lock():
             self._snap.value += 1
             gen = self._snap.value
-        got: dict[int, tuple[np.ndarray, int]] = {}
+        got: dict[int, tuple[np.ndarray, int, float]] = {}  # worker: (sum, spp, end of its pass)
         try:
             while any(w not in self._totals and w not in got for w in range(self.n_workers)):
                 msg = self._next()

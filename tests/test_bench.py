@@ -113,6 +113,8 @@ def test_bench_on_workers(capsys):
     assert bench.main([*args, "--devices", "one"]) == 0
     (d,) = json.loads(capsys.readouterr().out)["runs"]
     assert d["workers"] is None and w["spp_per_pass"] == 2 and d["spp_per_pass"] == 4
+    # a step (Mitsuba's increment in time to error) is one sub-pass per worker, as per device
+    assert w["spp_per_step"] == 4 and d["spp_per_step"] == 4
     assert w["segments_per_sample"] == pytest.approx(d["segments_per_sample"], rel=1e-12)
     np.testing.assert_allclose(w["image_mean"], d["image_mean"], rtol=1e-5)
 
