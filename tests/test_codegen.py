@@ -2,10 +2,10 @@
 
 conftest.py compiles the suite with XLA's legacy CPU fusion emitters
 (``--xla_cpu_use_fusion_emitters=false``): the same optimized HLO, lowered to LLVM by the
-older emitters, compiles in 35-45% less time. Users get XLA's default. These tests render
-with the default in a subprocess: the seed scene against the independent reference, and
-three scenes (box primitives, a mesh with its BVH, a medium) against the suite's setting at
-the same seed, which must agree to float rounding."""
+older emitters, compiles in less time (the seed scene's pass in 43% less). Users get XLA's
+default. These tests render with the default in a subprocess: the seed scene against the
+independent reference, and three scenes (box primitives, a mesh with its BVH, a medium)
+against the suite's setting at the same seed, which must agree to float rounding."""
 
 from __future__ import annotations
 
