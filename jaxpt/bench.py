@@ -133,47 +133,54 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target. ``workers``:
     on CPU worker processes: the error of each snapshot (:meth:`WorkerSession.snapshot`, taken
     while the workers go on), timed at the end of the last pass that the snapshot holds."""
+    kw = dict(key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
+              light_sampling=light_sampling, fences=fences)
     if workers:
-        return _time_to_error_workers(scene, reference, target=target, max_seconds=max_seconds,
-                                      workers=workers, key=seed, nee=nee, variant=variant,
-                                      spp_per_pass=spp_per_pass, rng=rng, light_sampling=light_sampling,
-                                      fences=fences)
-    big = 1 << 20
-    s = RenderSession(scene, spp=big, key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass,
-                      devices=devices, rng=rng, light_sampling=light_sampling, fences=fences)
-    s.compile()
-    trace = []
-    while s.render_seconds < max_seconds:
-        s.step()
-        e = relmse(s.image(), reference)
-        trace.append((s.spp_done, round(s.render_seconds, 3), e))
-        if e <= target:
-            return {"target": target, "seconds": s.render_seconds, "spp": s.spp_done, "relmse": e,
-                    "fences": s.cfg.fences, "trace": trace[-5:]}
-    return {"target": target, "seconds": None, "spp": s.spp_done, "relmse": trace[-1][2],
-            "fences": s.cfg.fences, "trace": trace[-5:], "note": f"not reached in {max_seconds} s"}
+        from .workers import WorkerSession
 
-
-def _time_to_error_workers(scene, reference, *, target, max_seconds, workers, **kw):
-    from .workers import WorkerSession
-
-    s = WorkerSession(scene, spp=1 << 16, workers=workers, **kw)
-    try:
+        s = WorkerSession(scene, spp=1 << 16, workers=workers, **kw)
+        try:
+            s.compile()
+            r = _first_below(_snapshot_points(s), reference, target, max_seconds)
+        finally:
+            s.close()
+        r["workers"] = workers
+    else:
+        s = RenderSession(scene, spp=1 << 20, devices=devices, **kw)
         s.compile()
-        trace = []
-        while True:
-            snap = s.snapshot()
-            spp = sum(snap.worker_spp)
-            e = relmse(snap.image, reference)
-            trace.append((spp, round(snap.render_seconds, 3), e))
-            found = {"target": target, "spp": spp, "relmse": e, "fences": s.cfg.fences, "workers": workers,
-                     "trace": trace[-5:]}
-            if e <= target:
-                return {**found, "seconds": snap.render_seconds}
-            if snap.render_seconds >= max_seconds or s.done:
-                return {**found, "seconds": None, "note": f"not reached in {max_seconds} s"}
-    finally:
-        s.close()
+        r = _first_below(_pass_points(s), reference, target, max_seconds)
+    r["fences"] = s.cfg.fences
+    return r
+
+
+def _pass_points(s):
+    """(spp, render seconds, image) after each pass of a RenderSession."""
+    while not s.done:
+        s.step()
+        yield s.spp_done, s.render_seconds, s.image()
+
+
+def _snapshot_points(s):
+    """(spp, render seconds, image) of each WorkerSession snapshot, the workers going on."""
+    while True:
+        snap = s.snapshot()
+        yield sum(snap.worker_spp), snap.render_seconds, snap.image
+        if s.done:
+            return
+
+
+def _first_below(points, reference, target, max_seconds) -> dict:
+    """The first point whose relMSE is at most ``target``, looking until ``max_seconds``."""
+    trace = []
+    for spp, secs, img in points:
+        e = relmse(img, reference)
+        trace.append((spp, round(secs, 3), e))
+        if e <= target:
+            return {"target": target, "seconds": secs, "spp": spp, "relmse": e, "trace": trace[-5:]}
+        if secs >= max_seconds:
+            break
+    return {"target": target, "seconds": None, "spp": spp, "relmse": e, "trace": trace[-5:],
+            "note": f"not reached in {max_seconds} s"}
 
 
 def main(argv=None) -> int:
@@ -303,7 +310,7 @@ def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
     _log({"renderer": "mitsuba", **rec})
     if ref is not None:
         # The same increment as jaxpt's passes, so both are checked as often.
-        inc = max(1, next((r["spp_per_step"] for r in out["runs"] if r["scene"] == path), 1))
+        inc = next((r["spp_per_step"] for r in out["runs"] if r["scene"] == path), 1)
         t = peer.peer_time_to_error(mi_scene, ref, increment=inc, target=a.target,
                                     max_seconds=a.max_seconds)
         rec["time_to_error"] = {**t, "increment": inc}
