@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import FAST_CODEGEN_FLAG
+from conftest import FAST_CODEGEN_FLAG, block_means
 from jaxpt.build import build_scene
 from jaxpt.render import render
 from jaxpt.scene_file import load_scene
@@ -77,11 +77,6 @@ def test_the_suite_compiles_with_the_fast_codegen():
         assert FAST_CODEGEN_FLAG not in flags
 
 
-def _blocks(img, b):
-    h, w = img.shape[0] // b * b, img.shape[1] // b * b
-    return img[:h, :w].reshape(h // b, b, w // b, b, -1).mean(axis=(1, 3))
-
-
 def test_default_codegen_renders_the_seed_scene_like_the_reference(default_codegen_images):
     """The test_render reference check, on XLA's default codegen: 100x100, two seeds of 32 spp,
     10x10-pixel blocks; squared block errors over the two-seed noise below F(300, 300)'s
@@ -89,8 +84,8 @@ def test_default_codegen_renders_the_seed_scene_like_the_reference(default_codeg
     ref = np.load(REF_100)
     a = default_codegen_images[f"{ROOT / 'scenes' / 'cornell.txt'}:1"]
     c = default_codegen_images[f"{ROOT / 'scenes' / 'cornell.txt'}:2"]
-    ref_b = _blocks(ref, 10)
-    t = float(np.sum((_blocks((a + c) / 2, 10) - ref_b) ** 2) / np.sum(_blocks(a - c, 10) ** 2 / 4))
+    ref_b = block_means(ref, 10)
+    t = float(np.sum((block_means((a + c) / 2, 10) - ref_b) ** 2) / np.sum(block_means(a - c, 10) ** 2 / 4))
     assert t < stats.f.ppf(0.999, ref_b.size, ref_b.size), t
     np.testing.assert_allclose((a + c).mean(axis=(0, 1)) / 2, ref.mean(axis=(0, 1)), rtol=0.01)
 

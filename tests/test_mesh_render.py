@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import box_scene
+from conftest import block_means, box_scene
 from jaxpt.build import build_scene
 from jaxpt.errors import SceneError
 from jaxpt.obj import box_mesh, icosphere, write_obj
@@ -23,11 +23,6 @@ def _scene(tmp_path, shape_line, mats=OBJ_MAT, res=(24, 24), material=2, xform=X
     obj = f"\nOBJECT 7\n{shape_line}\nmaterial {material}\nframe 0\n{xform}"
     text = box_scene(res=res, spp=8, extra_materials=mats, extra_objects=obj)
     return build_scene(parse_scene(text, base_dir=tmp_path))
-
-
-def block_means(img, b):
-    h, w = img.shape[0] // b * b, img.shape[1] // b * b
-    return img[:h, :w].reshape(h // b, b, w // b, b, -1).mean(axis=(1, 3))
 
 
 def _same_image_stat(make_a, make_b, b=4):

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import box_scene
+from conftest import block_means, box_scene
 from jaxpt.build import build_scene
 from jaxpt.render import RenderSession, render
 from jaxpt.scene_file import load_scene, parse_scene
@@ -29,11 +29,6 @@ def scene_of(text, **replace_cam):
     if replace_cam:
         desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, **replace_cam))
     return build_scene(desc)
-
-
-def block_means(img, b):
-    h, w = img.shape[0] // b * b, img.shape[1] // b * b
-    return img[:h, :w].reshape(h // b, b, w // b, b, -1).mean(axis=(1, 3))
 
 
 def furnace_text(a, k, depth, extra_materials="", extra_objects=""):
