@@ -479,7 +479,10 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
     stages = 0
     while True:  # static stages: pool sizes are Python ints
         stages += 1
-        nxt = size // _SHRINK if size > _MIN_POOL and stages <= _MAX_STAGES else 0
+        # Stage sizes in whole blocks of _MIN_POOL lanes (as the pool: render.LANE_BLOCK), so that
+        # no ray is stepped by a loop's scalar remainder, whose rounding may differ on a CPU.
+        last = size <= _MIN_POOL or stages > _MAX_STAGES
+        nxt = 0 if last else -(-(size // _SHRINK) // _MIN_POOL) * _MIN_POOL
         k = _TAIL_UNROLL if size <= _UNROLL_LANES else 1
         carry = lax.while_loop(lambda c, n=nxt: jnp.sum(c[2].node >= 0) > n,
                                partial(masked_step, k=k), carry)

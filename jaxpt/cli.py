@@ -130,7 +130,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-nee", dest="nee", action="store_false",
                    help="no next-event estimation (plain path tracing)")
     r.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
-                   "(default per device)")
+                   "(default per device; rounded up to a multiple of 32)")
     r.add_argument("--variant", choices=("regen", "mask", "compact", "sort"), default="regen",
                    help="path pool strategy (default regen)")
     r.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
@@ -210,7 +210,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="split each pass across N devices (or all); default as for render: on a CPU, "
                         "one device per core")
     c.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
-                   "(default per device)")
+                   "(default per device; rounded up to a multiple of 32)")
     c.add_argument("--quiet", "-q", action="store_true", help="no per-point progress on stderr")
 
     g = sub.add_parser(

@@ -51,6 +51,17 @@ def compiler_options(platform: str) -> dict | None:
     return {"xla_cpu_prefer_vector_width": 512} if _cpu_has_avx512() else None
 
 
+LANE_BLOCK = 32  # pool sizes are rounded up to a multiple of this many lanes
+
+
+def lane_block_round(n: int) -> int:
+    """``n`` rounded up to a multiple of ``LANE_BLOCK``. On a CPU every loop over the pool's
+    lanes then runs whole vectors (16 float32 lanes at 512 bits) with no scalar remainder,
+    whose code may round differently (one ulp apart on an AMD EPYC with AVX-512 and 512-bit
+    vectors: docs/PERF.md, session 13), so a sample's radiance does not depend on its lane."""
+    return -(-int(n) // LANE_BLOCK) * LANE_BLOCK
+
+
 def default_pool_size() -> int:
     """Lanes in the path pool: 8192 on a CPU (the pool's state stays in cache: 4096-8192 was
     fastest on the 2-core test machine, 2x faster than 65536; docs/PERF.md), 1M on an
@@ -163,7 +174,8 @@ class RenderSession:
       depth: longest path in segments (default: the scene's DEPTH).
       filter: 'box' (the seed's), 'tent' or 'gaussian'.
       nee: next-event estimation with MIS (False: plain path tracing).
-      pool_size: lanes in the path pool (default per device).
+      pool_size: lanes in the path pool (default per device), at most the samples of a pass,
+        rounded up to a multiple of ``LANE_BLOCK`` (32) lanes (``cfg.pool`` holds the size used).
       variant: 'regen' (path regeneration, default) or 'mask' (refill only when all are done).
       spp_per_pass: samples per cell per pass (default from the image size; with ``devices``,
         per device, chosen so the last pass leaves few devices idle).
@@ -213,7 +225,7 @@ class RenderSession:
         else:
             k = spp_per_pass or default_spp_per_pass(layout.n_cells, spp)
         pool = int(pool_size or default_pool_size())
-        pool = max(1, min(pool, k * layout.n_cells))
+        pool = lane_block_round(max(1, min(pool, k * layout.n_cells)))
         depth = scene.depth if depth is None else int(depth)
         if depth < 0:
             raise ValueError(f"depth must be >= 0, got {depth}")

@@ -137,10 +137,15 @@ def test_nee_and_plain_pt_agree_and_nee_wins(reference_100):
 
 
 def test_determinism_pool_size_and_variant():
-    """Same seed: same bits, whatever the pool size or compaction variant."""
+    """Same seed: same bits, whatever the pool size or compaction variant. (Pool sizes are
+    rounded up to whole blocks of lanes: before that, 333 and 328 lanes gave pixels one ulp off
+    on an AMD EPYC with 512-bit vectors, from the samples the loops' scalar remainder traced.)"""
     sc = scene_of(box_scene(res=(16, 12), spp=6))
+    assert [RenderSession(sc, spp=6, pool_size=n).cfg.pool for n in (1, 32, 33, 333)] == [32, 32, 64, 352]
+    assert RenderSession(sc, spp=6, pool_size=4096, spp_per_pass=1).cfg.pool == 192  # a pass: 16x12 cells
     a = render(sc, spp=6, key=7, pool_size=4096)
     b = render(sc, spp=6, key=7, pool_size=333)
+    assert np.array_equal(a, render(sc, spp=6, key=7, pool_size=328))
     c = render(sc, spp=6, key=7, pool_size=4096, variant="mask")
     d = render(sc, spp=6, key=8, pool_size=4096)
     assert np.array_equal(a, b) and np.array_equal(a, c)
