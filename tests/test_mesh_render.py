@@ -1,6 +1,12 @@
 """Meshes in the renderer: a mesh cube equals the cube primitive, a fine mesh sphere is close
 to the sphere primitive, emissive meshes under NEE, bad meshes as scene errors, and scenes
-without meshes compile no mesh code."""
+without meshes compile no mesh code.
+
+The statistical tests render with a pool of ``PLAIN_POOL`` lanes, under ``bvh._COMPACT_FROM``:
+the plain traversal loop, one loop body to compile (9 s against 23 s for the compacted one on
+the test machine). The compacted traversal, the CPU renders' default, is checked against the
+plain one bit for bit in ``test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits`` (and ray by
+ray in test_bvh.py)."""
 
 from __future__ import annotations
 
@@ -9,14 +15,23 @@ import pytest
 from scipy import stats
 
 from conftest import block_means, box_scene
+from jaxpt import bvh
 from jaxpt.build import build_scene
 from jaxpt.errors import SceneError
 from jaxpt.obj import box_mesh, icosphere, write_obj
-from jaxpt.render import render
+from jaxpt.render import render as jaxpt_render
 from jaxpt.scene_file import parse_scene
 
 OBJ_MAT = "\nMATERIAL 2\nRGB 0.8 0.7 0.2\n"
 XFORM = "TRANS 0.5 2.5 -1\nROTAT 20 35 10\nSCALE 3 2 2.5\n"
+PLAIN_POOL = 4096
+assert PLAIN_POOL < bvh._COMPACT_FROM
+
+
+def render(scene, **kw):
+    """``jaxpt.render`` on the plain traversal (a pool of PLAIN_POOL lanes) unless told."""
+    kw.setdefault("pool_size", PLAIN_POOL)
+    return jaxpt_render(scene, **kw)
 
 
 def _scene(tmp_path, shape_line, mats=OBJ_MAT, res=(24, 24), material=2, xform=XFORM):
@@ -112,22 +127,24 @@ def test_bad_mesh_is_scene_error(tmp_path):
 def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path):
     """A pass with fewer samples than the pool has idle lanes (they skip the BVH, see
     ``jaxpt.bvh._start``), and paths that ended skip their shadow rays: the image is the
-    same, bit for bit, as with a pool smaller than the pass, and with the mask variant."""
+    same, bit for bit, as with a pool smaller than the pass, and with the mask variant. And
+    the compacted traversal (a pool of 8192 lanes, the CPU default) renders the image of the
+    plain one (smaller pools)."""
     write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
     sc = _scene(tmp_path, "mesh ball.obj", res=(12, 10),
                 xform="TRANS 0 2.5 0\nROTAT 0 0 0\nSCALE 1.5 1.5 1.5\n")
     a = render(sc, spp=2, key=3, pool_size=4096, spp_per_pass=8)  # 240 samples, 960 lanes
     b = render(sc, spp=2, key=3, pool_size=97, spp_per_pass=8)
     c = render(sc, spp=2, key=3, pool_size=4096, spp_per_pass=8, variant="mask")
-    assert np.array_equal(a, b) and np.array_equal(a, c)
+    assert bvh._COMPACT_FROM == 8192
+    compacted = render(sc, spp=2, key=3, pool_size=8192, spp_per_pass=80)  # 9600-sample passes
+    assert np.array_equal(a, b) and np.array_equal(a, c) and np.array_equal(a, compacted)
     assert np.all(np.isfinite(a)) and a.mean() > 0
 
 
 def test_four_wide_layout_renders_the_same_image(tmp_path, monkeypatch):
     """The 4-wide BVH layout (the default on a GPU) renders what the binary one does: the same
     nearest hits, so the same paths, up to float rounding in t."""
-    from jaxpt import bvh
-
     write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
     imgs = []
     for width in (2, 4):
