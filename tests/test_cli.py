@@ -191,8 +191,11 @@ def test_rejected_scene_writes_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.txt", "keep.png", "zero.txt"]
 
 
-def test_bad_arguments_exit_2(tmp_path):
+def test_bad_arguments_exit_2(tmp_path, monkeypatch, capsys):
+    """Usage errors exit 2 with a message and write nothing: checked in process through
+    ``cli.main`` (no interpreter start-up per case), and once in a real process."""
     (tmp_path / "box.txt").write_text(box_scene("box.png"))
+    monkeypatch.chdir(tmp_path)
     for args, what in ((["--resolution", "16x"], "--resolution"),
                        (["--resolution", "0x16"], "--resolution"),
                        (["--spp", "0"], "--spp"),
@@ -200,10 +203,10 @@ def test_bad_arguments_exit_2(tmp_path):
                        (["--frame", "7"], "frame 7 does not exist"),
                        (["--filter", "lanczos"], "--filter"),
                        (["--light-sampling", "cone"], "--light-sampling")):
-        r = run_cli("render", "box.txt", *args, cwd=tmp_path)
-        assert r.returncode == 2, (args, r.stderr)
-        assert what in r.stderr, (args, r.stderr)
-        assert "Traceback" not in r.stderr
+        assert cli.main(["render", "box.txt", *args]) == 2, args
+        err = capsys.readouterr().err
+        assert what in err, (args, err)
+        assert "Traceback" not in err
     r = run_cli("render", "missing.txt", cwd=tmp_path)
     assert r.returncode == 2 and "missing.txt" in r.stderr and "Traceback" not in r.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt"]
