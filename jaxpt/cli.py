@@ -153,7 +153,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="on a CPU: N worker processes, each pinned to its own cores with one device, "
                            "their images summed once at the end (1.2x the samples/s of one process's "
                            "devices at 800x800 on a 2-core CPU; each worker compiles the pass program "
-                           "itself; docs/DISTRIBUTED.md)")
+                           "itself, once for all frames of --all-frames; docs/DISTRIBUTED.md)")
     dist.add_argument("--reduction", choices=("psum", "ordered"), default="psum",
                       help="how the devices' images are summed each pass: psum (all-reduce, default) "
                            "or ordered (gathered and added in device order: bit-identical to one "
@@ -379,14 +379,20 @@ def _pick_devices(args):
 
 
 def _render(args) -> int:
+    if args.workers is not None and args.all_frames:  # one set of workers for every frame
+        from .workers import WorkerPool
+
+        with WorkerPool(args.workers) as pool:
+            return _render_frames(args, pool)
+    return _render_frames(args, None)
+
+
+def _render_frames(args, worker_pool) -> int:
     t_start = time.perf_counter()
     if args.workers is not None and (args.devices is not None or args.coordinator or args.num_processes
                                      or args.process_id is not None):
         raise UsageError("--workers runs its own processes: it does not combine with --devices or the "
                          "multi-host flags")
-    if args.workers is not None and args.all_frames:
-        raise UsageError("--workers renders one frame (its workers would compile again for every frame): "
-                         "use --frame K, or --devices with --all-frames")
     device_list = None if args.workers is not None else _init_devices(args)
     import jax
 
@@ -430,7 +436,8 @@ def _render(args) -> int:
         if args.workers is not None:
             from .workers import WorkerSession
 
-            session = WorkerSession(scene, spp=cam.iterations, workers=args.workers, **options)
+            session = WorkerSession(scene, spp=cam.iterations, workers=args.workers, pool=worker_pool,
+                                    **options)
         else:
             session = RenderSession(scene, spp=cam.iterations, devices=device_list, reduction=args.reduction,
                                     **options)

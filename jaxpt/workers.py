@@ -16,6 +16,10 @@ worker order. So no collective runs per pass, and the estimator is the single-de
 the same ``spp_per_pass``: the same samples and the same random numbers. Against that render,
 the image differs only by the order of the additions.
 
+:class:`WorkerPool` keeps the workers alive from one frame to the next (``jaxpt render
+--workers N --all-frames``): each worker compiles the pass program once, and the frames after
+the first find it in their process's cache (the same static configuration compiles nothing).
+
 Scripts that call this must guard their top level with ``if __name__ == "__main__":``, as
 ``multiprocessing``'s spawn start method requires.
 """
@@ -87,6 +91,77 @@ def _cpu_sets(n: int) -> list[list[int]]:
     return [[cpus[i % len(cpus)]] for i in range(n)]
 
 
+class WorkerPool:
+    """CPU worker processes (one per core by default, each pinned to its own cores) that render
+    one :class:`WorkerSession` after another: ``WorkerSession(scene, ..., pool=pool)`` for each
+    frame. The processes start with the first session's ``compile()`` and keep their JAX, and so
+    their compiled programs, until ``close()`` (or the end of a ``with`` block). A session that
+    fails or is interrupted before its workers are done ends the pool's processes, and a later
+    session on it raises. Float32 and float64 scenes cannot share a pool (the workers start
+    JAX in one mode)."""
+
+    def __init__(self, workers: int | None = None):
+        n = default_workers() if workers is None else int(workers)
+        if n < 1:
+            raise ValueError(f"workers must be >= 1, got {n}")
+        self.n_workers, self.cpus = n, _cpu_sets(n)
+        self.procs: list = []
+        self.x64: bool | None = None
+        self.ended = False  # the processes were ended (close, or a failed session)
+        self.busy = False  # a session has jobs out on the workers
+
+    def start(self, x64: bool) -> None:
+        """Start the processes (once)."""
+        if self.ended:
+            raise RuntimeError("this worker pool was closed (or a render on it failed)")
+        if self.procs:
+            if bool(x64) != self.x64:
+                raise ValueError("a worker pool renders float32 or float64 scenes, not both: "
+                                 f"its workers run with x64 {'on' if self.x64 else 'off'}")
+            return
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self.messages, self.stop, self.snap = ctx.Queue(), ctx.Event(), ctx.Value("i", 0)
+        self._jobs = [ctx.Queue() for _ in range(self.n_workers)]
+        self.x64 = bool(x64)
+        self.procs = [ctx.Process(target=_worker, name=f"jaxpt-worker-{w}", daemon=True,
+                                  args=(w, self.cpus[w], self.x64, self._jobs[w], self.messages, self.stop,
+                                        self.snap))
+                      for w in range(self.n_workers)]
+        _start_blocking_sigint(self.procs)
+
+    def submit(self, jobs) -> None:
+        """Hand job ``jobs[w]`` to worker ``w`` (the previous session's workers are all done)."""
+        if self.busy:
+            raise RuntimeError("a render is still running on this worker pool")
+        self.stop.clear()
+        self.busy = True
+        for q, job in zip(self._jobs, jobs, strict=True):
+            q.put(job)
+
+    def close(self, at_once: bool = False) -> None:
+        """End the processes: each after its current job, or ``at_once``."""
+        if self.ended:
+            return
+        if not at_once and not self.busy:
+            for q in getattr(self, "_jobs", []):
+                q.put(None)
+            for p in self.procs:
+                p.join(timeout=5)
+        for p in self.procs:
+            if p.is_alive():
+                p.terminate()
+            p.join(timeout=5)
+        self.ended = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 class WorkerSession:
     """A render on CPU worker processes, with :class:`jaxpt.RenderSession`'s progressive
     interface: ``compile()`` starts the workers and waits for their programs, ``passes()``
@@ -100,7 +175,9 @@ class WorkerSession:
       scene: a built :class:`jaxpt.Scene` (sent to the workers as numpy arrays).
       spp, key, spp_per_pass: as for :class:`jaxpt.RenderSession`; ``spp_per_pass`` defaults to
         the multi-device choice (:func:`jaxpt.distributed.balanced_spp_per_pass`).
-      workers: processes (default: one per core this process may run on).
+      workers: processes (default: one per core this process may run on, or the pool's).
+      pool: a :class:`WorkerPool` to render on (its processes stay alive for the next session);
+        default: a pool of the session's own, ended when its workers are done.
       session_kw: the other :class:`RenderSession` options (depth, filter, nee, pool_size,
         variant, rng, light_sampling, fences); ``devices`` is not allowed.
 
@@ -111,7 +188,7 @@ class WorkerSession:
     """
 
     def __init__(self, scene, *, spp: int, workers: int | None = None, key=0,
-                 spp_per_pass: int | None = None, **session_kw):
+                 spp_per_pass: int | None = None, pool: WorkerPool | None = None, **session_kw):
         import jax
 
         from . import distributed
@@ -119,9 +196,11 @@ class WorkerSession:
 
         if "devices" in session_kw:
             raise ValueError("CPU workers render on one CPU device each; devices= is not allowed")
-        n = default_workers() if workers is None else int(workers)
-        if n < 1:
-            raise ValueError(f"workers must be >= 1, got {n}")
+        if pool is not None and workers is not None and int(workers) != pool.n_workers:
+            raise ValueError(f"workers={workers} but the pool has {pool.n_workers}")
+        self._own_pool = pool is None
+        self._pool = WorkerPool(workers) if pool is None else pool
+        n = self._pool.n_workers
         # Every option is validated here, before anything starts (this compiles nothing).
         probe = RenderSession(scene, spp=spp, key=key, spp_per_pass=spp_per_pass or 1, **session_kw)
         k = spp_per_pass or distributed.balanced_spp_per_pass(probe.cfg.layout.n_cells, spp, n)
@@ -131,13 +210,19 @@ class WorkerSession:
         self._plan = [[entries[w] for entries in distributed.plan(spp, k, n)] for w in range(n)]
         # numpy leaves and an int seed: nothing the workers unpickle may start their JAX early
         self._args = (jax.tree_util.tree_map(np.asarray, scene), spp, probe.seed, k, session_kw)
-        self.cpus = _cpu_sets(n)
+        if self._pool.ended:
+            raise RuntimeError("this worker pool was closed (or a render on it failed)")
+        x64 = np.dtype(self._args[0].camera.eye.dtype) == np.float64
+        if self._pool.procs and x64 != self._pool.x64:
+            raise ValueError("a worker pool renders float32 or float64 scenes, not both: its workers "
+                             f"run with x64 {'on' if self._pool.x64 else 'off'}")
+        self.cpus = self._pool.cpus
         self.spp_done = self.nonfinite_samples = self.segments = 0
         self.device_spp = [0] * n
         self.compile_seconds = None
         self.render_seconds = 0.0
         self.stopped = False
-        self._procs = []
+        self._started = False  # compile() has handed the jobs out
         self._totals: dict[int, np.ndarray] = {}
         self._first = self._last = None
         self._ends = [0.0] * n  # each worker's last pass end (the workers' perf_counter clock)
@@ -152,17 +237,13 @@ class WorkerSession:
         """Start the workers (once) and wait until each has compiled; the slowest's seconds."""
         if self.compile_seconds is not None:
             return self.compile_seconds
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        self._messages, self._stop, self._snap = ctx.Queue(), ctx.Event(), ctx.Value("i", 0)
         scene_np, spp, key, k, session_kw = self._args
-        self._procs = [ctx.Process(target=_worker, name=f"jaxpt-worker-{w}", daemon=True,
-                                   args=(w, self.cpus[w], scene_np, spp, key, k, self._plan[w], session_kw,
-                                         self._messages, self._stop, self._snap))
-                       for w in range(self.n_workers)]
+        x64 = np.dtype(scene_np.camera.eye.dtype) == np.float64
         try:
-            _start_blocking_sigint(self._procs)
+            self._pool.start(x64)
+            self._messages, self._stop, self._snap = self._pool.messages, self._pool.stop, self._pool.snap
+            self._pool.submit([(scene_np, spp, key, k, plan, session_kw) for plan in self._plan])
+            self._started = True
             ready: dict[int, float] = {}
             while len(ready) < self.n_workers:
                 msg = self._next()
@@ -171,7 +252,7 @@ class WorkerSession:
                 else:  # a worker with no sub-pass may be done before another has compiled
                     self._handle(msg)
         except BaseException:
-            self.close()
+            self._abort()
             raise
         self.compile_seconds = max(ready.values())
         return self.compile_seconds
@@ -195,7 +276,7 @@ class WorkerSession:
     def stop(self) -> None:
         """Stop every worker after its current pass and collect their sums; a KeyboardInterrupt
         meanwhile ends them at once."""
-        if self.done or not self._procs or self._ended:
+        if self.done or not self._started or self._ended:
             return
         self.stopped = True
         self._stop.set()
@@ -208,20 +289,30 @@ class WorkerSession:
         self.close()
 
     def close(self) -> None:
-        """End the workers (at once, if still running)."""
-        for p in self._procs:
-            if self.done:  # they exit once their sums are read
-                p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
-            p.join(timeout=5)
-        self._ended = bool(self._procs)
+        """End the workers at once if they are still running (a shared pool's too); when they
+        are done, end them only if the pool is the session's own."""
+        if not self._started:
+            return
+        if not self.done:
+            self._abort()
+        elif self._own_pool:
+            self._pool.close()
+        self._ended = True
+
+    def _abort(self) -> None:
+        """End the pool's processes at once (a failure, or an interrupt before they are done)."""
+        self._pool.close(at_once=True)
+        self._ended = True
+
+    @property
+    def _procs(self) -> list:
+        return self._pool.procs
 
     def image(self) -> np.ndarray:
         """The estimate of the samples done, (H, W, 3) float32: the workers' sums added in worker
         order (stops the workers first if they are still running)."""
         if not self.done:
-            if self._procs:
+            if self._started:
                 self.stop()
             else:
                 raise RuntimeError("no pass has run: call compile() and passes() first")
@@ -279,7 +370,8 @@ class WorkerSession:
         return msg
 
     def _check_alive(self) -> None:
-        dead = [w for w, p in enumerate(self._procs) if w not in self._totals and not p.is_alive()]
+        procs = self._pool.procs
+        dead = [w for w, p in enumerate(procs) if w not in self._totals and not p.is_alive()]
         if not dead:
             return
         while True:  # a worker exits right after sending its sum: read what it sent first
@@ -290,7 +382,7 @@ class WorkerSession:
         dead = [w for w in dead if w not in self._totals]
         if dead:
             self.close()
-            raise RuntimeError(f"render worker {dead[0]} exited with status {self._procs[dead[0]].exitcode} "
+            raise RuntimeError(f"render worker {dead[0]} exited with status {procs[dead[0]].exitcode} "
                                f"before returning its image")
 
     def _handle(self, msg):
@@ -309,6 +401,11 @@ class WorkerSession:
             return nf, t1 - t0
         if kind == "done":
             self._totals[w] = msg[2]
+            if self.done:
+                self._pool.busy = False
+                if self._own_pool:  # nothing more for these workers: let them exit
+                    self._pool.close()
+                    self._ended = True
         return None
 
 
@@ -365,9 +462,10 @@ def _start_blocking_sigint(procs) -> None:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop, snap):
-    """One worker: pin, start a one-device CPU JAX, run its sub-passes, send back its sum (and,
-    after a pass, its sum so far when the parent has asked for a snapshot: ``snap`` grew)."""
+def _worker(w, cpus, x64, jobs, messages, stop, snap):
+    """One worker: pin, start a one-device CPU JAX, then for each job from ``jobs`` (until
+    None) run its sub-passes and send back its sum (and, after a pass, its sum so far when the
+    parent has asked for a snapshot: ``snap`` grew)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop (SIGINT is
@@ -386,27 +484,29 @@ def _worker(w, cpus, scene_np, spp, key, k, passes, session_kw, messages, stop, 
             jax.config.update("jax_num_cpu_devices", 1)
         except AttributeError:  # an older JAX: one CPU device is its default anyway
             pass
-        if np.dtype(scene_np.camera.eye.dtype) == np.float64:
+        if x64:
             jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp
 
         from .render import RenderSession
 
-        scene = jax.tree_util.tree_map(jnp.asarray, scene_np)
-        s = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
-        messages.put(("compiled", w, s.compile()))
         seen = 0
-        for q, kv in passes:
-            if kv == 0 or stop.is_set():
-                continue
-            segments = s.segments
-            info = s.run_sub_pass(q, kv)
-            t1 = time.perf_counter()
-            messages.put(("pass", w, kv, info.nonfinite, s.segments - segments, t1 - info.seconds, t1))
-            gen = snap.value
-            if gen > seen:
-                seen = gen
-                messages.put(("sum", w, gen, s.running_sum(), s.spp_done, t1))
-        messages.put(("done", w, s.running_sum()))
+        while (job := jobs.get()) is not None:
+            scene_np, spp, key, k, passes, session_kw = job
+            scene = jax.tree_util.tree_map(jnp.asarray, scene_np)
+            s = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
+            messages.put(("compiled", w, s.compile()))  # a frame like the last: found in the cache
+            for q, kv in passes:
+                if kv == 0 or stop.is_set():
+                    continue
+                segments = s.segments
+                info = s.run_sub_pass(q, kv)
+                t1 = time.perf_counter()
+                messages.put(("pass", w, kv, info.nonfinite, s.segments - segments, t1 - info.seconds, t1))
+                gen = snap.value
+                if gen > seen:
+                    seen = gen
+                    messages.put(("sum", w, gen, s.running_sum(), s.spp_done, t1))
+            messages.put(("done", w, s.running_sum()))
     except BaseException:  # noqa: BLE001 -- reported to the parent, which raises it
         messages.put(("error", w, traceback.format_exc()))

@@ -17,7 +17,7 @@ from jaxpt.build import build_scene
 from jaxpt.image import read_image
 from jaxpt.render import RenderSession
 from jaxpt.scene_file import parse_scene
-from jaxpt.workers import _cpu_sets, render_workers
+from jaxpt.workers import WorkerPool, WorkerSession, _cpu_sets, render_workers
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -160,12 +160,79 @@ def test_cli_workers_render_and_report(tmp_path):
     np.testing.assert_allclose(read_image(tmp_path / "w.exr"), s.image(), rtol=2e-6, atol=1e-7)
 
 
-def test_cli_workers_refuses_devices_and_all_frames(tmp_path, monkeypatch, capsys):
+def test_cli_workers_refuses_devices(tmp_path, monkeypatch, capsys):
     from jaxpt.cli import main
 
     (tmp_path / "box.txt").write_text(box_scene(res=(4, 4), spp=1))
     monkeypatch.chdir(tmp_path)
-    for extra, words in ((["--devices", "2"], "--workers runs its own processes"),
-                         (["--all-frames"], "renders one frame")):
-        assert main(["box.txt", "--workers", "2", "--out", "bad.exr", *extra]) == 2
-        assert words in capsys.readouterr().err and not (tmp_path / "bad.exr").exists()
+    assert main(["box.txt", "--workers", "2", "--out", "bad.exr", "--devices", "2"]) == 2
+    assert "--workers runs its own processes" in capsys.readouterr().err
+    assert not (tmp_path / "bad.exr").exists()
+
+
+def _frames():
+    """The two frames of a scene with a moving sphere: same structure, other arrays."""
+    from test_cli import box_scene as cli_box_scene
+
+    desc = parse_scene(cli_box_scene("anim.exr", res="12 8", spp=4, moving_sphere=True))
+    assert desc.num_frames == 2
+    return [build_scene(desc, frame=f) for f in range(2)]
+
+
+def test_a_pool_renders_frame_after_frame_on_the_same_workers():
+    """Two frames on one WorkerPool: the same processes, the second frame's program found in
+    their cache (compiles in well under a second, against the first's several), each frame's
+    image that of the single-device render with the same spp per pass (2e-6 relative), and a
+    frame stopped early leaves the next one whole."""
+    frames = _frames()
+    with WorkerPool(2) as pool:
+        stopped = WorkerSession(frames[0], spp=400, key=5, spp_per_pass=2, pool=pool)
+        stopped.compile()
+        pids = [p.pid for p in pool.procs]
+        for _ in stopped.passes():
+            break  # stop after the workers' current passes
+        assert stopped.stopped and 0 < stopped.spp_done < 400
+        assert all(p.is_alive() for p in pool.procs)
+        for f, scene in enumerate(frames):
+            s = WorkerSession(scene, spp=4, key=5, spp_per_pass=1, pool=pool)
+            s.compile()
+            assert [p.pid for p in pool.procs] == pids
+            for _ in s.passes():
+                pass
+            assert s.spp_done == 4 and s.device_spp == [2, 2] and not s.stopped
+            ref = RenderSession(scene, spp=4, key=5, spp_per_pass=1)
+            for _ in ref.passes():
+                pass
+            np.testing.assert_allclose(s.image(), ref.image(), rtol=2e-6, atol=1e-7)
+            assert s.segments == ref.segments
+            if f == 1:
+                assert s.compile_seconds < 0.5 < stopped.compile_seconds, (s.compile_seconds,
+                                                                           stopped.compile_seconds)
+        s.close()  # a shared pool's workers stay when a session that is done closes
+        assert all(p.is_alive() for p in pool.procs)
+    assert not any(p.is_alive() for p in pool.procs)
+    with pytest.raises(RuntimeError, match="closed"):
+        WorkerSession(frames[0], spp=4, pool=pool)
+    with pytest.raises(ValueError, match="the pool has 2"):
+        WorkerSession(frames[0], spp=4, workers=3, pool=WorkerPool(2))
+
+
+def test_cli_workers_render_every_frame_on_one_pool(tmp_path):
+    """``jaxpt render --workers 2 --all-frames``: both frames on the same two workers (the
+    second compiles nothing), each the single-device render's image."""
+    from test_cli import box_scene as cli_box_scene
+
+    (tmp_path / "anim.txt").write_text(cli_box_scene("anim.exr", res="12 8", spp=4, moving_sphere=True))
+    p = _cli("anim.txt", "--workers", "2", "--all-frames", "--spp-per-pass", "1", "--seed", "5", "--json",
+             cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout[p.stdout.index("{\n"):])
+    assert rep["workers"] == 2 and rep["frame"] == [0, 1] and rep["output"] == ["anim.0.exr", "anim.1.exr"]
+    first, second = (r["compile_seconds"] for r in rep["per_frame"])
+    assert second < 0.5 < first, (first, second)
+    assert [r["spp_per_device"] for r in rep["per_frame"]] == [[2, 2], [2, 2]]
+    for f, scene in enumerate(_frames()):
+        ref = RenderSession(scene, spp=4, key=5, spp_per_pass=1)
+        for _ in ref.passes():
+            pass
+        np.testing.assert_allclose(read_image(tmp_path / f"anim.{f}.exr"), ref.image(), rtol=2e-6, atol=1e-7)
