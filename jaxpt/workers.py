@@ -110,14 +110,18 @@ class WorkerPool:
         self.ended = False  # the processes were ended (close, or a failed session)
         self.busy = False  # a session has jobs out on the workers
 
-    def start(self, x64: bool) -> None:
-        """Start the processes (once)."""
+    def check(self, x64: bool) -> None:
+        """Raise unless a session of this precision may run on the pool."""
         if self.ended:
             raise RuntimeError("this worker pool was closed (or a render on it failed)")
+        if self.procs and bool(x64) != self.x64:
+            raise ValueError("a worker pool renders float32 or float64 scenes, not both: "
+                             f"its workers run with x64 {'on' if self.x64 else 'off'}")
+
+    def start(self, x64: bool) -> None:
+        """Start the processes (once)."""
+        self.check(x64)
         if self.procs:
-            if bool(x64) != self.x64:
-                raise ValueError("a worker pool renders float32 or float64 scenes, not both: "
-                                 f"its workers run with x64 {'on' if self.x64 else 'off'}")
             return
         import multiprocessing as mp
 
@@ -210,12 +214,8 @@ class WorkerSession:
         self._plan = [[entries[w] for entries in distributed.plan(spp, k, n)] for w in range(n)]
         # numpy leaves and an int seed: nothing the workers unpickle may start their JAX early
         self._args = (jax.tree_util.tree_map(np.asarray, scene), spp, probe.seed, k, session_kw)
-        if self._pool.ended:
-            raise RuntimeError("this worker pool was closed (or a render on it failed)")
-        x64 = np.dtype(self._args[0].camera.eye.dtype) == np.float64
-        if self._pool.procs and x64 != self._pool.x64:
-            raise ValueError("a worker pool renders float32 or float64 scenes, not both: its workers "
-                             f"run with x64 {'on' if self._pool.x64 else 'off'}")
+        self._x64 = np.dtype(self._args[0].camera.eye.dtype) == np.float64
+        self._pool.check(self._x64)
         self.cpus = self._pool.cpus
         self.spp_done = self.nonfinite_samples = self.segments = 0
         self.device_spp = [0] * n
@@ -238,9 +238,8 @@ class WorkerSession:
         if self.compile_seconds is not None:
             return self.compile_seconds
         scene_np, spp, key, k, session_kw = self._args
-        x64 = np.dtype(scene_np.camera.eye.dtype) == np.float64
         try:
-            self._pool.start(x64)
+            self._pool.start(self._x64)
             self._messages, self._stop, self._snap = self._pool.messages, self._pool.stop, self._pool.snap
             self._pool.submit([(scene_np, spp, key, k, plan, session_kw) for plan in self._plan])
             self._started = True
