@@ -58,6 +58,7 @@ import numpy as np
 from jax import lax
 
 from .scene import pytree_dataclass, static_field
+from .vecmath import round_up
 
 STACK_SIZE = 64
 MAX_LEAF = 1  # triangles per leaf of the device layout (stored in the leaf node)
@@ -482,7 +483,7 @@ def _nearest_batched(nodes, tris, o, d, tmax, tmin, any_hit=False):
         # Stage sizes in whole blocks of _MIN_POOL lanes (as the pool: render.LANE_BLOCK), so that
         # no ray is stepped by a loop's scalar remainder, whose rounding may differ on a CPU.
         last = size <= _MIN_POOL or stages > _MAX_STAGES
-        nxt = 0 if last else -(-(size // _SHRINK) // _MIN_POOL) * _MIN_POOL
+        nxt = 0 if last else round_up(size // _SHRINK, _MIN_POOL)
         k = _TAIL_UNROLL if size <= _UNROLL_LANES else 1
         carry = lax.while_loop(lambda c, n=nxt: jnp.sum(c[2].node >= 0) > n,
                                partial(masked_step, k=k), carry)

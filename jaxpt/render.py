@@ -23,6 +23,7 @@ from . import sampling
 from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
 from .camera import exact_film_positions
+from .vecmath import round_up
 from .wavefront import (DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig, _keys, camera_uniforms,
                         run_pass)
 
@@ -51,15 +52,11 @@ def compiler_options(platform: str) -> dict | None:
     return {"xla_cpu_prefer_vector_width": 512} if _cpu_has_avx512() else None
 
 
-LANE_BLOCK = 32  # pool sizes are rounded up to a multiple of this many lanes
-
-
-def lane_block_round(n: int) -> int:
-    """``n`` rounded up to a multiple of ``LANE_BLOCK``. On a CPU every loop over the pool's
-    lanes then runs whole vectors (16 float32 lanes at 512 bits) with no scalar remainder,
-    whose code may round differently (one ulp apart on an AMD EPYC with AVX-512 and 512-bit
-    vectors: docs/PERF.md, session 13), so a sample's radiance does not depend on its lane."""
-    return -(-int(n) // LANE_BLOCK) * LANE_BLOCK
+# Pool sizes are rounded up to a multiple of this many lanes. On a CPU every loop over the pool's
+# lanes then runs whole vectors (16 float32 lanes at 512 bits) with no scalar remainder, whose
+# code may round differently (one ulp apart on an AMD EPYC with AVX-512 and 512-bit vectors:
+# docs/PERF.md, session 13), so a sample's radiance does not depend on its lane.
+LANE_BLOCK = 32
 
 
 def default_pool_size() -> int:
@@ -225,7 +222,7 @@ class RenderSession:
         else:
             k = spp_per_pass or default_spp_per_pass(layout.n_cells, spp)
         pool = int(pool_size or default_pool_size())
-        pool = lane_block_round(max(1, min(pool, k * layout.n_cells)))
+        pool = round_up(max(1, min(pool, k * layout.n_cells)), LANE_BLOCK)
         depth = scene.depth if depth is None else int(depth)
         if depth < 0:
             raise ValueError(f"depth must be >= 0, got {depth}")

@@ -8,6 +8,11 @@ import jax
 import jax.numpy as jnp
 
 
+def round_up(n: int, multiple: int) -> int:
+    """The smallest multiple of ``multiple`` that is at least ``n`` (host integers: static sizes)."""
+    return -(-int(n) // multiple) * multiple
+
+
 def dot(a, b):
     """Dot product over the last axis (of size 3), unrolled into multiply-adds: a reduction
     ends an XLA CPU loop fusion, so a ``jnp.sum`` here split every kernel into many small

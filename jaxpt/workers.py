@@ -240,7 +240,6 @@ class WorkerSession:
         scene_np, spp, key, k, session_kw = self._args
         try:
             self._pool.start(self._x64)
-            self._messages, self._stop, self._snap = self._pool.messages, self._pool.stop, self._pool.snap
             self._pool.submit([(scene_np, spp, key, k, plan, session_kw) for plan in self._plan])
             self._started = True
             ready: dict[int, float] = {}
@@ -278,7 +277,7 @@ class WorkerSession:
         if self.done or not self._started or self._ended:
             return
         self.stopped = True
-        self._stop.set()
+        self._pool.stop.set()
         try:
             while not self.done:
                 self._handle(self._next())
@@ -288,14 +287,13 @@ class WorkerSession:
         self.close()
 
     def close(self) -> None:
-        """End the workers at once if they are still running (a shared pool's too); when they
-        are done, end them only if the pool is the session's own."""
+        """End the workers at once if they are still running (a shared pool's too). Done, they
+        have been let go already if the pool is the session's own (see ``_handle``), and a
+        shared pool's stay for the next session."""
         if not self._started:
             return
         if not self.done:
             self._abort()
-        elif self._own_pool:
-            self._pool.close()
         self._ended = True
 
     def _abort(self) -> None:
@@ -326,9 +324,10 @@ class WorkerSession:
         self.compile()
         if self.done or self._ended:
             return Snapshot(self.image(), list(self.device_spp), self.render_seconds)
-        with self._snap.get_lock():
-            self._snap.value += 1
-            gen = self._snap.value
+        snap = self._pool.snap
+        with snap.get_lock():
+            snap.value += 1
+            gen = snap.value
         got: dict[int, tuple[np.ndarray, int, float]] = {}  # worker: (sum, spp, end of its pass)
         try:
             while any(w not in self._totals and w not in got for w in range(self.n_workers)):
@@ -356,7 +355,7 @@ class WorkerSession:
                 self._check_at = now + 1.0
                 self._check_alive()
             try:
-                msg = self._messages.get(timeout=_POLL_S)
+                msg = self._pool.messages.get(timeout=_POLL_S)
             except queue_mod.Empty:
                 self._check_alive()
                 continue
@@ -375,7 +374,7 @@ class WorkerSession:
             return
         while True:  # a worker exits right after sending its sum: read what it sent first
             try:
-                self._handle(self._checked(self._messages.get(timeout=_POLL_S)))
+                self._handle(self._checked(self._pool.messages.get(timeout=_POLL_S)))
             except queue_mod.Empty:
                 break
         dead = [w for w in dead if w not in self._totals]

@@ -15,7 +15,7 @@ import pytest
 from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.image import read_image
-from jaxpt.render import RenderSession
+from jaxpt.render import RenderSession, render
 from jaxpt.scene_file import parse_scene
 from jaxpt.workers import WorkerPool, WorkerSession, _cpu_sets, render_workers
 
@@ -170,11 +170,15 @@ def test_cli_workers_refuses_devices(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "bad.exr").exists()
 
 
-def _frames():
-    """The two frames of a scene with a moving sphere: same structure, other arrays."""
+def _anim_text():
+    """A scene with a moving sphere: two frames of the same structure, other arrays."""
     from test_cli import box_scene as cli_box_scene
 
-    desc = parse_scene(cli_box_scene("anim.exr", res="12 8", spp=4, moving_sphere=True))
+    return cli_box_scene("anim.exr", res="12 8", spp=4, moving_sphere=True)
+
+
+def _frames():
+    desc = parse_scene(_anim_text())
     assert desc.num_frames == 2
     return [build_scene(desc, frame=f) for f in range(2)]
 
@@ -220,9 +224,7 @@ def test_a_pool_renders_frame_after_frame_on_the_same_workers():
 def test_cli_workers_render_every_frame_on_one_pool(tmp_path):
     """``jaxpt render --workers 2 --all-frames``: both frames on the same two workers (the
     second compiles nothing), each the single-device render's image."""
-    from test_cli import box_scene as cli_box_scene
-
-    (tmp_path / "anim.txt").write_text(cli_box_scene("anim.exr", res="12 8", spp=4, moving_sphere=True))
+    (tmp_path / "anim.txt").write_text(_anim_text())
     p = _cli("anim.txt", "--workers", "2", "--all-frames", "--spp-per-pass", "1", "--seed", "5", "--json",
              cwd=tmp_path)
     assert p.returncode == 0, p.stderr
@@ -232,7 +234,5 @@ def test_cli_workers_render_every_frame_on_one_pool(tmp_path):
     assert second < 0.5 < first, (first, second)
     assert [r["spp_per_device"] for r in rep["per_frame"]] == [[2, 2], [2, 2]]
     for f, scene in enumerate(_frames()):
-        ref = RenderSession(scene, spp=4, key=5, spp_per_pass=1)
-        for _ in ref.passes():
-            pass
-        np.testing.assert_allclose(read_image(tmp_path / f"anim.{f}.exr"), ref.image(), rtol=2e-6, atol=1e-7)
+        ref = render(scene, spp=4, key=5, spp_per_pass=1)
+        np.testing.assert_allclose(read_image(tmp_path / f"anim.{f}.exr"), ref, rtol=2e-6, atol=1e-7)
