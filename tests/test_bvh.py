@@ -399,17 +399,17 @@ def test_compacted_batch_equals_per_ray_loop(monkeypatch):
     assert np.all(np.asarray(over_bvh(*two)) == prims[1][0])
 
 
-@pytest.mark.parametrize("knobs", [{"_TAIL_UNROLL": 3}, {"_SORT_NODES": 0}])
-def test_traversal_knobs_keep_the_hits(monkeypatch, knobs, width):
-    """Several steps per loop iteration in the small stages, and rays traced in Morton order,
-    find the same triangles as the per-ray loop, and the same t (to float32 rounding: the
-    unrolled program may fuse the division differently)."""
+def test_traversal_knobs_keep_the_hits(monkeypatch, width):
+    """Two steps per loop iteration in the small stages, on rays traced in Morton order (the
+    two experiment knobs, both off by default, in one program: each alone cost a program per
+    layout), find the same triangles as the per-ray loop, and the same t (to float32 rounding:
+    the unrolled program may fuse the division differently)."""
     from jaxpt import bvh as B
 
     monkeypatch.setattr(B, "_COMPACT_FROM", 2)
     monkeypatch.setattr(B, "_MAX_STAGES", 2)  # two shrinks: compaction tested, less to compile
-    for k, v in knobs.items():
-        monkeypatch.setattr(B, k, v)
+    monkeypatch.setattr(B, "_TAIL_UNROLL", 2)
+    monkeypatch.setattr(B, "_SORT_NODES", 0)
     tv, o, d = _sphere_rays(2000, seed=3)
     nodes, tris = device_bvh(build_bvh(tv), tv)
     plain = jax.jit(jax.vmap(B._nearest_one, in_axes=(None, None, 0, 0, None, None)))

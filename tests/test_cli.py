@@ -117,7 +117,10 @@ def test_cpu_render_uses_one_device_per_core(tmp_path, monkeypatch):
     only the order of the sums differs), and writing the image so far after each pass
     (``--write-every``) leaves it as it is."""
     (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=4))
-    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    # No host device count forced; the suite's codegen flag (conftest.py) stays.
+    suite_flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                           if "xla_force_host_platform_device_count" not in f)
+    monkeypatch.setenv("XLA_FLAGS", suite_flags)
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     reps, imgs = {}, {}
     for n in ("3", "1"):
@@ -136,7 +139,7 @@ def test_cpu_render_uses_one_device_per_core(tmp_path, monkeypatch):
     assert r.returncode == 2 and "JAXPT_CPU_DEVICES='two'" in r.stderr
     assert not (tmp_path / "x.exr").exists()
     monkeypatch.delenv("JAXPT_CPU_DEVICES")
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    monkeypatch.setenv("XLA_FLAGS", f"{suite_flags} --xla_force_host_platform_device_count=2".strip())
     r = run_cli("render", "box.txt", "--json", "--quiet", "--out", "f.exr", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["devices"] == 1

@@ -124,21 +124,26 @@ def test_bad_mesh_is_scene_error(tmp_path):
     assert msg.startswith(f"s.txt:{line}:") and "empty.obj" in msg
 
 
-def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path):
+def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path, monkeypatch):
     """A pass with fewer samples than the pool has idle lanes (they skip the BVH, see
     ``jaxpt.bvh._start``), and paths that ended skip their shadow rays: the image is the
-    same, bit for bit, as with a pool smaller than the pass, and with the mask variant. And
-    the compacted traversal (a pool of 8192 lanes, the CPU default) renders the image of the
-    plain one (smaller pools)."""
+    same, bit for bit, as with a pool smaller than the pass, and with the mask variant. The
+    small pool runs the compacted traversal (the CPU default from 8192 lanes, here from 64
+    with two shrinks, which compiles in less time; test_bvh.py checks every stage ray by
+    ray), so the compacted and the plain traversal render the same image too."""
     write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
     sc = _scene(tmp_path, "mesh ball.obj", res=(12, 10),
                 xform="TRANS 0 2.5 0\nROTAT 0 0 0\nSCALE 1.5 1.5 1.5\n")
     a = render(sc, spp=2, key=3, pool_size=4096, spp_per_pass=8)  # 240 samples, 960 lanes
-    b = render(sc, spp=2, key=3, pool_size=97, spp_per_pass=8)
     c = render(sc, spp=2, key=3, pool_size=4096, spp_per_pass=8, variant="mask")
-    assert bvh._COMPACT_FROM == 8192
-    compacted = render(sc, spp=2, key=3, pool_size=8192, spp_per_pass=80)  # 9600-sample passes
-    assert np.array_equal(a, b) and np.array_equal(a, c) and np.array_equal(a, compacted)
+    monkeypatch.setattr(bvh, "_COMPACT_FROM", 64)
+    monkeypatch.setattr(bvh, "_MAX_STAGES", 2)
+    batched, traced = bvh._nearest_batched, []
+    monkeypatch.setattr(bvh, "_nearest_batched",
+                        lambda *a, **k: traced.append(a[2].shape) or batched(*a, **k))
+    b = render(sc, spp=2, key=3, pool_size=97, spp_per_pass=8)  # 128 lanes: 128, 32
+    assert traced and all(shape == (128, 3) for shape in traced)  # primary and shadow rays
+    assert np.array_equal(a, b) and np.array_equal(a, c)
     assert np.all(np.isfinite(a)) and a.mean() > 0
 
 
