@@ -17,6 +17,7 @@ that traffic alone needs, reported against a measured device copy (read + write)
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import resource
@@ -87,16 +88,18 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
-               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None):
+               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None):
     """One timed render; returns a dict of measurements (compile excluded from rates).
     ``workers``: on CPU worker processes (:mod:`jaxpt.workers`) instead of ``devices``; their
-    rate is that of the whole render (the workers report no warm-up pass apart)."""
+    rate is that of the whole render (the workers report no warm-up pass apart).
+    ``worker_pool``: a :class:`jaxpt.workers.WorkerPool` of ``workers`` processes to render on
+    (default: processes of the run's own)."""
     kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
               light_sampling=light_sampling, fences=fences)
     if workers:
         from .workers import WorkerSession
 
-        s = WorkerSession(scene, spp=spp, workers=workers, **kw)
+        s = WorkerSession(scene, spp=spp, workers=workers, pool=worker_pool, **kw)
     else:
         s = RenderSession(scene, spp=spp, devices=devices, **kw)
     compile_s = s.compile()
@@ -129,19 +132,21 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
                   seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
-                  fences=None, workers=None):
+                  fences=None, workers=None, worker_pool=None):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target. ``workers``:
     on CPU worker processes: the error of each snapshot (:meth:`WorkerSession.snapshot`, taken
-    while the workers go on), timed at the end of the last pass that the snapshot holds."""
+    while the workers go on), timed at the end of the last pass that the snapshot holds
+    (``worker_pool``: as for :func:`throughput`)."""
     kw = dict(key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
               light_sampling=light_sampling, fences=fences)
     if workers:
         from .workers import WorkerSession
 
-        s = WorkerSession(scene, spp=1 << 16, workers=workers, **kw)
+        s = WorkerSession(scene, spp=1 << 16, workers=workers, pool=worker_pool, **kw)
         try:
             s.compile()
             r = _first_below(_snapshot_points(s), reference, target, max_seconds)
+            s.stop()  # after their current passes: a shared pool's workers stay for the next run
         finally:
             s.close()
         r["workers"] = workers
@@ -249,34 +254,44 @@ def main(argv=None) -> int:
         if mi_variant == "scalar_rgb":  # a fallback: its timings say nothing of Mitsuba's speed
             print(f"mitsuba: {notes[0]}; no Mitsuba timings", file=sys.stderr)
             use_mi = False
-    for si, path in enumerate(scenes):
-        desc = load_scene(path).with_camera(width=w, height=h)
-        scene = build_scene(desc)
-        pools = [int(x) for x in a.pool_sizes.split(",")] if a.pool_sizes else [None]
-        for variant in a.variants.split(","):
-            for nee in a.nee.split(","):
-                for pool in pools:
+    # With --workers, one pool of processes renders every run: they start once, and keep
+    # their JAX and compiled programs from run to run.
+    worker_pool = None
+    if a.workers:
+        from .workers import WorkerPool
+
+        worker_pool = WorkerPool(a.workers)
+    with worker_pool if worker_pool is not None else contextlib.nullcontext():
+        for si, path in enumerate(scenes):
+            desc = load_scene(path).with_camera(width=w, height=h)
+            scene = build_scene(desc)
+            pools = [int(x) for x in a.pool_sizes.split(",")] if a.pool_sizes else [None]
+            for variant in a.variants.split(","):
+                for nee in a.nee.split(","):
+                    for pool in pools:
+                        for rng, ls, fe in _choices(a):
+                            r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
+                                           pool_size=pool, devices=devices, rng=rng, light_sampling=ls,
+                                           fences=fe, workers=a.workers,
+                                           worker_pool=worker_pool)
+                            r["scene"] = path
+                            r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
+                            out["runs"].append(r)
+                            _log(r)
+            ref = None
+            if a.reference and si == 0:
+                ref, _ = load_reference(a.reference, w, h)
+                for nee in a.nee.split(","):
                     for rng, ls, fe in _choices(a):
-                        r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
-                                       pool_size=pool, devices=devices, rng=rng, light_sampling=ls,
-                                       fences=fe, workers=a.workers)
-                        r["scene"] = path
-                        r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
-                        out["runs"].append(r)
+                        r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
+                                          max_seconds=a.max_seconds, devices=devices, rng=rng,
+                                          light_sampling=ls, fences=fe, workers=a.workers,
+                                          worker_pool=worker_pool)
+                        r.update(scene=path, nee=nee == "on", rng=rng, light_sampling=ls)
+                        out.setdefault("time_to_error", []).append(r)
                         _log(r)
-        ref = None
-        if a.reference and si == 0:
-            ref, _ = load_reference(a.reference, w, h)
-            for nee in a.nee.split(","):
-                for rng, ls, fe in _choices(a):
-                    r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
-                                      max_seconds=a.max_seconds, devices=devices, rng=rng,
-                                      light_sampling=ls, fences=fe, workers=a.workers)
-                    r.update(scene=path, nee=nee == "on", rng=rng, light_sampling=ls)
-                    out.setdefault("time_to_error", []).append(r)
-                    _log(r)
-        if use_mi:
-            out["mitsuba"]["runs"].append(_mitsuba_runs(peer_mitsuba, desc, path, out, ref, spp, a))
+            if use_mi:
+                out["mitsuba"]["runs"].append(_mitsuba_runs(peer_mitsuba, desc, path, out, ref, spp, a))
     if use_mi:
         out["ratios"] = ratios(out)
         for r in out["ratios"]:

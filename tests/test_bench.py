@@ -102,14 +102,31 @@ def test_bench_json_report(capsys):
     assert "mitsuba" not in out
 
 
-def test_bench_on_workers(capsys):
+def test_bench_on_workers(capsys, monkeypatch):
     """``--workers 2``: the throughput run goes through two CPU worker processes, and the same
-    samples give the same image as on the devices (to the additions' order)."""
-    args = ["--resolution", "16x16", "--spp", "4", "--variants", "regen", "--nee", "on", "--mitsuba", "off",
+    samples give the same image as on the devices (to the additions' order). With
+    ``--reference`` the error is read from the workers' snapshots while they go on: the target
+    is reached, and the trace's samples and seconds grow from snapshot to snapshot (each
+    snapshot holds every pass of the one before). One pool serves both runs."""
+    ref = Path(__file__).resolve().parent / "data" / "sampleScene.ref.100x100.npy"
+    args = ["--resolution", "20x20", "--spp", "4", "--variants", "regen", "--nee", "on", "--mitsuba", "off",
             "--json"]
-    assert bench.main([*args, "--workers", "2"]) == 0
-    (w,) = json.loads(capsys.readouterr().out)["runs"]
+    from jaxpt import workers
+
+    started, start = [], workers.WorkerPool.start
+    monkeypatch.setattr(workers.WorkerPool, "start",
+                        lambda pool, x64: (started.append(len(pool.procs)), start(pool, x64))[1])
+    assert bench.main([*args, "--workers", "2", "--reference", str(ref), "--target", "0.002",
+                       "--max-seconds", "60"]) == 0
+    assert started == [0, 2]  # the processes started for the first run, and served the second
+    out = json.loads(capsys.readouterr().out)
+    (w,), (t,) = out["runs"], out["time_to_error"]
     assert w["workers"] == 2 and w["devices"] == 2 and w["spp"] == 4 and w["samples_per_second"] > 0
+    assert t["workers"] == 2 and t["seconds"] is not None and 0 < t["seconds"] <= 60
+    assert t["relmse"] <= 0.002 and t["spp"] > 0 and len(t["trace"]) >= 2
+    spp, secs, err = zip(*t["trace"], strict=True)
+    assert list(spp) == sorted(spp) and list(secs) == sorted(secs) and err[-1] == t["relmse"]
+    assert spp[-1] == t["spp"] and secs[-1] == pytest.approx(t["seconds"], abs=1e-3)
     assert bench.main([*args, "--devices", "one"]) == 0
     (d,) = json.loads(capsys.readouterr().out)["runs"]
     assert d["workers"] is None and w["spp_per_pass"] == 2 and d["spp_per_pass"] == 4
@@ -117,22 +134,6 @@ def test_bench_on_workers(capsys):
     assert w["spp_per_step"] == 4 and d["spp_per_step"] == 4
     assert w["segments_per_sample"] == pytest.approx(d["segments_per_sample"], rel=1e-12)
     np.testing.assert_allclose(w["image_mean"], d["image_mean"], rtol=1e-5)
-
-
-def test_time_to_error_on_workers(capsys):
-    """``--workers 2 --reference``: the error is read from the workers' snapshots while they go
-    on. The target is reached, and the trace's samples and seconds grow from snapshot to
-    snapshot (each snapshot holds every pass of the one before)."""
-    ref = Path(__file__).resolve().parent / "data" / "sampleScene.ref.100x100.npy"
-    assert bench.main(["--resolution", "20x20", "--spp", "2", "--variants", "regen", "--nee", "on",
-                       "--mitsuba", "off", "--workers", "2", "--reference", str(ref), "--target", "0.002",
-                       "--max-seconds", "60", "--json"]) == 0
-    (t,) = json.loads(capsys.readouterr().out)["time_to_error"]
-    assert t["workers"] == 2 and t["seconds"] is not None and 0 < t["seconds"] <= 60
-    assert t["relmse"] <= 0.002 and t["spp"] > 0 and len(t["trace"]) >= 2
-    spp, secs, err = zip(*t["trace"], strict=True)
-    assert list(spp) == sorted(spp) and list(secs) == sorted(secs) and err[-1] == t["relmse"]
-    assert spp[-1] == t["spp"] and secs[-1] == pytest.approx(t["seconds"], abs=1e-3)
 
 
 # ---------------------------------------------------------------------------------------------
