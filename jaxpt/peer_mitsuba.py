@@ -35,6 +35,7 @@ Whether it works is probed in a child process (a broken LLVM aborts the process)
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -265,26 +266,23 @@ def peer_throughput(mi_scene, *, width: int, height: int, spp: int, repeats: int
 def peer_time_to_error(mi_scene, reference, *, increment: int, target=1e-2, max_seconds=120.0) -> dict:
     """Seconds of Mitsuba rendering until relMSE <= target, rendering ``increment`` spp at a
     time (each with its own seed, averaged with spp weights, exact for the box filter); the
-    increment's kernel is compiled by a warm-up render that is not counted."""
-    from .metrics import relmse
+    increment's kernel is compiled by a warm-up render that is not counted. The points are
+    read as jaxpt's are (``jaxpt.bench``)."""
+    from .bench import _first_below
 
     render_mitsuba(mi_scene, [increment], seed0=50_000)
-    acc = np.zeros(reference.shape, np.float64)
-    spp = 0
-    secs = 0.0
-    e = float("inf")
-    i = 0
-    while secs < max_seconds:
-        (img,), (dt,) = render_mitsuba(mi_scene, [increment], seed0=i)
-        i += 1
-        acc += img * increment
-        spp += increment
-        secs += dt
-        e = relmse(acc / spp, reference)
-        if e <= target:
-            return {"target": target, "seconds": secs, "spp": spp, "relmse": e}
-    return {"target": target, "seconds": None, "spp": spp, "relmse": e,
-            "note": f"not reached in {max_seconds} s"}
+
+    def points():
+        acc = np.zeros(reference.shape, np.float64)
+        spp, secs = 0, 0.0
+        for i in itertools.count():
+            (img,), (dt,) = render_mitsuba(mi_scene, [increment], seed0=i)
+            acc += img * increment
+            spp += increment
+            secs += dt
+            yield spp, secs, acc / spp
+
+    return _first_below(points(), reference, target, max_seconds)
 
 
 def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resolution=None, depth=None,

@@ -218,3 +218,25 @@ SCALE 1 1 1
 def test_media_are_refused_by_the_translation():
     with pytest.raises(ValueError, match="SCATTER 1"):
         peer_mitsuba.scene_dict(load_scene(SCENES / "medium.txt"))
+
+
+def test_mitsuba_time_to_error_reads_its_points_as_jaxpt_does(monkeypatch):
+    """``peer_time_to_error`` (Mitsuba's side of the bench) without Mitsuba: a stand-in renderer
+    whose images are the reference plus noise of relMSE 0.089 per increment. A warm-up render
+    with its own seed, then increments with seeds 0, 1, ... averaged until relMSE <= target, or
+    the time limit."""
+    ref = np.ones((8, 8, 3))
+    seeds = []
+
+    def fake_render(mi_scene, spps, seed0):
+        seeds.append(seed0)
+        return [ref + np.random.default_rng(seed0).normal(0, 0.3, ref.shape)], [0.5]
+
+    monkeypatch.setattr(peer_mitsuba, "render_mitsuba", fake_render)
+    r = peer_mitsuba.peer_time_to_error(None, ref, increment=4, target=1e-2, max_seconds=100)
+    n = len(seeds) - 1
+    assert seeds == [50_000, *range(n)] and 5 <= n <= 20  # about 9 increments
+    assert r["relmse"] <= 1e-2 and r["spp"] == 4 * n and r["seconds"] == pytest.approx(0.5 * n)
+    seeds.clear()
+    r = peer_mitsuba.peer_time_to_error(None, ref, increment=4, target=1e-9, max_seconds=2)
+    assert r["seconds"] is None and r["spp"] == 16 and "not reached in 2" in r["note"]

@@ -17,6 +17,7 @@ import pytest
 from scipy import stats
 
 import jaxpt
+from conftest import block_means
 from jaxpt import distributed as dist
 from jaxpt import read_image
 
@@ -225,18 +226,13 @@ def test_uneven_split_default_k(child):
     np.testing.assert_allclose(u["image"], child["uneven_plain"]["image"], rtol=1e-5, atol=1e-6)
 
 
-def _block_means(img, blk):
-    h, w = img.shape[0] // blk * blk, img.shape[1] // blk * blk
-    return img[:h, :w].reshape(h // blk, blk, w // blk, blk).mean(axis=(1, 3))
-
-
 def _two_seed_stat(a, b, blk=2):
     """a, b: two renders each (independent seeds). Squared block differences of the two-seed
     means (channel 0; the test scene is grey) over the two-seed noise estimate: about F(n, n)
     when a and b share expectations (as in tests/test_render.py)."""
-    a, b = a[..., 0], b[..., 0]
-    d = _block_means((a[0] + a[1]) / 2 - (b[0] + b[1]) / 2, blk)
-    noise = (_block_means(a[0] - a[1], blk) ** 2 + _block_means(b[0] - b[1], blk) ** 2) / 4
+    a, b = a[..., :1], b[..., :1]
+    d = block_means((a[0] + a[1]) / 2 - (b[0] + b[1]) / 2, blk)
+    noise = (block_means(a[0] - a[1], blk) ** 2 + block_means(b[0] - b[1], blk) ** 2) / 4
     return float(np.sum(d**2) / np.sum(noise)), d.size
 
 

@@ -186,8 +186,9 @@ def _frames():
 def test_a_pool_renders_frame_after_frame_on_the_same_workers():
     """Two frames on one WorkerPool: the same processes, the second frame's program found in
     their cache (compiles in well under a second, against the first's several), each frame's
-    image that of the single-device render with the same spp per pass (2e-6 relative), and a
-    frame stopped early leaves the next one whole."""
+    image that of the single-device render with the same spp per pass (2e-6 relative), a
+    frame stopped early leaves the next one whole, and workers started in float32 refuse a
+    float64 scene."""
     frames = _frames()
     with WorkerPool(2) as pool:
         stopped = WorkerSession(frames[0], spp=400, key=5, spp_per_pass=2, pool=pool)
@@ -214,6 +215,14 @@ def test_a_pool_renders_frame_after_frame_on_the_same_workers():
                                                                            stopped.compile_seconds)
         s.close()  # a shared pool's workers stay when a session that is done closes
         assert all(p.is_alive() for p in pool.procs)
+        import jax  # workers started in float32 refuse a float64 scene (their JAX has one mode)
+
+        with jax.enable_x64(True):
+            f64 = build_scene(parse_scene(_anim_text()), dtype=np.float64)
+            assert f64.camera.eye.dtype == np.float64
+            with pytest.raises(ValueError, match="float32 or float64 scenes, not both"):
+                WorkerSession(f64, spp=4, pool=pool)
+        assert all(p.is_alive() for p in pool.procs) and [p.pid for p in pool.procs] == pids
     assert not any(p.is_alive() for p in pool.procs)
     with pytest.raises(RuntimeError, match="closed"):
         WorkerSession(frames[0], spp=4, pool=pool)
