@@ -17,6 +17,8 @@ for ``i = 0 .. n-1``. ``purpose`` must be below 64.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -414,7 +416,15 @@ def sobol2_u32(i):
 
 def sobol_u32(index, dim_key, n: int):
     """``n`` (1 or 2) scrambled Sobol fractions (uint32, last axis) of sample ``index`` for one
-    (pixel, dimension pair) key ``dim_key``."""
+    (pixel, dimension pair) key ``dim_key``. The work is jitted: a pass draws a dozen of them,
+    and each draw's ~100 integer operations are traced once per shape instead of at every call
+    (0.2-0.3 s of a box scene's 0.5-0.8 s of tracing: docs/PERF.md, session 14); integer
+    arithmetic, so the bits are the same."""
+    return _sobol_u32(_u32(index), _u32(dim_key), n)
+
+
+@partial(jax.jit, static_argnums=2)
+def _sobol_u32(index, dim_key, n: int):
     dim_key = _u32(dim_key)
     # the shuffled index owen(index) = reverse(LK(reverse(index)))
     idx = reverse_bits(_laine_karras(reverse_bits(index), dim_key))
