@@ -227,8 +227,7 @@ def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool 
 
     tmax = jnp.full(o.shape[:1], jnp.inf, jnp.float32) if mesh_tmax is None else \
         jnp.broadcast_to(jnp.asarray(mesh_tmax, jnp.float32), o.shape[:1])
-    counts = [(k, sh.material.shape[0]) for k, sh in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres))
-              if sh is not None]
+    counts = kind_counts(scene)
     rows, mesh = jax.vmap(lane)(o, d, tmax)
     rows = [r[None] if r.ndim == 1 else r.T for r in rows]
     b1 = b2 = jnp.zeros(o.shape[:1], d.dtype)
@@ -249,9 +248,22 @@ def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool 
             i = jnp.where(T[j] == t, j, i)
     else:
         i = jnp.argmin(T, axis=0).astype(jnp.int32)
+    return hit_of_rows(t, i, counts, pm if mesh else None, b1, b2)
+
+
+def kind_counts(scene) -> list[tuple[int, int]]:
+    """((kind, number of primitives), ...) of the scene's cubes and spheres, in row order."""
+    return [(k, sh.material.shape[0]) for k, sh in ((KIND_CUBE, scene.cubes), (KIND_SPHERE, scene.spheres))
+            if sh is not None]
+
+
+def hit_of_rows(t, i, counts, pm=None, b1=None, b2=None) -> Hit:
+    """The Hit of lanes whose nearest is row ``i`` at distance ``t`` (P,), rows numbered as
+    ``nearest_hit_lanes`` stacks them: ``counts`` = ((kind, n), ...) of the cubes and spheres,
+    then the mesh's row, whose triangle and barycentrics are ``pm``, ``b1``, ``b2``."""
     miss = ~jnp.isfinite(t)
     kind = jnp.full(t.shape, KIND_MESH, jnp.int32)
-    prim = pm if mesh else jnp.zeros(t.shape, jnp.int32)
+    prim = jnp.zeros(t.shape, jnp.int32) if pm is None else pm
     start = sum(c for _, c in counts)
     for k, c in reversed(counts):
         start -= c
@@ -259,6 +271,8 @@ def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool 
         kind = jnp.where(mine, k, kind)
         prim = jnp.where(mine, i - start, prim)
     is_mesh = kind == KIND_MESH
+    z = jnp.zeros(t.shape, t.dtype)
+    b1, b2 = (z if b is None else b for b in (b1, b2))
     return Hit(t=t, kind=jnp.where(miss, -1, kind), prim=jnp.where(miss, -1, prim),
                b1=jnp.where(is_mesh, b1, 0.0), b2=jnp.where(is_mesh, b2, 0.0))
 
