@@ -74,16 +74,17 @@ conv = convergence(fur_desc, spp_points=[1, 2, 3, 5, 7], reference=np.full((12, 
                    nee=False, spp_per_pass=1, devices="all", seed=1)
 out["progressive"] = dict(points=prog_pts, conv_devices=conv["devices"],
                           conv=[(q["spp"], q["relmse"]) for q in conv["points"]])
-# Statistics: 4 devices (seed 1) against 1 device (seed 2), and a biased 4-device render.
-stat_a = [render(sc, spp=16, key=key, devices=4) for key in (1, 3)]
-stat_b = [render(sc, spp=16, key=key) for key in (2, 4)]
-stat_bad = [render(sc, spp=16, key=key, devices=4, depth=1) for key in (1, 3)]
+# Statistics: 4 devices (seed 1) against 1 device (seed 2), and a biased 4-device render; with
+# the partition of ps and plain (2 spp per cell per pass), whose programs are compiled already.
+stat_a = [render(sc, spp=16, key=key, devices=4, spp_per_pass=2) for key in (1, 3)]
+stat_b = [render(sc, spp=16, key=key, spp_per_pass=2) for key in (2, 4)]
+stat_bad = [render(sc, spp=16, key=key, devices=4, depth=1, spp_per_pass=2) for key in (1, 3)]
 # A second multi-device render of the same configuration compiles nothing.
 import jax.monitoring
 compiles = []
 jax.monitoring.register_event_duration_secs_listener(
     lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration") else None)
-again = render(sc, spp=16, key=1, devices=4)
+again = render(sc, spp=16, key=1, devices=4, spp_per_pass=2)
 out["cache"] = dict(recompiles=len(compiles), again_equal=bool(np.array_equal(again, stat_a[0])))
 
 for name, s in (("plain", plain), ("one", one), ("psum", ps), ("ordered", od), ("uneven", uneven),
