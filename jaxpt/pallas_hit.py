@@ -18,10 +18,12 @@ from __future__ import annotations
 import numpy as np
 
 from . import shapes as S
+from .vecmath import round_up
 
 
 def _primitives(scene):
-    """(kind, aligned, world row, to-object (3, 4)) of every cube, then every sphere, as numpy."""
+    """(kind, aligned, row) of every cube, then every sphere: the world row of an aligned one (as
+    floats), else its to-object map (3, 4), as ``shapes.prim_t`` takes them."""
     out = []
     for kind, sh in ((S.KIND_CUBE, scene.cubes), (S.KIND_SPHERE, scene.spheres)):
         if sh is None:
@@ -29,23 +31,14 @@ def _primitives(scene):
         world, to_obj = np.asarray(sh.world, np.float32), np.asarray(sh.to_object, np.float32)
         for j in range(sh.material.shape[0]):
             aligned = j < len(sh.axis_aligned) and bool(sh.axis_aligned[j])
-            out.append((kind, aligned, world[j], to_obj[j]))
+            out.append((kind, aligned, [float(x) for x in world[j]] if aligned else to_obj[j]))
     return out
 
 
 def _rows(prims, o3, d3, tmin):
     """Each primitive's t for the rays (component tuples), as ``shapes.intersect_kind``."""
     inv_d, zero = S._slab_dirs(d3)
-    rows = []
-    for kind, aligned, w, m in prims:
-        w = [float(x) for x in w]
-        if aligned and kind == S.KIND_CUBE:
-            rows.append(S.ray_box(tuple(w[:3]), tuple(w[3:6]), o3, inv_d, zero, tmin))
-        elif aligned:
-            rows.append(S.ray_world_sphere(tuple(w[:3]), w[3], o3, d3, tmin))
-        else:
-            rows.append(S._ray_prim(m, kind, o3, d3, tmin))
-    return rows
+    return [S.prim_t(kind, aligned, w, o3, d3, inv_d, zero, tmin) for kind, aligned, w in prims]
 
 
 def nearest_hit_pallas(scene, o, d, *, tmin: float = 0.0, block: int = 512, interpret: bool | None = None):
@@ -65,7 +58,7 @@ def nearest_hit_pallas(scene, o, d, *, tmin: float = 0.0, block: int = 512, inte
     if interpret is None:
         interpret = jax.devices()[0].platform == "cpu"
     P = o.shape[0]
-    padded = -(-P // block) * block
+    padded = round_up(P, block)
 
     def comps(x):
         x = jnp.pad(x.astype(jnp.float32), ((0, padded - P), (0, 0)))

@@ -425,7 +425,6 @@ def sobol_u32(index, dim_key, n: int):
 
 @partial(jax.jit, static_argnums=2)
 def _sobol_u32(index, dim_key, n: int):
-    dim_key = _u32(dim_key)
     # the shuffled index owen(index) = reverse(LK(reverse(index)))
     idx = reverse_bits(_laine_karras(reverse_bits(index), dim_key))
     # owen(sobol_0(idx)) = owen(reverse(idx)) = reverse(LK(idx)); likewise for dimension 1

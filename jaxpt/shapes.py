@@ -126,6 +126,18 @@ def _ray_prim(m, kind, o, d, tmin):
     return fn(_affine3(m, o), _linear3(m, d), tmin)
 
 
+def prim_t(kind: int, aligned: bool, w, o3, d3, inv_d, zero, tmin):
+    """t of the world rays (component tuples) against one primitive: in world space when it is
+    ``aligned`` (``w``: its world row, a cube's box ``[lo, hi]`` with the rays' ``inv_d``,
+    ``zero`` of ``_slab_dirs``, or a sphere's ``[c, r]``), else through its to-object map
+    (``w``: the (3, 4) map)."""
+    if not aligned:
+        return _ray_prim(w, kind, o3, d3, tmin)
+    if kind == KIND_CUBE:
+        return ray_box((w[0], w[1], w[2]), (w[3], w[4], w[5]), o3, inv_d, zero, tmin)
+    return ray_world_sphere((w[0], w[1], w[2]), w[3], o3, d3, tmin)
+
+
 def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
     """t of one world ray (o, d: (3,)) against every primitive of one kind: (N,).
     Axis-aligned cubes and uniformly scaled spheres (static ``shapes.axis_aligned``) are
@@ -137,16 +149,13 @@ def intersect_kind(shapes, kind: int, o, d, tmin=0.0):
         aligned = shapes.axis_aligned
         if kind == KIND_CUBE and any(aligned):
             inv_d, zero = _slab_dirs(d3)  # one 1/d per ray, shared by every box
+        else:
+            inv_d = zero = None
         ts = []
         for j in range(n):
-            if j < len(aligned) and aligned[j]:
-                w = shapes.world[j]
-                if kind == KIND_CUBE:
-                    ts.append(ray_box((w[0], w[1], w[2]), (w[3], w[4], w[5]), o3, inv_d, zero, tmin))
-                else:
-                    ts.append(ray_world_sphere((w[0], w[1], w[2]), w[3], o3, d3, tmin))
-            else:
-                ts.append(_ray_prim(shapes.to_object[j], kind, o3, d3, tmin))
+            al = j < len(aligned) and aligned[j]
+            w = shapes.world[j] if al else shapes.to_object[j]
+            ts.append(prim_t(kind, al, w, o3, d3, inv_d, zero, tmin))
         return jnp.stack(ts)
     return jax.vmap(lambda m: _ray_prim(m, kind, o3, d3, tmin))(shapes.to_object)
 
