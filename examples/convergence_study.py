@@ -76,7 +76,7 @@ def main(argv=None) -> int:
             rep = peer_mitsuba.mitsuba_convergence(a.scene, spp_points=pts, reference=a.reference,
                                                    resolution=(w, h), variant=mv)
             show(rep, rep["renderer"])
-        except ValueError as e:  # a feature the translation does not cover (media)
+        except ValueError as e:  # a scene the translation refuses
             print(f"mitsuba: skipped: {e}", flush=True)
     # Side by side: seconds to each spp point, and relMSE (variants share theirs).
     print("| spp | " + " | ".join(labels) + " |")

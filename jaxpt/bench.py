@@ -29,7 +29,7 @@ from .build import build_scene
 from .bundled import bundled_scene
 from .metrics import relmse
 from .render import RenderSession, default_pool_size, device_kind
-from .wavefront import DEFAULT_RNG
+from .wavefront import DEFAULT_RNG, INTERSECTS
 from .scene_file import load_scene
 
 
@@ -88,7 +88,8 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
-               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None):
+               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None,
+               intersect="xla"):
     """One timed render; returns a dict of measurements (compile excluded from rates).
     ``workers``: on CPU worker processes (:mod:`jaxpt.workers`) instead of ``devices``; their
     rate is that of the whole render (the workers report no warm-up pass apart).
@@ -96,6 +97,8 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     (default: processes of the run's own)."""
     kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
               light_sampling=light_sampling, fences=fences)
+    if intersect != "xla":  # (worker processes take the default only)
+        kw["intersect"] = intersect
     if workers:
         from .workers import WorkerSession
 
@@ -119,7 +122,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     return {
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
         "devices": s.n_workers if workers else s.n_devices, "workers": workers, "rng": rng,
-        "light_sampling": light_sampling, "fences": s.cfg.fences,
+        "light_sampling": light_sampling, "fences": s.cfg.fences, "intersect": intersect,
         "spp_per_pass": s.cfg.k, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
@@ -132,13 +135,15 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
                   seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
-                  fences=None, workers=None, worker_pool=None):
+                  fences=None, workers=None, worker_pool=None, intersect="xla"):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target. ``workers``:
     on CPU worker processes: the error of each snapshot (:meth:`WorkerSession.snapshot`, taken
     while the workers go on), timed at the end of the last pass that the snapshot holds
     (``worker_pool``: as for :func:`throughput`)."""
     kw = dict(key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
               light_sampling=light_sampling, fences=fences)
+    if intersect != "xla":
+        kw["intersect"] = intersect
     if workers:
         from .workers import WorkerSession
 
@@ -155,6 +160,7 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
         s.compile()
         r = _first_below(_pass_points(s), reference, target, max_seconds)
     r["fences"] = s.cfg.fences
+    r["intersect"] = intersect
     return r
 
 
@@ -210,6 +216,8 @@ def main(argv=None) -> int:
                    "solid_angle (near cube-light faces by solid angle)")
     p.add_argument("--fences", default="auto", help="comma list: auto (the default: on on a CPU), "
                    "on, off (fusion fences, jaxpt.fusion)")
+    p.add_argument("--intersect", default="xla", help="comma list: xla (the default), pallas (one "
+                   "Pallas kernel for the nearest hit, scene values baked in: jaxpt.pallas_hit)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
@@ -222,6 +230,11 @@ def main(argv=None) -> int:
     for f in a.fences.split(","):
         if f not in _FENCES:
             p.error(f"--fences {f!r}: expected auto, on or off")
+    for x in a.intersect.split(","):
+        if x not in INTERSECTS:
+            p.error(f"--intersect {x!r}: expected one of {', '.join(INTERSECTS)}")
+    if a.workers and a.intersect != "xla":
+        p.error("--intersect pallas runs in this process only, not with --workers")
 
     from . import distributed, peer_mitsuba
     from .converge import load_reference
@@ -269,11 +282,11 @@ def main(argv=None) -> int:
             for variant in a.variants.split(","):
                 for nee in a.nee.split(","):
                     for pool in pools:
-                        for rng, ls, fe in _choices(a):
+                        for rng, ls, fe, ix in _choices(a):
                             r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
                                            pool_size=pool, devices=devices, rng=rng, light_sampling=ls,
                                            fences=fe, workers=a.workers,
-                                           worker_pool=worker_pool)
+                                           worker_pool=worker_pool, intersect=ix)
                             r["scene"] = path
                             r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
                             out["runs"].append(r)
@@ -282,11 +295,11 @@ def main(argv=None) -> int:
             if a.reference and si == 0:
                 ref, _ = load_reference(a.reference, w, h)
                 for nee in a.nee.split(","):
-                    for rng, ls, fe in _choices(a):
+                    for rng, ls, fe, ix in _choices(a):
                         r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
                                           max_seconds=a.max_seconds, devices=devices, rng=rng,
                                           light_sampling=ls, fences=fe, workers=a.workers,
-                                          worker_pool=worker_pool)
+                                          worker_pool=worker_pool, intersect=ix)
                         r.update(scene=path, nee=nee == "on", rng=rng, light_sampling=ls)
                         out.setdefault("time_to_error", []).append(r)
                         _log(r)
@@ -305,9 +318,9 @@ _FENCES = {"auto": None, "on": True, "off": False}
 
 
 def _choices(a):
-    """(rng, light_sampling, fences) triples of the command line, the first of each first."""
-    return [(r, ls, _FENCES[f]) for r in a.rng.split(",") for ls in a.light_sampling.split(",")
-            for f in a.fences.split(",")]
+    """(rng, light_sampling, fences, intersect) of the command line, the first of each first."""
+    return [(r, ls, _FENCES[f], x) for r in a.rng.split(",") for ls in a.light_sampling.split(",")
+            for f in a.fences.split(",") for x in a.intersect.split(",")]
 
 
 def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
@@ -316,7 +329,7 @@ def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
     rec = {"scene": path}
     try:
         mi_scene, notes = peer.load_peer_scene(desc, out["mitsuba"]["variant"])
-    except ValueError as e:  # e.g. media, which the translation does not cover
+    except ValueError as e:  # a scene the translation refuses
         rec["skipped"] = str(e)
         print(f"mitsuba: {path}: skipped: {e}", file=sys.stderr)
         return rec
@@ -357,7 +370,8 @@ def ratios(out: dict) -> list[dict]:
 
 
 def _log(r):
-    keys = ("renderer", "scene", "variant", "nee", "rng", "light_sampling", "fences", "devices", "pool_size",
+    keys = ("renderer", "scene", "variant", "nee", "rng", "light_sampling", "fences", "intersect", "devices",
+            "pool_size",
             "spp", "compile_seconds",
             "samples_per_second", "segments_per_second", "peak_bytes", "seconds", "relmse",
             "samples_per_second_ratio", "seconds_to_target_ratio")

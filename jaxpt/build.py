@@ -129,18 +129,14 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
         if o.kind == "mesh":
             mp = _mesh_part(desc, i, o, frame)
             mesh_parts.append(mp)
-            t = mp["tris"]
-            vol = abs(float(np.sum(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2]))))) / 6
-            solids.append(dict(index=i, kind="mesh", tris=t, material=o.material, volume=vol,
-                               centre=t.reshape(-1, 3).mean(axis=0)))
+            solids.append(_mesh_solid(i, o, mp["tris"]))
             continue
         m = object_to_world(o.frame(frame))
         lin = m[:, :3]
         if abs(np.linalg.det(lin)) < 1e-300:
             raise SceneError(f"OBJECT {i}: transform is singular", desc.source, o.frame(frame).line)
         mat = mats[o.material]
-        solids.append(dict(index=i, kind=o.kind, m=m, material=o.material,
-                           volume=abs(np.linalg.det(lin)) * (1.0 if o.kind == "cube" else math.pi / 6)))
+        solids.append(_prim_solid(i, o, m))
         if o.kind == "cube":
             faces = _cube_face_areas(lin)
             area = float(faces.sum())
@@ -301,6 +297,34 @@ def _innermost(solids, p, mats, exclude=None, min_volume=0.0) -> int:
         if s["volume"] < vol and _contains(s, p):
             best, vol = s["material"], s["volume"]
     return best
+
+
+def _mesh_solid(index: int, o, tris) -> dict:
+    """A mesh object as a closed solid (world-space triangles), for medium containment."""
+    vol = abs(float(np.sum(np.einsum("ij,ij->i", tris[:, 0], np.cross(tris[:, 1], tris[:, 2]))))) / 6
+    return dict(index=index, kind="mesh", tris=tris, material=o.material, volume=vol,
+                centre=tris.reshape(-1, 3).mean(axis=0))
+
+
+def _prim_solid(index: int, o, m) -> dict:
+    """A cube or sphere (object-to-world ``m``) as a closed solid, for medium containment."""
+    vol = abs(np.linalg.det(m[:, :3])) * (1.0 if o.kind == "cube" else math.pi / 6)
+    return dict(index=index, kind=o.kind, m=m, material=o.material, volume=vol)
+
+
+def medium_layout(desc: SceneDesc, frame: int = 0) -> tuple[dict, int]:
+    """Where the media are, as the renderer sees them: (object index -> material id of the medium
+    outside the object (-1: none), material id of the medium the camera starts in (-1: none)).
+    Used by translations to other renderers (``jaxpt.peer_mitsuba``); ``build_scene`` computes
+    the same from the same solids."""
+    solids = []
+    for i, o in enumerate(desc.objects):
+        if o.kind == "mesh":
+            solids.append(_mesh_solid(i, o, _mesh_part(desc, i, o, frame)["tris"]))
+        else:
+            solids.append(_prim_solid(i, o, object_to_world(o.frame(frame))))
+    eye = np.asarray(desc.camera.frame(frame).eye, np.float64)
+    return _outer_media(desc, solids), _innermost(solids, eye, desc.materials)
 
 
 def _outer_media(desc, solids) -> dict:

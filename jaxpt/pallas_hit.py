@@ -1,7 +1,8 @@
 """The nearest hit of a batch of rays against a scene's cubes and spheres as one Pallas kernel:
 issue 9's lever "Pallas kernels for intersection where XLA's fusion falls short".
 
-An experiment beside the renderer, not on its path: ``nearest_hit_pallas`` returns what
+An option of the renderer, off by default (``RenderSession(intersect="pallas")``, ``jaxpt bench
+--intersect xla,pallas``): ``nearest_hit_pallas`` returns what
 :func:`jaxpt.shapes.nearest_hit_lanes` returns for a scene without meshes, computed by the
 same per-primitive functions (``shapes.ray_box``, ``shapes.ray_world_sphere``,
 ``shapes._ray_prim``) inside one kernel, each ray's lane walking every primitive with its
@@ -41,19 +42,37 @@ def _rows(prims, o3, d3, tmin):
     return [S.prim_t(kind, aligned, w, o3, d3, inv_d, zero, tmin) for kind, aligned, w in prims]
 
 
+def baked_primitives(scene) -> tuple:
+    """The scene's cubes and spheres as a hashable tuple ``((kind, aligned, values), ...)``, to
+    bake into the kernel (``RenderSession(intersect="pallas")`` keeps it in the pass's static
+    configuration: one program per set of scene values)."""
+    if scene.meshes is not None:
+        raise ValueError("the Pallas nearest hit does not support scenes with meshes")
+    prims = tuple((kind, aligned, tuple(float(x) for x in np.ravel(w)))
+                  for kind, aligned, w in _primitives(scene))
+    if not prims:
+        raise ValueError("the Pallas nearest hit needs a scene with cubes or spheres")
+    return prims
+
+
 def nearest_hit_pallas(scene, o, d, *, tmin: float = 0.0, block: int = 512, interpret: bool | None = None):
     """``shapes.nearest_hit_lanes(scene, o, d, tmin)`` (o, d: (P, 3) float32; no meshes) as one
     Pallas kernel over blocks of ``block`` rays (P padded to a whole block). ``interpret``:
     Pallas's interpreter (default: on a CPU, where Pallas has no compiler of its own)."""
+    return nearest_hit_baked(baked_primitives(scene), S.kind_counts(scene), o, d, tmin=tmin, block=block,
+                             interpret=interpret)
+
+
+def nearest_hit_baked(baked, counts, o, d, *, tmin: float = 0.0, block: int = 512,
+                      interpret: bool | None = None):
+    """:func:`nearest_hit_pallas` of primitives already baked (:func:`baked_primitives`, with
+    ``shapes.kind_counts``): usable inside a traced pass, where the scene's arrays are tracers."""
     import jax
     import jax.numpy as jnp
     from jax.experimental import pallas as pl
 
-    if scene.meshes is not None:
-        raise ValueError("nearest_hit_pallas: scenes with meshes are not supported")
-    prims = _primitives(scene)
-    if not prims:
-        raise ValueError("nearest_hit_pallas: the scene has no cubes or spheres")
+    prims = [(kind, aligned, list(v) if aligned else np.asarray(v, np.float32).reshape(3, 4))
+             for kind, aligned, v in baked]
     n = len(prims)
     if interpret is None:
         interpret = jax.devices()[0].platform == "cpu"
@@ -81,4 +100,4 @@ def nearest_hit_pallas(scene, o, d, *, tmin: float = 0.0, block: int = 512, inte
         out_shape=[jax.ShapeDtypeStruct((padded,), jnp.float32),
                    jax.ShapeDtypeStruct((padded,), jnp.int32)],
         interpret=interpret)(*comps(o), *comps(d))
-    return S.hit_of_rows(S.finite_tangent(t[:P].astype(d.dtype)), i[:P], S.kind_counts(scene))
+    return S.hit_of_rows(S.finite_tangent(t[:P].astype(d.dtype)), i[:P], counts)

@@ -18,8 +18,16 @@ the ``path`` integrator with ``max_depth = DEPTH``. Approximations are listed in
 ``notes``: Mitsuba has no normalized Phong lobe, so ``SPECEX = e > 0`` becomes a Beckmann
 ``roughconductor`` with ``alpha = sqrt(2 / (4 e + 2))`` (the same width near the mirror
 direction: the half vector turns half as far as the reflected direction); a non-uniformly scaled
-sphere becomes a tessellated ellipsoid (an .obj written to a temporary folder); media
-(``SCATTER 1``) are rejected, as jaxpt does.
+sphere becomes a tessellated ellipsoid (an .obj written to a temporary folder).
+
+Media (``SCATTER 1``): the ``volpath`` integrator, a ``homogeneous`` medium (``sigma_t = ABSCOEFF +
+RSCTCOEFF`` per channel, ``albedo = RSCTCOEFF / sigma_t``, isotropic phase) as the object's
+``interior``, and as the ``exterior`` of the objects (and the sensor) that jaxpt places inside it
+(``jaxpt.build.medium_layout``: the innermost medium object that contains the object's centre).
+An index-matched boundary (``REFR 0``) is a ``null`` BSDF; a glass boundary the ``dielectric``.
+Two conventions differ (both in the notes): jaxpt counts an index-matched crossing as a segment
+toward ``DEPTH`` and Mitsuba does not, and Mitsuba samples free paths in one channel per path where
+jaxpt uses spectral MIS (both unbiased).
 
 Timing: Mitsuba renders the spp increments between the points (seed = point index) and the
 images are averaged with spp weights (exact for a box filter), so ``seconds`` are cumulative like
@@ -47,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import object_to_world
+from .build import medium_layout, object_to_world
 from .converge import (REFERENCE_SPP_FACTOR, check_plot_available, desc_for, fit_slope, format_report,
                        load_reference, parse_spp_points, plot_convergence, point_metrics)
 from .description import MaterialDesc, SceneDesc
@@ -107,6 +115,36 @@ def material_bsdf(m: MaterialDesc, notes: set[str]) -> dict:
     return mix(lobes)
 
 
+MEDIA_NOTES = (
+    "media: Mitsuba's volpath, homogeneous media with an isotropic phase function; boundaries "
+    "with SCATTER 1 and REFR 0 are null BSDFs",
+    "media: jaxpt counts an index-matched boundary crossing as a segment toward DEPTH, Mitsuba's "
+    "volpath does not (null BSDF), so at a small DEPTH Mitsuba's paths through such objects run longer",
+    "media: Mitsuba's volpath samples free paths in one channel per path (no spectral MIS): "
+    "unbiased, noisier in strongly chromatic media",
+)
+
+
+MIN_EXTINCTION = 1e-6  # relative floor of a channel's extinction in the Mitsuba medium
+
+
+def medium_dict(m: MaterialDesc) -> dict:
+    """A ``SCATTER 1`` material's inside as a Mitsuba ``homogeneous`` medium: ``sigma_t =
+    sigma_a + sigma_s`` per channel, ``albedo = sigma_s / sigma_t`` (0 where ``sigma_t`` is 0).
+    Mitsuba's RGB values must lie in [0, 1], so ``sigma_t`` is given as ``sigma_t / max`` with
+    ``scale = max``. Mitsuba's volpath returns NaN when one channel's extinction is 0 and another's
+    is not, so such a channel gets ``MIN_EXTINCTION * max`` (a transmittance off by a relative
+    ``1e-6 * max * distance``)."""
+    st = [float(a) + float(m.rsctcoeff) for a in m.abscoeff]
+    top = max(st)
+    if top > 0:
+        st = [max(x, MIN_EXTINCTION * top) for x in st]
+    albedo = [float(m.rsctcoeff) / x if x > 0 else 0.0 for x in st]
+    scale = top if top > 0 else 1.0
+    return {"type": "homogeneous", "sigma_t": _rgb([x / scale for x in st]), "scale": scale,
+            "albedo": _rgb(albedo), "phase": {"type": "isotropic"}}
+
+
 def _ellipsoid_obj(path: Path, n_th: int = 96, n_ph: int = 192) -> Path:
     """A diameter-1 UV sphere with vertex normals (for non-uniformly scaled spheres)."""
     lines = []
@@ -145,13 +183,17 @@ def scene_dict(desc: SceneDesc, frame: int = 0, *, tmpdir: str | None = None,
               "film": film, "sampler": {"type": sampler, "sample_count": 1}}
     if cam.aperture > 0 and cam.focal > 0:
         sensor.update(type="thinlens", aperture_radius=float(cam.aperture), focus_distance=float(cam.focal))
-    d = {"type": "scene", "integrator": {"type": "path", "max_depth": int(cam.depth)}, "sensor": sensor}
+    has_media = any(desc.materials[o.material].scatter == 1.0 for o in desc.objects)
+    integrator = "volpath" if has_media else "path"
+    d = {"type": "scene", "integrator": {"type": integrator, "max_depth": int(cam.depth)}, "sensor": sensor}
+    if has_media:
+        outer, cam_medium = medium_layout(desc, frame)
+        if cam_medium >= 0:
+            sensor["medium"] = medium_dict(desc.materials[cam_medium])
+        notes.update(MEDIA_NOTES)
     ellipsoid = None
     for i, o in enumerate(desc.objects):
         m = desc.materials[o.material]
-        if m.scatter == 1.0:
-            raise ValueError(f"OBJECT {i}: SCATTER 1 (media) is not translated to Mitsuba "
-                             "(its media conventions differ; compare media scenes with jaxpt alone)")
         t = object_to_world(o.frame(frame))
         lin = t[:, :3]
         if o.kind == "cube":
@@ -172,7 +214,17 @@ def scene_dict(desc: SceneDesc, frame: int = 0, *, tmpdir: str | None = None,
             shape = {"type": "obj", "filename": str(o.mesh), "to_world": _affine4(t)}
         else:
             raise ValueError(f"OBJECT {i}: unknown kind {o.kind!r}")
-        shape["bsdf"] = material_bsdf(m, notes)
+        if m.scatter == 1.0 and m.refr == 0.0:  # index-matched boundary: no lobes at all
+            shape["bsdf"] = {"type": "null"}
+        else:
+            shape["bsdf"] = material_bsdf(m, notes)
+            if m.scatter == 1.0 and 0.0 < m.refr < 1.0:
+                notes.add("a medium boundary with 0 < REFR < 1: its lobes mixed as on any surface")
+        if has_media:
+            if m.scatter == 1.0:
+                shape["interior"] = medium_dict(m)
+            if outer.get(i, -1) >= 0:
+                shape["exterior"] = medium_dict(desc.materials[outer[i]])
         if m.is_emitter:
             shape["emitter"] = {"type": "area", "radiance": _rgb([m.emittance * c for c in m.rgb])}
         d[f"object_{i}"] = shape

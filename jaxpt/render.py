@@ -24,8 +24,8 @@ from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
 from .camera import exact_film_positions
 from .vecmath import round_up
-from .wavefront import (DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig, _keys, camera_uniforms,
-                        run_pass)
+from .wavefront import (DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig, _keys,
+                        camera_uniforms, run_pass)
 
 
 def device_kind() -> str:
@@ -195,12 +195,18 @@ class RenderSession:
         pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md,
         session 9), off on an accelerator. The image is the same up to float rounding (bit
         for bit in most configurations measured).
+      intersect: the nearest-hit kernel of camera and shadow rays: ``"xla"`` (default) or
+        ``"pallas"`` (:mod:`jaxpt.pallas_hit`: one Pallas kernel with the scene's cubes and
+        spheres baked in as constants, so every change of a scene value compiles a new pass; no
+        meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
+        is slow). The hits are the same (docs/PERF.md, session 15, for its speed).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
-                 rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None):
+                 rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
+                 intersect: str = "xla"):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
@@ -209,6 +215,8 @@ class RenderSession:
             raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
         if light_sampling not in LIGHT_SAMPLINGS:
             raise ValueError(f"unknown light_sampling {light_sampling!r}; expected one of {LIGHT_SAMPLINGS}")
+        if intersect not in INTERSECTS:
+            raise ValueError(f"unknown intersect {intersect!r}; expected one of {INTERSECTS}")
         cam = scene.camera
         layout = FilmLayout(cam.width, cam.height, check_filter(filter))
         device_list = None
@@ -231,8 +239,16 @@ class RenderSession:
         self.seed = seed_from_key(key)
         self._platform = (device_list or jax.devices())[0].platform  # where the pass runs
         fences = self._platform == "cpu" if fences is None else bool(fences)
+        baked = None
+        if intersect == "pallas":
+            from .pallas_hit import baked_primitives
+
+            if np.dtype(cam.eye.dtype) != np.float32:
+                raise ValueError("intersect='pallas' renders in float32 only")
+            baked = baked_primitives(scene)
         self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
-                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences)
+                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences,
+                              pallas=baked, pallas_interpret=baked is not None and self._platform == "cpu")
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0

@@ -23,7 +23,7 @@ from .camera import generate_ray
 from .film import FilmLayout, film_point
 from .lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
 from .materials import eval_bsdf, has_continuous, sample_bsdf
-from .shapes import nearest_hit_lanes, offset_origin, surface_point
+from .shapes import kind_counts, nearest_hit_lanes, offset_origin, surface_point
 from .vecmath import dot
 
 VARIANTS = ("regen", "mask", "compact", "sort")
@@ -59,6 +59,9 @@ class PassConfig:
     # for near faces; fewer samples to an error, dearer per sample on the CPU: docs/PERF.md)
     fences: bool = False  # fusion fences (jaxpt.fusion): stage outputs computed once and
     # stored, not recomputed in each consumer; on by default on a CPU (docs/PERF.md, session 9)
+    pallas: tuple | None = None  # the scene's cubes and spheres baked for the Pallas nearest hit
+    # (jaxpt.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
+    pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
 
 
 class PoolState(NamedTuple):
@@ -120,6 +123,7 @@ def _keys(cfg: PassConfig, sid, pass_index):
 
 RNGS = ("sobol", "hash", "threefry")
 LIGHT_SAMPLINGS = ("area", "solid_angle")
+INTERSECTS = ("xla", "pallas")  # the nearest hit: XLA's nearest_hit_lanes or jaxpt.pallas_hit
 DEFAULT_RNG = "sobol"  # docs/PERF.md, session 5: 16% fewer samples to equal error on the seed scene
 
 
@@ -216,9 +220,19 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     seed = jnp.asarray(seed, jnp.uint32)
 
     cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
+    if cfg.pallas is not None:  # one Pallas kernel per batch of rays (issue 9's lever)
+        from .pallas_hit import nearest_hit_baked
+
+        counts = kind_counts(scene)
+
+        def nearest(o, d, mesh_tmax=None, mesh_any_hit=False):  # no meshes: the mesh arguments are moot
+            return nearest_hit_baked(cfg.pallas, counts, o, d, interpret=cfg.pallas_interpret)
+    else:
+        def nearest(o, d, mesh_tmax=None, mesh_any_hit=False):
+            return nearest_hit_lanes(scene, o, d, mesh_tmax=mesh_tmax, mesh_any_hit=mesh_any_hit)
     if scene.meshes is None:
         def hit_fn(o, d, live):
-            return nearest_hit_lanes(scene, o, d)
+            return nearest(o, d)
     else:  # lanes without a path skip the BVH: tmax 0 (docs/PERF.md, session 7)
         def hit_fn(o, d, live):
             return nearest_hit_lanes(scene, o, d, mesh_tmax=jnp.where(live, jnp.inf, 0.0))
@@ -356,8 +370,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
                 # blocks the light, so the first one found will do; lanes whose shadow ray
                 # does not count skip the BVH with tmax 0; unused without meshes)
                 need = going & ls.valid & cont
-                sh = _scoped("shadow", lambda o_, d_, f_: nearest_hit_lanes(
-                    scene, o_, d_, mesh_tmax=f_, mesh_any_hit=True))(so, ls.wi, jnp.where(need, far, 0.0))
+                sh = _scoped("shadow", lambda o_, d_, f_: nearest(
+                    o_, d_, mesh_tmax=f_, mesh_any_hit=True))(so, ls.wi, jnp.where(need, far, 0.0))
                 sh = fence(sh)
                 visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
                 tr = 1.0

@@ -87,10 +87,14 @@ def test_ratios_pick_the_fastest_nee_run_and_the_nee_time_to_error():
 
 def test_bench_json_report(capsys):
     rc = bench.main(["--resolution", "16x16", "--spp", "2", "--variants", "regen", "--nee", "on",
-                     "--mitsuba", "off", "--json"])
+                     "--mitsuba", "off", "--intersect", "xla,pallas", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    (r,) = out["runs"]
+    r, rp = out["runs"]
+    # the Pallas nearest hit (its interpreter on a CPU) renders the same image
+    assert (r["intersect"], rp["intersect"]) == ("xla", "pallas") and rp["image_mean"] == r["image_mean"]
+    with pytest.raises(SystemExit):
+        bench.main(["--intersect", "cuda"])
     assert r["spp"] == 2 and r["nee"] is True and r["samples_per_second"] > 0
     assert 3.0 <= r["segments_per_sample"] <= 8.0  # the seed scene at depth 8
     bw = r["bandwidth"]
@@ -215,9 +219,106 @@ SCALE 1 1 1
     assert d["object_1"]["bsdf"]["int_ior"] == pytest.approx(1.5)
 
 
-def test_media_are_refused_by_the_translation():
-    with pytest.raises(ValueError, match="SCATTER 1"):
-        peer_mitsuba.scene_dict(load_scene(SCENES / "medium.txt"))
+def test_media_translate_to_volpath_homogeneous_media():
+    """The bundled medium scene: volpath, a homogeneous medium inside each SCATTER 1 object with
+    sigma_t = sigma_a + sigma_s per channel (as scale x RGB in [0, 1]) and albedo sigma_s / sigma_t;
+    the index-matched smoke box is a null BSDF, the milky sphere a dielectric; nothing else is
+    in a medium, so no exterior is set and the conventions that differ are in the notes."""
+    desc = load_scene(SCENES / "medium.txt")
+    d, notes = peer_mitsuba.scene_dict(desc)
+    assert d["integrator"] == {"type": "volpath", "max_depth": desc.camera.depth}
+    assert "medium" not in d["sensor"]
+    assert any("DEPTH" in n for n in notes) and any("spectral MIS" in n for n in notes)
+    for i, o in enumerate(desc.objects):
+        shape, m = d[f"object_{i}"], desc.materials[o.material]
+        assert "exterior" not in shape
+        if m.scatter != 1.0:
+            assert "interior" not in shape
+            continue
+        med = shape["interior"]
+        assert med["type"] == "homogeneous" and med["phase"] == {"type": "isotropic"}
+        st = np.asarray(m.abscoeff) + m.rsctcoeff
+        got = np.asarray(med["sigma_t"]["value"]) * med["scale"]
+        np.testing.assert_allclose(got, st, rtol=1e-12)
+        assert max(med["sigma_t"]["value"]) == pytest.approx(1.0)
+        np.testing.assert_allclose(med["albedo"]["value"], m.rsctcoeff / st, rtol=1e-12)
+        if m.refr == 0:
+            assert shape["bsdf"] == {"type": "null"}
+        else:
+            assert shape["bsdf"]["type"] == "dielectric" and shape["bsdf"]["int_ior"] == pytest.approx(m.ior)
+
+
+def test_media_nesting_sets_exteriors_and_the_camera_medium():
+    """A clear glass ball and a diffuse ball inside a fog sphere that also holds the camera: both
+    balls get the fog as their exterior (the ball of glass no interior: it is clear), the sensor
+    starts in the fog, and a purely absorbing medium has albedo 0 (Mitsuba renders this scene
+    without NaN: checked by hand, Mitsuba is not a test dependency)."""
+    text = """
+MATERIAL 0
+RGB 0.5 0.5 0.5
+MATERIAL 1
+RGB 0 0 0
+SCATTER 1
+ABSCOEFF 0.3 0 0
+RSCTCOEFF 0
+MATERIAL 2
+RGB 1 1 1
+REFR 1
+REFRIOR 1.5
+MATERIAL 3
+RGB 1 1 1
+EMITTANCE 2
+CAMERA
+RES 4 4
+FOVY 30
+ITERATIONS 1
+DEPTH 5
+FILE x.png
+frame 0
+EYE 0 0 5
+VIEW 0 0 -1
+UP 0 1 0
+OBJECT 0
+sphere
+material 1
+frame 0
+TRANS 0 0 0
+ROTAT 0 0 0
+SCALE 20 20 20
+OBJECT 1
+sphere
+material 2
+frame 0
+TRANS 1 0 0
+ROTAT 0 0 0
+SCALE 1 1 1
+OBJECT 2
+sphere
+material 0
+frame 0
+TRANS -1 0 0
+ROTAT 0 0 0
+SCALE 1 1 1
+OBJECT 3
+cube
+material 3
+frame 0
+TRANS 0 30 0
+ROTAT 0 0 0
+SCALE 1 1 1
+"""
+    desc = parse_scene(text)
+    d, _ = peer_mitsuba.scene_dict(desc)
+    fog = d["object_0"]["interior"]
+    assert d["object_0"]["bsdf"] == {"type": "null"} and "exterior" not in d["object_0"]
+    assert fog["albedo"]["value"] == [0.0, 0.0, 0.0] and fog["scale"] == pytest.approx(0.3)
+    # Mitsuba's volpath gives NaN for a channel of zero extinction beside non-zero ones: floored
+    floor = peer_mitsuba.MIN_EXTINCTION
+    assert fog["sigma_t"]["value"] == pytest.approx([1.0, floor, floor])
+    assert d["sensor"]["medium"] == fog
+    for i in (1, 2):
+        assert d[f"object_{i}"]["exterior"] == fog and "interior" not in d[f"object_{i}"]
+    assert "exterior" not in d["object_3"]  # the light is outside the fog
 
 
 def test_mitsuba_time_to_error_reads_its_points_as_jaxpt_does(monkeypatch):

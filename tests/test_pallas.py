@@ -6,6 +6,8 @@ with zero direction components among them."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,6 +17,7 @@ from conftest import box_scene
 from jaxpt import shapes
 from jaxpt.build import build_scene
 from jaxpt.pallas_hit import nearest_hit_pallas
+from jaxpt.render import RenderSession
 from jaxpt.scene_file import load_scene, parse_scene
 
 TILTED = """
@@ -74,3 +77,36 @@ def test_pallas_kernel_refuses_meshes(tmp_path):
     o, d = _rays(8, seed=2)
     with pytest.raises(ValueError, match="meshes"):
         nearest_hit_pallas(sc, o, d, interpret=True)
+
+
+def test_render_with_the_pallas_nearest_hit_is_the_xla_render():
+    """``RenderSession(intersect="pallas")``: the kernel (in the interpreter here) serves the
+    camera rays and NEE's shadow rays inside the pass; the image is the XLA render's bit for
+    bit, on the box scene with rotated and stretched primitives (object-space tests) and NEE."""
+    text = box_scene(res=(12, 12), extra_materials=TILTED[0], extra_objects=TILTED[1])
+    sc = build_scene(parse_scene(text))
+    imgs = {}
+    for inter in ("xla", "pallas"):
+        s = RenderSession(sc, spp=4, key=5, intersect=inter)
+        on = inter == "pallas"
+        assert (s.cfg.pallas is not None) == on and s.cfg.pallas_interpret == on
+        for _ in s.passes():
+            pass
+        imgs[inter] = np.asarray(s.image())
+    assert imgs["xla"].mean() > 0.05
+    np.testing.assert_array_equal(imgs["pallas"], imgs["xla"])
+    # a scene value changed: a new program, with the new value baked in
+    assert RenderSession(sc, spp=4, intersect="pallas").cfg == s.cfg
+    spheres = dataclasses.replace(sc.spheres, to_object=sc.spheres.to_object + 0.5)
+    moved = dataclasses.replace(sc, spheres=spheres)
+    assert RenderSession(moved, spp=4, intersect="pallas").cfg != s.cfg
+
+
+def test_pallas_intersect_refusals(tmp_path):
+    with pytest.raises(ValueError, match="unknown intersect"):
+        RenderSession(build_scene(parse_scene(box_scene())), spp=1, intersect="cuda")
+    with jax.enable_x64(True):
+        f64 = build_scene(parse_scene(box_scene()), dtype=np.float64)
+        assert f64.camera.eye.dtype == np.float64
+        with pytest.raises(ValueError, match="float32"):
+            RenderSession(f64, spp=1, intersect="pallas")
