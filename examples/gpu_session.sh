@@ -25,7 +25,8 @@
 # PART 12: issue 7's Mitsuba row for the medium scene (media translated to volpath, session 15):
 #         examples/convergence_bundled.py --scenes medium at 400x400, every jaxpt run beside it. ~2 min.
 # PART 13: the Pallas nearest hit inside the pass (RenderSession(intersect="pallas"), session 15)
-#         against XLA's, seed scene 800x800: samples/s and seconds to relMSE 1e-2. ~1.5 min.
+#         against XLA's, and the packed (float16) lane state against float32, seed scene 800x800:
+#         samples/s and seconds to relMSE 1e-2. ~3 min.
 # PART 8: the mesh series' render cost with the 4-wide layout and XLA's device-side while loops
 #         (command buffers), against the binary layout and the plain loop (issue 4).
 #
@@ -139,5 +140,7 @@ fi
 if want 13; then
     run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
         --intersect xla,pallas --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_pallas_pass.json"
+    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
+        --state f32,packed --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_packed.json"
 fi
 exit 0

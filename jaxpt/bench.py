@@ -29,7 +29,7 @@ from .build import build_scene
 from .bundled import bundled_scene
 from .metrics import relmse
 from .render import RenderSession, default_pool_size, device_kind
-from .wavefront import DEFAULT_RNG, INTERSECTS
+from .wavefront import DEFAULT_RNG, INTERSECTS, STATES
 from .scene_file import load_scene
 
 
@@ -46,12 +46,14 @@ def _peak_bytes() -> int | None:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def lane_bytes(scene, rng: str = DEFAULT_RNG) -> int:
-    """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``)."""
+def lane_bytes(scene, rng: str = DEFAULT_RNG, state: str = "f32") -> int:
+    """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``;
+    ``state="packed"``: d, beta, L, pdf_prev and eta2 in float16)."""
     f = 4 if scene.camera.eye.dtype == np.float32 else 8
-    # sid, bounce (int32), key (uint32); o, d, beta, L (3 floats each); pdf_prev, eta2;
+    h = 2 if state == "packed" else f
+    # sid, bounce (int32), key (uint32); o (3 floats); d, beta, L (3 each); pdf_prev, eta2;
     # delta_prev (bool)
-    n = 4 + 4 + 4 + 12 * f + 2 * f + 1
+    n = 4 + 4 + 4 + 3 * f + 9 * h + 2 * h + 1
     if scene.features.media:
         n += 4 + 3 * f  # medium id, last scattering vertex
     if rng == "sobol":
@@ -89,7 +91,7 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
                rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None,
-               intersect="xla"):
+               intersect="xla", state="f32"):
     """One timed render; returns a dict of measurements (compile excluded from rates).
     ``workers``: on CPU worker processes (:mod:`jaxpt.workers`) instead of ``devices``; their
     rate is that of the whole render (the workers report no warm-up pass apart).
@@ -97,8 +99,10 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     (default: processes of the run's own)."""
     kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
               light_sampling=light_sampling, fences=fences)
-    if intersect != "xla":  # (worker processes take the default only)
+    if intersect != "xla":  # (worker processes take the defaults only)
         kw["intersect"] = intersect
+    if state != "f32":
+        kw["state"] = state
     if workers:
         from .workers import WorkerSession
 
@@ -123,6 +127,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
         "devices": s.n_workers if workers else s.n_devices, "workers": workers, "rng": rng,
         "light_sampling": light_sampling, "fences": s.cfg.fences, "intersect": intersect,
+        "state": state,
         "spp_per_pass": s.cfg.k, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
@@ -135,7 +140,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
                   seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
-                  fences=None, workers=None, worker_pool=None, intersect="xla"):
+                  fences=None, workers=None, worker_pool=None, intersect="xla", state="f32"):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target. ``workers``:
     on CPU worker processes: the error of each snapshot (:meth:`WorkerSession.snapshot`, taken
     while the workers go on), timed at the end of the last pass that the snapshot holds
@@ -144,6 +149,8 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
               light_sampling=light_sampling, fences=fences)
     if intersect != "xla":
         kw["intersect"] = intersect
+    if state != "f32":
+        kw["state"] = state
     if workers:
         from .workers import WorkerSession
 
@@ -161,6 +168,7 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
         r = _first_below(_pass_points(s), reference, target, max_seconds)
     r["fences"] = s.cfg.fences
     r["intersect"] = intersect
+    r["state"] = state
     return r
 
 
@@ -218,6 +226,8 @@ def main(argv=None) -> int:
                    "on, off (fusion fences, jaxpt.fusion)")
     p.add_argument("--intersect", default="xla", help="comma list: xla (the default), pallas (one "
                    "Pallas kernel for the nearest hit, scene values baked in: jaxpt.pallas_hit)")
+    p.add_argument("--state", default="f32", help="comma list: f32 (the default), packed (the "
+                   "pool's direction, throughput, radiance, pdf and eta2 in float16 between segments)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
@@ -233,8 +243,11 @@ def main(argv=None) -> int:
     for x in a.intersect.split(","):
         if x not in INTERSECTS:
             p.error(f"--intersect {x!r}: expected one of {', '.join(INTERSECTS)}")
-    if a.workers and a.intersect != "xla":
-        p.error("--intersect pallas runs in this process only, not with --workers")
+    for x in a.state.split(","):
+        if x not in STATES:
+            p.error(f"--state {x!r}: expected one of {', '.join(STATES)}")
+    if a.workers and (a.intersect != "xla" or a.state != "f32"):
+        p.error("--intersect and --state run in this process only, not with --workers")
 
     from . import distributed, peer_mitsuba
     from .converge import load_reference
@@ -282,24 +295,24 @@ def main(argv=None) -> int:
             for variant in a.variants.split(","):
                 for nee in a.nee.split(","):
                     for pool in pools:
-                        for rng, ls, fe, ix in _choices(a):
+                        for rng, ls, fe, ix, stt in _choices(a):
                             r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
                                            pool_size=pool, devices=devices, rng=rng, light_sampling=ls,
                                            fences=fe, workers=a.workers,
-                                           worker_pool=worker_pool, intersect=ix)
+                                           worker_pool=worker_pool, intersect=ix, state=stt)
                             r["scene"] = path
-                            r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
+                            r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng, stt), copy_bps)
                             out["runs"].append(r)
                             _log(r)
             ref = None
             if a.reference and si == 0:
                 ref, _ = load_reference(a.reference, w, h)
                 for nee in a.nee.split(","):
-                    for rng, ls, fe, ix in _choices(a):
+                    for rng, ls, fe, ix, stt in _choices(a):
                         r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
                                           max_seconds=a.max_seconds, devices=devices, rng=rng,
                                           light_sampling=ls, fences=fe, workers=a.workers,
-                                          worker_pool=worker_pool, intersect=ix)
+                                          worker_pool=worker_pool, intersect=ix, state=stt)
                         r.update(scene=path, nee=nee == "on", rng=rng, light_sampling=ls)
                         out.setdefault("time_to_error", []).append(r)
                         _log(r)
@@ -318,9 +331,9 @@ _FENCES = {"auto": None, "on": True, "off": False}
 
 
 def _choices(a):
-    """(rng, light_sampling, fences, intersect) of the command line, the first of each first."""
-    return [(r, ls, _FENCES[f], x) for r in a.rng.split(",") for ls in a.light_sampling.split(",")
-            for f in a.fences.split(",") for x in a.intersect.split(",")]
+    """(rng, light_sampling, fences, intersect, state) of the command line, the first of each first."""
+    return [(r, ls, _FENCES[f], x, st) for r in a.rng.split(",") for ls in a.light_sampling.split(",")
+            for f in a.fences.split(",") for x in a.intersect.split(",") for st in a.state.split(",")]
 
 
 def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
@@ -370,9 +383,8 @@ def ratios(out: dict) -> list[dict]:
 
 
 def _log(r):
-    keys = ("renderer", "scene", "variant", "nee", "rng", "light_sampling", "fences", "intersect", "devices",
-            "pool_size",
-            "spp", "compile_seconds",
+    keys = ("renderer", "scene", "variant", "nee", "rng", "light_sampling", "fences", "intersect", "state",
+            "devices", "pool_size", "spp", "compile_seconds",
             "samples_per_second", "segments_per_second", "peak_bytes", "seconds", "relmse",
             "samples_per_second_ratio", "seconds_to_target_ratio")
     line = "  ".join(f"{k}={_fmt(r[k])}" for k in keys if k in r)

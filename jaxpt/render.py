@@ -24,7 +24,7 @@ from .film import FilmLayout, check_filter, resolve
 from .scene import Scene
 from .camera import exact_film_positions
 from .vecmath import round_up
-from .wavefront import (DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig, _keys,
+from .wavefront import (DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, STATES, VARIANTS, PassConfig, _keys,
                         camera_uniforms, run_pass)
 
 
@@ -200,13 +200,17 @@ class RenderSession:
         spheres baked in as constants, so every change of a scene value compiles a new pass; no
         meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
         is slow). The hits are the same (docs/PERF.md, session 15, for its speed).
+      state: the path pool's lane state between segments: ``"f32"`` (default, the working
+        precision) or ``"packed"`` (direction, throughput, radiance, pdf and eta2 stored as
+        float16 and computed in float32: 22 fewer bytes per lane; the image changes by float16
+        rounding, an experiment for issue 9's lever; docs/PERF.md, session 15).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
                  rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
-                 intersect: str = "xla"):
+                 intersect: str = "xla", state: str = "f32"):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
@@ -215,6 +219,8 @@ class RenderSession:
             raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
         if light_sampling not in LIGHT_SAMPLINGS:
             raise ValueError(f"unknown light_sampling {light_sampling!r}; expected one of {LIGHT_SAMPLINGS}")
+        if state not in STATES:
+            raise ValueError(f"unknown state {state!r}; expected one of {STATES}")
         if intersect not in INTERSECTS:
             raise ValueError(f"unknown intersect {intersect!r}; expected one of {INTERSECTS}")
         cam = scene.camera
@@ -248,7 +254,8 @@ class RenderSession:
             baked = baked_primitives(scene)
         self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
                               variant=variant, rng=rng, light_sampling=light_sampling, fences=fences,
-                              pallas=baked, pallas_interpret=baked is not None and self._platform == "cpu")
+                              pallas=baked, pallas_interpret=baked is not None and self._platform == "cpu",
+                              state=state)
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0

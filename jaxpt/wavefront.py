@@ -62,6 +62,9 @@ class PassConfig:
     pallas: tuple | None = None  # the scene's cubes and spheres baked for the Pallas nearest hit
     # (jaxpt.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
     pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
+    state: str = "f32"  # the loop's lane state: "f32" (working precision) or "packed" (issue 9's
+    # float16 lever: direction, throughput, radiance, pdf and eta2 kept as float16 between
+    # segments, computed in float32; an experiment, docs/PERF.md, session 15)
 
 
 class PoolState(NamedTuple):
@@ -85,6 +88,20 @@ class PoolState(NamedTuple):
     medium: jax.Array | None = None  # (P,) material id of the medium the ray is in, -1 none
     v_prev: jax.Array | None = None  # (P,3) last scattering vertex (MIS across matched boundaries)
     s_index: jax.Array | None = None  # (P,) uint32 the lane's sample index in its cell (rng "sobol")
+
+
+STATES = ("f32", "packed")
+_PACKED = ("d", "beta", "L", "pdf_prev", "eta2")  # the float16 fields of a "packed" state
+
+
+def _pack(st: PoolState) -> PoolState:
+    """The "packed" state between segments: ``_PACKED`` fields as float16 (round to nearest;
+    radiance above float16's 65504 would become inf and be dropped by the film guard)."""
+    return st._replace(**{f: getattr(st, f).astype(jnp.float16) for f in _PACKED})
+
+
+def _unpack(st: PoolState, dt) -> PoolState:
+    return st._replace(**{f: getattr(st, f).astype(dt) for f in _PACKED})
 
 
 def _permute_lanes(st: PoolState, variant: str) -> PoolState:
@@ -244,7 +261,11 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         cell, s = _keys(cfg, jnp.maximum(sid, 0), pass_index)
         return lane_hash(seed, cell, s, bounce, cfg.rng)
 
+    packed = cfg.state == "packed"
+
     def body(st: PoolState) -> PoolState:
+        if packed:
+            st = _unpack(st, dt)
         if cfg.variant in ("compact", "sort") and not scan:
             st = _permute_lanes(st, cfg.variant)
         # Generate camera rays for free lanes (regeneration), or refill all at once (masking).
@@ -443,8 +464,9 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], L, 0.0), mode="drop")
         sid = jnp.where(term, -1, sid)
         segments = st.segments + jnp.sum(active, dtype=jnp.int32)
-        return PoolState(next_id, sid, key, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
-                         nonfinite, segments, medium if med else None, v_prev if med else None, s_index)
+        out = PoolState(next_id, sid, key, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
+                        nonfinite, segments, medium if med else None, v_prev if med else None, s_index)
+        return _pack(out) if packed else out
 
     def cond(st: PoolState):
         return (st.next_id < n_total) | jnp.any(st.sid >= 0)
@@ -459,6 +481,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32),
         medium=jnp.full((P,), -1, jnp.int32) if med else None, v_prev=z3 if med else None,
         s_index=jnp.zeros((P,), jnp.uint32) if cfg.rng == "sobol" else None)
+    if packed:
+        init = _pack(init)
     with fences(traced_one(k_valid, dt) if cfg.fences else None):
         if cfg.depth <= 0:
             final = init
@@ -467,6 +491,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             final, _ = jax.lax.scan(lambda st, _: (body(st), None), init, None, length=cfg.depth)
         else:
             final = jax.lax.while_loop(cond, body, init)
+    if packed:
+        final = _unpack(final, dt)
     if scan:
         ok = jnp.all(jnp.isfinite(final.L), axis=-1) & (jnp.arange(P, dtype=jnp.int32) < n_total)
         buf = jnp.where(ok[:, None], final.L, 0.0).reshape(cfg.k, lay.cells_h, lay.cells_w, 3)

@@ -39,9 +39,9 @@ def _while_eqns(jaxpr):
                     yield from _while_eqns(inner)
 
 
-def _carried_lane_bytes(scene, pool, rng):
+def _carried_lane_bytes(scene, pool, rng, state="f32"):
     """Bytes per lane of the while loop's carry, read from the traced program itself."""
-    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng)
+    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng, state=state)
     assert s.cfg.pool == pool
     jaxpr = jax.make_jaxpr(lambda *a: _pass_body(*a, cfg=s.cfg))(*s._args(4))
     loops = list(_while_eqns(jaxpr.jaxpr))
@@ -50,12 +50,14 @@ def _carried_lane_bytes(scene, pool, rng):
     return sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in avals if a.shape and a.shape[0] == pool)
 
 
-@pytest.mark.parametrize("rng", ["sobol", "hash"])
+@pytest.mark.parametrize("rng,state", [("sobol", "f32"), ("hash", "f32"), ("sobol", "packed")])
 @pytest.mark.parametrize("name", ["cornell.txt", "medium.txt"])
-def test_lane_bytes_is_what_the_loop_carries(name, rng):
+def test_lane_bytes_is_what_the_loop_carries(name, rng, state):
     scene = build_scene(_small(SCENES / name))
     pool = 96  # differs from the pass buffer's length (k * cells = 256 at 8x8, 4 spp)
-    assert bench.lane_bytes(scene, rng) == _carried_lane_bytes(scene, pool, rng)
+    assert bench.lane_bytes(scene, rng, state) == _carried_lane_bytes(scene, pool, rng, state)
+    if state == "packed":  # 11 float32 values of the lane become float16
+        assert bench.lane_bytes(scene, rng, state) == bench.lane_bytes(scene, rng) - 22
 
 
 def test_bandwidth_bound_arithmetic():
