@@ -255,60 +255,15 @@ def test_media_nesting_sets_exteriors_and_the_camera_medium():
     balls get the fog as their exterior (the ball of glass no interior: it is clear), the sensor
     starts in the fog, and a purely absorbing medium has albedo 0 (Mitsuba renders this scene
     without NaN: checked by hand, Mitsuba is not a test dependency)."""
-    text = """
-MATERIAL 0
-RGB 0.5 0.5 0.5
-MATERIAL 1
-RGB 0 0 0
-SCATTER 1
-ABSCOEFF 0.3 0 0
-RSCTCOEFF 0
-MATERIAL 2
-RGB 1 1 1
-REFR 1
-REFRIOR 1.5
-MATERIAL 3
-RGB 1 1 1
-EMITTANCE 2
-CAMERA
-RES 4 4
-FOVY 30
-ITERATIONS 1
-DEPTH 5
-FILE x.png
-frame 0
-EYE 0 0 5
-VIEW 0 0 -1
-UP 0 1 0
-OBJECT 0
-sphere
-material 1
-frame 0
-TRANS 0 0 0
-ROTAT 0 0 0
-SCALE 20 20 20
-OBJECT 1
-sphere
-material 2
-frame 0
-TRANS 1 0 0
-ROTAT 0 0 0
-SCALE 1 1 1
-OBJECT 2
-sphere
-material 0
-frame 0
-TRANS -1 0 0
-ROTAT 0 0 0
-SCALE 1 1 1
-OBJECT 3
-cube
-material 3
-frame 0
-TRANS 0 30 0
-ROTAT 0 0 0
-SCALE 1 1 1
-"""
+    mats = ("RGB 0.5 0.5 0.5", "RGB 0 0 0\nSCATTER 1\nABSCOEFF 0.3 0 0\nRSCTCOEFF 0",
+            "RGB 1 1 1\nREFR 1\nREFRIOR 1.5", "RGB 1 1 1\nEMITTANCE 2")
+    objs = (("sphere", 1, "0 0 0", 20), ("sphere", 2, "1 0 0", 1), ("sphere", 0, "-1 0 0", 1),
+            ("cube", 3, "0 30 0", 1))
+    text = "".join(f"MATERIAL {i}\n{m}\n" for i, m in enumerate(mats))
+    text += ("CAMERA\nRES 4 4\nFOVY 30\nITERATIONS 1\nDEPTH 5\nFILE x.png\n"
+             "frame 0\nEYE 0 0 5\nVIEW 0 0 -1\nUP 0 1 0\n")
+    text += "".join(f"OBJECT {i}\n{kind}\nmaterial {m}\nframe 0\nTRANS {t}\nROTAT 0 0 0\nSCALE {c} {c} {c}\n"
+                    for i, (kind, m, t, c) in enumerate(objs))
     desc = parse_scene(text)
     d, _ = peer_mitsuba.scene_dict(desc)
     fog = d["object_0"]["interior"]
