@@ -27,7 +27,9 @@ RSCTCOEFF`` per channel, ``albedo = RSCTCOEFF / sigma_t``, isotropic phase) as t
 An index-matched boundary (``REFR 0``) is a ``null`` BSDF; a glass boundary the ``dielectric``.
 Two conventions differ (both in the notes): jaxpt counts an index-matched crossing as a segment
 toward ``DEPTH`` and Mitsuba does not, and Mitsuba samples free paths in one channel per path where
-jaxpt uses spectral MIS (both unbiased).
+jaxpt uses spectral MIS (both unbiased). Mitsuba 3.9.1's volpath loses about 2% of the light when a
+null boundary lies 0.05 from other surfaces, even with no medium inside; its path integrator does
+not (docs/CONVERGENCE.md, "Media against Mitsuba"). So a disagreement there is not a check of jaxpt.
 
 Timing: Mitsuba renders the spp increments between the points (seed = point index) and the
 images are averaged with spp weights (exact for a box filter), so ``seconds`` are cumulative like
