@@ -48,12 +48,12 @@ def _peak_bytes() -> int | None:
 
 def lane_bytes(scene, rng: str = DEFAULT_RNG, state: str = "f32") -> int:
     """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``;
-    ``state="packed"``: d, beta, L, pdf_prev and eta2 in float16)."""
+    ``state="packed"``: beta and eta2 in float16)."""
     f = 4 if scene.camera.eye.dtype == np.float32 else 8
     h = 2 if state == "packed" else f
-    # sid, bounce (int32), key (uint32); o (3 floats); d, beta, L (3 each); pdf_prev, eta2;
+    # sid, bounce (int32), key (uint32); o, d, L (3 floats each); beta (3); pdf_prev; eta2;
     # delta_prev (bool)
-    n = 4 + 4 + 4 + 3 * f + 9 * h + 2 * h + 1
+    n = 4 + 4 + 4 + 9 * f + 3 * h + f + h + 1
     if scene.features.media:
         n += 4 + 3 * f  # medium id, last scattering vertex
     if rng == "sobol":
@@ -227,7 +227,7 @@ def main(argv=None) -> int:
     p.add_argument("--intersect", default="xla", help="comma list: xla (the default), pallas (one "
                    "Pallas kernel for the nearest hit, scene values baked in: jaxpt.pallas_hit)")
     p.add_argument("--state", default="f32", help="comma list: f32 (the default), packed (the "
-                   "pool's direction, throughput, radiance, pdf and eta2 in float16 between segments)")
+                   "pool's throughput and eta2 in float16 between segments)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--workers", type=int, default=None, metavar="N",

@@ -110,7 +110,8 @@ _CACHE: dict = {}
 class Probe:
     """Renders for one case and remembers whether every image was clean."""
 
-    def __init__(self):
+    def __init__(self, state: str = "f32"):
+        self.state = state  # the pool's lane state (RenderSession(state=...))
         self.images = 0
         self.bad_images = 0  # images with a non-finite pixel
         self.nonfinite = 0  # samples dropped by the film guard
@@ -118,12 +119,13 @@ class Probe:
     def render(self, desc, *, spp, key, depth=None, nee=True, dtype=np.float32, filter="box"):
         dt = np.dtype(dtype)
         try:
-            ck = (desc, spp, key, depth, nee, dt.name, filter)
+            ck = (desc, spp, key, depth, nee, dt.name, filter, self.state)
             hash(ck)
         except TypeError:
-            ck = (repr(desc), spp, key, depth, nee, dt.name, filter)
+            ck = (repr(desc), spp, key, depth, nee, dt.name, filter, self.state)
         if ck not in _CACHE:
-            _CACHE[ck] = _render(desc, spp=spp, key=key, depth=depth, nee=nee, dtype=dt, filter=filter)
+            _CACHE[ck] = _render(desc, spp=spp, key=key, depth=depth, nee=nee, dtype=dt, filter=filter,
+                                 state=self.state)
         img, nonfinite = _CACHE[ck]
         self.images += 1
         self.nonfinite += nonfinite
@@ -131,7 +133,7 @@ class Probe:
         return img
 
 
-def _render(desc, *, spp, key, depth, nee, dtype, filter):
+def _render(desc, *, spp, key, depth, nee, dtype, filter, state="f32"):
     import jax
 
     from .build import build_scene
@@ -139,7 +141,7 @@ def _render(desc, *, spp, key, depth, nee, dtype, filter):
 
     def go():
         sc = build_scene(desc, dtype=dtype)
-        s = RenderSession(sc, spp=spp, key=key, depth=depth, nee=nee, filter=filter)
+        s = RenderSession(sc, spp=spp, key=key, depth=depth, nee=nee, filter=filter, state=state)
         for _ in s.passes():
             pass
         return s.image(), int(s.nonfinite_samples)
@@ -220,9 +222,10 @@ class Case:
     f64: Callable[[], tuple] | None = None  # (desc, spp, depth, nee): the scene for f32 vs f64
 
 
-def run_case(case: Case) -> dict:
-    """Run one case; a crash, a non-finite image or a dropped sample fails it."""
-    probe = Probe()
+def run_case(case: Case, state: str = "f32") -> dict:
+    """Run one case; a crash, a non-finite image or a dropped sample fails it. ``state``: the
+    pool's lane state of its renders (``"packed"``: the float16 lever, docs/PERF.md session 15)."""
+    probe = Probe(state)
     t0 = time.perf_counter()
     try:
         measured, passed, details = case.fn(probe)

@@ -201,9 +201,9 @@ class RenderSession:
         meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
         is slow). The hits are the same (docs/PERF.md, session 15, for its speed).
       state: the path pool's lane state between segments: ``"f32"`` (default, the working
-        precision) or ``"packed"`` (direction, throughput, radiance, pdf and eta2 stored as
-        float16 and computed in float32: 22 fewer bytes per lane; the image changes by float16
-        rounding, an experiment for issue 9's lever; docs/PERF.md, session 15).
+        precision) or ``"packed"`` (throughput and eta2 stored as float16 and computed in
+        float32: 8 fewer bytes per lane; the image changes by float16 rounding, an experiment
+        for issue 9's lever; docs/PERF.md, session 15).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",

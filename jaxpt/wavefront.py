@@ -63,8 +63,8 @@ class PassConfig:
     # (jaxpt.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
     pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
     state: str = "f32"  # the loop's lane state: "f32" (working precision) or "packed" (issue 9's
-    # float16 lever: direction, throughput, radiance, pdf and eta2 kept as float16 between
-    # segments, computed in float32; an experiment, docs/PERF.md, session 15)
+    # float16 lever: throughput and eta2 kept as float16 between segments, computed in
+    # float32; an experiment, docs/PERF.md, session 15)
 
 
 class PoolState(NamedTuple):
@@ -91,12 +91,16 @@ class PoolState(NamedTuple):
 
 
 STATES = ("f32", "packed")
-_PACKED = ("d", "beta", "L", "pdf_prev", "eta2")  # the float16 fields of a "packed" state
+# The float16 fields of a "packed" state: the throughput (bounded by Russian roulette and the
+# weights' bounds) and eta2. The rest stays float32: radiance and pdfs exceed float16's range
+# (65504: an emitter of EMITTANCE 1e6 seen directly, a SPECEX 1e6 lobe's pdf of about 1.6e5),
+# and a float16 direction (5e-4 rad) lets a chain of 512 total internal reflections in a sphere
+# wander out of its angle (the stability case tir_depth_512 fails with it).
+_PACKED = ("beta", "eta2")
 
 
 def _pack(st: PoolState) -> PoolState:
-    """The "packed" state between segments: ``_PACKED`` fields as float16 (round to nearest;
-    radiance above float16's 65504 would become inf and be dropped by the film guard)."""
+    """The "packed" state between segments: ``_PACKED`` fields as float16 (round to nearest)."""
     return st._replace(**{f: getattr(st, f).astype(jnp.float16) for f in _PACKED})
 
 

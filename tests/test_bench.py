@@ -56,8 +56,8 @@ def test_lane_bytes_is_what_the_loop_carries(name, rng, state):
     scene = build_scene(_small(SCENES / name))
     pool = 96  # differs from the pass buffer's length (k * cells = 256 at 8x8, 4 spp)
     assert bench.lane_bytes(scene, rng, state) == _carried_lane_bytes(scene, pool, rng, state)
-    if state == "packed":  # 11 float32 values of the lane become float16
-        assert bench.lane_bytes(scene, rng, state) == bench.lane_bytes(scene, rng) - 22
+    if state == "packed":  # 4 float32 values of the lane become float16
+        assert bench.lane_bytes(scene, rng, state) == bench.lane_bytes(scene, rng) - 8
 
 
 def test_bandwidth_bound_arithmetic():

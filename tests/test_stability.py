@@ -20,3 +20,14 @@ def test_stability_case(name):
     r = run_case(CASES[name])
     assert r["passed"], f"{name}: expected {r['expectation']}; measured {r['measured']}"
     assert r["nonfinite_samples"] == 0
+
+
+@pytest.mark.parametrize("name", ["tir_depth_512", "tiny_bright_emitter"])
+def test_packed_state_passes_the_stiff_cases(name):
+    """The packed lane state (float16 throughput and eta2) on two stiff cases: 512 total internal
+    reflections in a sphere (a packing with a float16 direction, tried first, fails this case:
+    the chain wanders out of its angle) and a tiny light of EMITTANCE 1e6 (radiance and pdfs
+    stay float32 because their range exceeds float16's 65504; docs/PERF.md, session 15)."""
+    r = run_case(CASES[name], state="packed")
+    assert r["passed"], f"{name}: expected {r['expectation']}; measured {r['measured']}"
+    assert r["nonfinite_samples"] == 0
