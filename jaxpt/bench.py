@@ -291,6 +291,10 @@ def main(argv=None) -> int:
         for si, path in enumerate(scenes):
             desc = load_scene(path).with_camera(width=w, height=h)
             scene = build_scene(desc)
+            if "pallas" in a.intersect.split(",") and scene.meshes is not None:
+                print(f"jaxpt bench: {path}: --intersect pallas does not support scenes with meshes",
+                      file=sys.stderr)
+                return 2
             pools = [int(x) for x in a.pool_sizes.split(",")] if a.pool_sizes else [None]
             for variant in a.variants.split(","):
                 for nee in a.nee.split(","):

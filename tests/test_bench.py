@@ -97,6 +97,9 @@ def test_bench_json_report(capsys):
     assert (r["intersect"], rp["intersect"]) == ("xla", "pallas") and rp["image_mean"] == r["image_mean"]
     with pytest.raises(SystemExit):
         bench.main(["--intersect", "cuda"])
+    mesh = ["--scenes", str(SCENES / "mesh.txt"), "--intersect", "pallas", "--mitsuba", "off"]
+    assert bench.main(mesh) == 2
+    assert "does not support scenes with meshes" in capsys.readouterr().err
     assert r["spp"] == 2 and r["nee"] is True and r["samples_per_second"] > 0
     assert 3.0 <= r["segments_per_sample"] <= 8.0  # the seed scene at depth 8
     bw = r["bandwidth"]
