@@ -202,8 +202,9 @@ class RenderSession:
         is slow). The hits are the same (docs/PERF.md, session 15, for its speed).
       state: the path pool's lane state between segments: ``"f32"`` (default, the working
         precision) or ``"packed"`` (throughput and eta2 stored as float16 and computed in
-        float32: 8 fewer bytes per lane; the image changes by float16 rounding, an experiment
-        for issue 9's lever; docs/PERF.md, session 15).
+        float32: 8 fewer bytes per lane; each stored throughput is rounded by up to 2^-11
+        relative, which can bias an image by up to that much: not for reference checks; an
+        experiment for issue 9's lever; docs/PERF.md, session 15).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",

@@ -92,10 +92,12 @@ class PoolState(NamedTuple):
 
 STATES = ("f32", "packed")
 # The float16 fields of a "packed" state: the throughput (bounded by Russian roulette and the
-# weights' bounds) and eta2. The rest stays float32: radiance and pdfs exceed float16's range
-# (65504: an emitter of EMITTANCE 1e6 seen directly, a SPECEX 1e6 lobe's pdf of about 1.6e5),
-# and a float16 direction (5e-4 rad) lets a chain of 512 total internal reflections in a sphere
-# wander out of its angle (the stability case tir_depth_512 fails with it).
+# weights' bounds) and eta2, each rounded by up to 2^-11 relative where it is stored (a bias of
+# up to that size where every path carries the same value: the stability case
+# media_camera_inside measures 2.6e-4 against its 1e-4 tolerance). The rest stays float32:
+# radiance and pdfs exceed float16's range (65504: an emitter of EMITTANCE 1e6 seen directly, a
+# SPECEX 1e6 lobe's pdf of about 1.6e5), and a float16 direction (5e-4 rad) lets a chain of 512
+# total internal reflections in a sphere wander out of its angle (tir_depth_512 fails with it).
 _PACKED = ("beta", "eta2")
 
 
