@@ -203,8 +203,9 @@ class RenderSession:
       state: the path pool's lane state between segments: ``"f32"`` (default, the working
         precision) or ``"packed"`` (throughput and eta2 stored as float16 and computed in
         float32: 8 fewer bytes per lane; each stored throughput is rounded by up to 2^-11
-        relative, which can bias an image by up to that much: not for reference checks; an
-        experiment for issue 9's lever; docs/PERF.md, session 15).
+        relative, which can bias an image by about that much per segment where the rounding does
+        not average out: not for reference checks; an experiment for issue 9's lever;
+        docs/PERF.md, session 15).
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
