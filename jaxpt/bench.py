@@ -29,7 +29,7 @@ from .build import build_scene
 from .bundled import bundled_scene
 from .metrics import relmse
 from .render import RenderSession, default_pool_size, device_kind
-from .wavefront import DEFAULT_RNG, INTERSECTS, STATES
+from .wavefront import DEFAULT_RNG, INTERSECTS, PACKED_FIELDS, STATES
 from .scene_file import load_scene
 
 
@@ -50,10 +50,10 @@ def lane_bytes(scene, rng: str = DEFAULT_RNG, state: str = "f32") -> int:
     """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``;
     ``state="packed"``: beta and eta2 in float16)."""
     f = 4 if scene.camera.eye.dtype == np.float32 else 8
-    h = 2 if state == "packed" else f
-    # sid, bounce (int32), key (uint32); o, d, L (3 floats each); beta (3); pdf_prev; eta2;
-    # delta_prev (bool)
-    n = 4 + 4 + 4 + 9 * f + 3 * h + f + h + 1
+    half = PACKED_FIELDS if state == "packed" else ()
+    # sid, bounce (int32), key (uint32); the float fields (float16 where packed); delta_prev (bool)
+    widths = {"o": 3, "d": 3, "beta": 3, "L": 3, "pdf_prev": 1, "eta2": 1}
+    n = 4 + 4 + 4 + sum(w * (2 if k in half else f) for k, w in widths.items()) + 1
     if scene.features.media:
         n += 4 + 3 * f  # medium id, last scattering vertex
     if rng == "sobol":
@@ -98,11 +98,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     ``worker_pool``: a :class:`jaxpt.workers.WorkerPool` of ``workers`` processes to render on
     (default: processes of the run's own)."""
     kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
-              light_sampling=light_sampling, fences=fences)
-    if intersect != "xla":  # (worker processes take the defaults only)
-        kw["intersect"] = intersect
-    if state != "f32":
-        kw["state"] = state
+              light_sampling=light_sampling, fences=fences, **_experiments(intersect, state))
     if workers:
         from .workers import WorkerSession
 
@@ -138,6 +134,13 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     }
 
 
+def _experiments(intersect: str, state: str) -> dict:
+    """The session options of issue 9's experiments, only where they differ from the defaults
+    (worker processes take the defaults only: ``main`` refuses the experiments with workers)."""
+    chosen = (("intersect", intersect, "xla"), ("state", state, "f32"))
+    return {k: v for k, v, default in chosen if v != default}
+
+
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
                   seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
                   fences=None, workers=None, worker_pool=None, intersect="xla", state="f32"):
@@ -146,11 +149,7 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
     while the workers go on), timed at the end of the last pass that the snapshot holds
     (``worker_pool``: as for :func:`throughput`)."""
     kw = dict(key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
-              light_sampling=light_sampling, fences=fences)
-    if intersect != "xla":
-        kw["intersect"] = intersect
-    if state != "f32":
-        kw["state"] = state
+              light_sampling=light_sampling, fences=fences, **_experiments(intersect, state))
     if workers:
         from .workers import WorkerSession
 

@@ -22,20 +22,6 @@ from . import shapes as S
 from .vecmath import round_up
 
 
-def _primitives(scene):
-    """(kind, aligned, row) of every cube, then every sphere: the world row of an aligned one (as
-    floats), else its to-object map (3, 4), as ``shapes.prim_t`` takes them."""
-    out = []
-    for kind, sh in ((S.KIND_CUBE, scene.cubes), (S.KIND_SPHERE, scene.spheres)):
-        if sh is None:
-            continue
-        world, to_obj = np.asarray(sh.world, np.float32), np.asarray(sh.to_object, np.float32)
-        for j in range(sh.material.shape[0]):
-            aligned = j < len(sh.axis_aligned) and bool(sh.axis_aligned[j])
-            out.append((kind, aligned, [float(x) for x in world[j]] if aligned else to_obj[j]))
-    return out
-
-
 def _rows(prims, o3, d3, tmin):
     """Each primitive's t for the rays (component tuples), as ``shapes.intersect_kind``."""
     inv_d, zero = S._slab_dirs(d3)
@@ -48,8 +34,16 @@ def baked_primitives(scene) -> tuple:
     configuration: one program per set of scene values)."""
     if scene.meshes is not None:
         raise ValueError("the Pallas nearest hit does not support scenes with meshes")
-    prims = tuple((kind, aligned, tuple(float(x) for x in np.ravel(w)))
-                  for kind, aligned, w in _primitives(scene))
+    prims = []  # every cube, then every sphere: an aligned one's world row, else its to-object map
+    for kind, sh in ((S.KIND_CUBE, scene.cubes), (S.KIND_SPHERE, scene.spheres)):
+        if sh is None:
+            continue
+        world, to_obj = np.asarray(sh.world, np.float32), np.asarray(sh.to_object, np.float32)
+        for j in range(sh.material.shape[0]):
+            aligned = j < len(sh.axis_aligned) and bool(sh.axis_aligned[j])
+            row = world[j] if aligned else to_obj[j]
+            prims.append((kind, aligned, tuple(float(x) for x in np.ravel(row))))
+    prims = tuple(prims)
     if not prims:
         raise ValueError("the Pallas nearest hit needs a scene with cubes or spheres")
     return prims

@@ -98,16 +98,16 @@ STATES = ("f32", "packed")
 # radiance and pdfs exceed float16's range (65504: an emitter of EMITTANCE 1e6 seen directly, a
 # SPECEX 1e6 lobe's pdf of about 1.6e5), and a float16 direction (5e-4 rad) lets a chain of 512
 # total internal reflections in a sphere wander out of its angle (tir_depth_512 fails with it).
-_PACKED = ("beta", "eta2")
+PACKED_FIELDS = ("beta", "eta2")
 
 
 def _pack(st: PoolState) -> PoolState:
-    """The "packed" state between segments: ``_PACKED`` fields as float16 (round to nearest)."""
-    return st._replace(**{f: getattr(st, f).astype(jnp.float16) for f in _PACKED})
+    """The "packed" state between segments: ``PACKED_FIELDS`` as float16 (round to nearest)."""
+    return st._replace(**{f: getattr(st, f).astype(jnp.float16) for f in PACKED_FIELDS})
 
 
 def _unpack(st: PoolState, dt) -> PoolState:
-    return st._replace(**{f: getattr(st, f).astype(dt) for f in _PACKED})
+    return st._replace(**{f: getattr(st, f).astype(dt) for f in PACKED_FIELDS})
 
 
 def _permute_lanes(st: PoolState, variant: str) -> PoolState:
