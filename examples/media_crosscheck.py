@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxpt import peer_mitsuba  # noqa: E402
+from jaxpt import metrics, peer_mitsuba  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
 from jaxpt.render import RenderSession  # noqa: E402
 from jaxpt.scene_file import load_scene  # noqa: E402
@@ -61,9 +61,9 @@ def mitsuba_runs(desc, spp, runs, integrator=None):
 
 
 def block_means(imgs):
-    n, h, w, c = imgs.shape
-    bh, bw = h // BLOCKS, w // BLOCKS
-    return imgs[:, : bh * BLOCKS, : bw * BLOCKS].reshape(n, BLOCKS, bh, BLOCKS, bw, c).mean(axis=(2, 4))
+    """``jaxpt.metrics.block_means`` of each run: tiles of 1/BLOCKS of the shorter side."""
+    b = min(imgs.shape[1:3]) // BLOCKS
+    return np.stack([metrics.block_means(x, b) for x in imgs])
 
 
 def compare(jx, mt) -> dict:
