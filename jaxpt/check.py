@@ -29,6 +29,8 @@ from typing import Callable
 
 import numpy as np
 
+from .metrics import block_means
+
 __all__ = ["Case", "Probe", "battery", "scene_battery", "run_case", "scale_desc", "main"]
 
 # ----------------------------------------------------------------------------------- scenes
@@ -157,11 +159,6 @@ def clear_cache():
 
 
 # ------------------------------------------------------------------------------ statistics
-
-def block_means(img, b):
-    h, w = img.shape[0] // b * b, img.shape[1] // b * b
-    return img[:h, :w].reshape(h // b, b, w // b, b, -1).mean(axis=(1, 3))
-
 
 def f_limit(n: int, q: float = 0.999) -> float:
     """The q quantile of F(n, n) (scipy if present, else the log-normal approximation)."""

@@ -63,12 +63,6 @@ UP 0 1 0
     return mats + cam + objs + extra_objects
 
 
-def block_means(img, b):
-    """Means of the b x b pixel blocks of an (H, W, C) image (a partial edge block dropped)."""
-    h, w = img.shape[0] // b * b, img.shape[1] // b * b
-    return img[:h, :w].reshape(h // b, b, w // b, b, -1).mean(axis=(1, 3))
-
-
 @pytest.fixture
 def seed_scene_path():
     from pathlib import Path

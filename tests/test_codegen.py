@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import FAST_CODEGEN_FLAG, block_means
+from conftest import FAST_CODEGEN_FLAG
 from jaxpt.build import build_scene
+from jaxpt.metrics import block_means
 from jaxpt.render import render
 from jaxpt.scene_file import load_scene
 

@@ -17,9 +17,9 @@ import pytest
 from scipy import stats
 
 import jaxpt
-from conftest import block_means
 from jaxpt import distributed as dist
 from jaxpt import read_image
+from jaxpt.metrics import block_means
 
 ROOT = Path(jaxpt.__file__).resolve().parent.parent
 

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import block_means, box_scene
+from conftest import box_scene
 from jaxpt import bvh
 from jaxpt.build import build_scene
 from jaxpt.errors import SceneError
+from jaxpt.metrics import block_means
 from jaxpt.obj import box_mesh, icosphere, write_obj
 from jaxpt.render import render as jaxpt_render
 from jaxpt.scene_file import parse_scene

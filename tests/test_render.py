@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import block_means, box_scene
+from conftest import box_scene
 from jaxpt.build import build_scene
-from jaxpt.metrics import relmse
+from jaxpt.metrics import block_means, relmse
 from jaxpt.render import RenderSession, render
 from jaxpt.scene_file import load_scene, parse_scene
 
