@@ -139,6 +139,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--light-sampling", choices=LIGHT_SAMPLINGS, default="area",
                    help="cube lights: area (default; the faces the point sees, by area) or solid_angle "
                         "(near faces uniformly in solid angle: fewer samples, dearer ones on a CPU)")
+    r.add_argument("--target-relmse", type=_positive_float, metavar="X",
+                   help="stop once the relMSE estimated from the passes (no reference: "
+                        "jaxpt.metrics.PassNoise) is at most X, the spp being the most; the estimate "
+                        "errs high, so the render stops late rather than early")
     r.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no summary line")
     r.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
@@ -393,6 +397,9 @@ def _render_frames(args, worker_pool) -> int:
                                      or args.process_id is not None):
         raise UsageError("--workers runs its own processes: it does not combine with --devices or the "
                          "multi-host flags")
+    if args.workers is not None and args.target_relmse is not None:
+        raise UsageError("--target-relmse estimates the error from every pass's image, which the workers "
+                         "keep until the end: use it without --workers")
     device_list = None if args.workers is not None else _init_devices(args)
     import jax
 
@@ -440,7 +447,8 @@ def _render_frames(args, worker_pool) -> int:
                                     **options)
         else:
             session = RenderSession(scene, spp=cam.iterations, devices=device_list, reduction=args.reduction,
-                                    **options)
+                                    noise=args.target_relmse is not None, **options)
+        estimate, reached = None, False
         with _StopAfterPass() as stop:
             try:
                 session.compile()
@@ -454,6 +462,14 @@ def _render_frames(args, worker_pool) -> int:
                         done = info.spp_done
                         if stop.requested:
                             break
+                        if args.target_relmse is not None:
+                            estimate = session.noise.relmse()
+                            if estimate is not None:
+                                if bar is not None:
+                                    bar.set_postfix_str(f"relMSE~{estimate:.2g}")
+                                if estimate <= args.target_relmse:
+                                    reached = True
+                                    break
                         if (args.write_every is not None and not session.done
                                 and time.perf_counter() - last_write >= args.write_every):
                             so_far = session.snapshot().image if args.workers is not None else session.image()
@@ -479,11 +495,13 @@ def _render_frames(args, worker_pool) -> int:
                          render_seconds=session.render_seconds, nonfinite_samples=session.nonfinite_samples,
                          segments=session.segments, features=session.features, pool_size=session.cfg.pool,
                          spp_per_pass=getattr(session.cfg, "k", None),
-                         spp_per_device=list(getattr(session, "device_spp", [session.spp_done]))))
+                         spp_per_device=list(getattr(session, "device_spp", [session.spp_done])),
+                         estimated_relmse=estimate, reached_target=reached))
         if not args.quiet and not args.json:
             on = f", {n_dev} devices" if n_dev > 1 else ""
+            est = "" if estimate is None else f", estimated relMSE {estimate:.3g}"
             print(f"wrote {written} ({cam.width}x{cam.height}, {session.spp_done} spp{on}, "
-                  f"{session.render_seconds:.2f} s)", flush=True)
+                  f"{session.render_seconds:.2f} s{est})", flush=True)
         if interrupted:
             break
 
@@ -525,6 +543,9 @@ def _render_frames(args, worker_pool) -> int:
             "nee": args.nee,
             "interrupted": interrupted,
             "checkpoints": checkpoints,
+            "target_relmse": args.target_relmse,
+            "estimated_relmse": runs[0]["estimated_relmse"] if one else [r["estimated_relmse"] for r in runs],
+            "reached_target": runs[0]["reached_target"] if one else [r["reached_target"] for r in runs],
             "version": __version__,
         }
         if not one:

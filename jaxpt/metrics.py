@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["relmse", "rmse", "mean_delta_e", "block_means", "block_mean_error"]
+__all__ = ["relmse", "rmse", "mean_delta_e", "block_means", "block_mean_error", "PassNoise"]
 
 
 def _pair(img, ref):
@@ -93,3 +93,102 @@ def block_mean_error(img, ref, block: int):
     bm_img = block_means(a, block)
     bm_ref = block_means(b, block)
     return (bm_img - bm_ref) / (np.abs(bm_ref) + 1e-3)
+
+
+
+class _Batches:
+    """Weighted Welford over batches: n samples, P batches, mean, M2 = sum k_p (m_p - mean)^2."""
+
+    def __init__(self):
+        self.n, self.passes, self.mean, self.m2 = 0, 0, None, None
+
+    def add(self, m_p, k):
+        if self.mean is None:
+            self.mean, self.m2 = m_p.copy(), np.zeros_like(m_p)
+        else:
+            delta = m_p - self.mean
+            self.mean += delta * (k / (self.n + k))
+            self.m2 += k * delta * (m_p - self.mean)
+        self.n += k
+        self.passes += 1
+
+    def sigma2(self):
+        """The per-sample variance: M2 / (P - 1)."""
+        return self.m2 / (self.passes - 1)
+
+
+class PassNoise:
+    """The error of a progressive render estimated from its passes, with no reference.
+
+    Each pass p adds ``k_p`` samples per pixel, whose mean ``m_p = pass_sum / k_p`` is an
+    independent estimate of the pixel with variance ``sigma^2 / k_p`` (independent samples).
+    The passes are batches (batch means): over ``P`` passes and ``n = sum k_p`` samples, the
+    image is ``m = sum k_p m_p / n`` and ``M2 = sum k_p (m_p - m)^2`` (weighted Welford
+    updates in float64), so ``sigma^2 ~ M2 / (P - 1)`` and ``variance() = sigma^2 / n`` per
+    pixel and channel (unbiased for P >= 2 passes of any sizes).
+
+    ``relmse(eps)`` estimates :func:`relmse` against the true image, whose ``ref^2`` it
+    cannot know. Dividing each pixel's variance by its own ``m^2`` is biased low: a rare bright
+    sample raises a pixel's variance and its mean together (measured 0.37-0.43 of the true
+    relMSE at 64 spp on the seed scene, 0.88-0.94 at 1 024). So the passes are split in two,
+    even and odd, which share no samples, and each half's variance is divided by the other
+    half's mean:
+
+        relmse ~ 1/2 sum over h of mean( sigma_h^2 / n / (m_other(h)^2 + eps) ).
+
+    That is nearly unbiased where the error is small, and errs high where it is large (a noisy
+    mean in the denominator): on the seed scene, 1.03-1.12x the true relMSE at relMSE 1e-3 to
+    1e-2, 1.2-1.3x at 0.05, 1.5-2x at 0.2 (docs/CONVERGENCE.md, session 16). So as a stopping
+    rule it stops late rather than early.
+
+    With independent samples (``rng="hash"``) the batches are what the formula assumes. With the
+    stratified Sobol sampler (the default) the passes' means are more alike than independent
+    ones, and the estimate is higher still (1.04-1.09x at 1e-3, 1.14-1.22x at 1e-2, 1.4-1.55x at
+    0.04). A bias (a clamp, a missing
+    light path) does not show: this is the noise only. ``relmse`` returns None before
+    ``min_passes`` passes (at least 4: two in each half).
+    """
+
+    def __init__(self, min_passes: int = 4):
+        self.min_passes = max(4, int(min_passes))
+        self._half = (_Batches(), _Batches())
+
+    @property
+    def passes(self) -> int:
+        return self._half[0].passes + self._half[1].passes
+
+    @property
+    def samples(self) -> int:
+        return self._half[0].n + self._half[1].n
+
+    def add(self, pass_sum, k: int) -> None:
+        """Add one pass: ``pass_sum`` (H, W, C), the sum of its ``k`` samples per pixel."""
+        k = int(k)
+        if k < 1:
+            raise ValueError(f"a pass has at least one sample per pixel, got k={k}")
+        self._half[self.passes % 2].add(np.asarray(pass_sum, dtype=np.float64) / k, k)
+
+    def mean(self):
+        """The image: the mean of every sample added, (H, W, C) float64 (None before a pass)."""
+        a, b = self._half
+        if b.mean is None:
+            return None if a.mean is None else a.mean.copy()
+        return (a.n * a.mean + b.n * b.mean) / (a.n + b.n)
+
+    def variance(self):
+        """Per-pixel variance of the image's estimate, (H, W, C) float64 (None below 2 passes)."""
+        a, b = self._half
+        if self.passes < 2:
+            return None
+        n = a.n + b.n
+        m2 = a.m2 + b.m2 + (a.n * b.n / n) * (a.mean - b.mean) ** 2  # the halves combined
+        return m2 / (self.passes - 1) / n
+
+    def relmse(self, eps: float = 1e-2) -> float | None:
+        """Estimated relMSE of the image (:func:`relmse`'s formula), or None below ``min_passes``."""
+        if self.passes < self.min_passes:
+            return None
+        a, b = self._half
+        n = self.samples
+        return float(0.5 * (np.mean(a.sigma2() / n / (b.mean ** 2 + eps))
+                            + np.mean(b.sigma2() / n / (a.mean ** 2 + eps))))

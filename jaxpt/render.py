@@ -21,6 +21,7 @@ import numpy as np
 
 from . import sampling
 from .film import FilmLayout, check_filter, resolve
+from .metrics import PassNoise
 from .scene import Scene
 from .camera import exact_film_positions
 from .vecmath import round_up
@@ -57,6 +58,11 @@ def compiler_options(platform: str) -> dict | None:
 # code may round differently (one ulp apart on an AMD EPYC with AVX-512 and 512-bit vectors:
 # docs/PERF.md, session 13), so a sample's radiance does not depend on its lane.
 LANE_BLOCK = 32
+
+# Passes before a session's noise estimate (RenderSession(noise=True)) is reported: with fewer,
+# the per-pixel variances rest on too few batches, and a target can be met by early luck
+# (paths to a small bright light not yet drawn).
+NOISE_MIN_PASSES = 8
 
 
 def default_pool_size() -> int:
@@ -207,13 +213,17 @@ class RenderSession:
         relative, which can bias an image by about that much per segment where the rounding does
         not average out: not for reference checks; an experiment for issue 9's lever;
         docs/PERF.md, session 15).
+      noise: estimate the image's error from its passes as they run (``self.noise``, a
+        :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
+        pass then copies the film to the host, which costs little on a CPU and a large share
+        of a GPU's short passes, so it is off by default.
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
                  rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
-                 intersect: str = "xla", state: str = "f32"):
+                 intersect: str = "xla", state: str = "f32", noise: bool = False):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
@@ -268,6 +278,8 @@ class RenderSession:
         self._compiled = None
         self.device_list = device_list
         self.reduction = reduction
+        self.noise = PassNoise(min_passes=NOISE_MIN_PASSES) if noise else None
+        self._noise_prev = 0.0  # the film's running sum on the host after the last pass
         self._sharded = None
         if device_list is None:
             self._total = jnp.zeros((cam.height, cam.width, 3), scene.camera.eye.dtype)
@@ -373,6 +385,10 @@ class RenderSession:
             for d, (_, kv) in enumerate(self._sharded.plan[index]):
                 self._sharded.device_spp[d] += kv
             nonfinite, segments = host_value(nonfinite), host_value(segments)
+        if self.noise is not None:
+            now = np.asarray(self._host_total(), np.float64)
+            self.noise.add(now - self._noise_prev, k_valid)
+            self._noise_prev = now
         nf = int(nonfinite)
         self.nonfinite_samples += nf
         self.segments += int(segments)

@@ -322,3 +322,25 @@ def test_ctrl_c_writes_the_passes_done(tmp_path, monkeypatch, capsys):
     img = read_image(tmp_path / "box.exr")
     assert img.shape == (16, 16, 3) and np.allclose(img, 0.5)
     assert signal.getsignal(signal.SIGINT) is handler  # restored
+
+
+def test_render_stops_at_the_target_relmse(tmp_path):
+    """``--target-relmse``: the render stops after the first pass whose estimated relMSE (from the
+    passes, no reference) is at most the target, long before the scene's spp; the JSON reports
+    it. It refuses ``--workers`` (their images arrive at the end), writing nothing."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=100000))
+    r = run_cli("render", "box.txt", "--target-relmse", "0.02", "--spp-per-pass", "2", "--json", "--quiet",
+                cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["target_relmse"] == 0.02 and rep["reached_target"] is True
+    assert 0 < rep["estimated_relmse"] <= 0.02
+    assert 8 <= rep["spp"] < 100000 and rep["spp_requested"] == 100000 and not rep["interrupted"]
+    assert read_image(tmp_path / "box.exr").shape == (8, 8, 3)
+    r = run_cli("render", "box.txt", "--json", "--quiet", "--spp", "2", "--out", "plain.exr", cwd=tmp_path)
+    rep = json.loads(r.stdout)
+    assert rep["target_relmse"] is None and rep["estimated_relmse"] is None and rep["reached_target"] is False
+    r = run_cli("render", "box.txt", "--target-relmse", "0.02", "--workers", "2", "--out", "w.exr",
+                cwd=tmp_path)
+    assert r.returncode == 2 and "--target-relmse" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "w.exr").exists()
