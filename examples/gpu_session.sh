@@ -27,6 +27,8 @@
 # PART 13: the Pallas nearest hit inside the pass (RenderSession(intersect="pallas"), session 15)
 #         against XLA's, and the packed (float16) lane state against float32, seed scene 800x800:
 #         samples/s and seconds to relMSE 1e-2. ~3 min.
+# PART 14: the cost of the reference-free error estimate (RenderSession(noise=True), session 16):
+#         the seed scene at 800x800, 256 spp, with and without it (examples/bench_noise.py). ~1 min.
 # PART 8: the mesh series' render cost with the 4-wide layout and XLA's device-side while loops
 #         (command buffers), against the binary layout and the plain loop (issue 4).
 #
@@ -142,5 +144,9 @@ if want 13; then
         --intersect xla,pallas --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_pallas_pass.json"
     run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
         --state f32,packed --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_packed.json"
+fi
+if want 14; then
+    run timeout 120 python3 examples/bench_noise.py --resolution 800 --spp 256 --rounds 2 >>"$log"
+    run timeout 120 python3 examples/bench_noise.py --resolution 800 --spp 1024 --rounds 1 >>"$log"
 fi
 exit 0
