@@ -63,6 +63,9 @@ LANE_BLOCK = 32
 # the per-pixel variances rest on too few batches, and a target can be met by early luck
 # (paths to a small bright light not yet drawn).
 NOISE_MIN_PASSES = 8
+# With noise=True and no spp_per_pass, a pass holds at most spp / NOISE_PASSES samples per
+# pixel: small images would otherwise render their spp in a handful of long passes.
+NOISE_PASSES = 32
 
 
 def default_pool_size() -> int:
@@ -216,7 +219,9 @@ class RenderSession:
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then copies the film to the host, which costs little on a CPU and a large share
-        of a GPU's short passes, so it is off by default.
+        of a GPU's short passes, so it is off by default. Without ``spp_per_pass``, a pass
+        then holds at most ``spp // 32`` samples per cell, so that there are passes to
+        estimate from.
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
@@ -248,6 +253,8 @@ class RenderSession:
             k = spp_per_pass or distributed.balanced_spp_per_pass(layout.n_cells, spp, len(device_list))
         else:
             k = spp_per_pass or default_spp_per_pass(layout.n_cells, spp)
+        if noise and spp_per_pass is None:  # passes enough for the estimate to rest on
+            k = min(k, max(1, int(spp) // NOISE_PASSES))
         pool = int(pool_size or default_pool_size())
         pool = round_up(max(1, min(pool, k * layout.n_cells)), LANE_BLOCK)
         depth = scene.depth if depth is None else int(depth)

@@ -79,3 +79,16 @@ def test_estimated_relmse_errs_high_but_close(seed_scene_24, rng, low, high):
     ratio = s.noise.relmse() / true
     assert low < ratio < high, (ratio, true)
     assert 0.005 < true < 0.02  # the regime the figures are for
+
+
+def test_noise_sessions_run_passes_enough_to_estimate_from():
+    """With noise=True and no spp_per_pass, a pass holds at most spp // 32 samples per cell (a
+    small image would render its spp in one pass otherwise); a given spp_per_pass is kept."""
+    from conftest import box_scene
+    from jaxpt.scene_file import parse_scene
+
+    sc = build_scene(parse_scene(box_scene(res=(16, 16), spp=64)))
+    assert RenderSession(sc, spp=64).cfg.k == 64
+    assert RenderSession(sc, spp=64, noise=True).cfg.k == 2
+    assert RenderSession(sc, spp=16, noise=True).cfg.k == 1
+    assert RenderSession(sc, spp=64, noise=True, spp_per_pass=16).cfg.k == 16
