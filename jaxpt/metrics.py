@@ -95,7 +95,6 @@ def block_mean_error(img, ref, block: int):
     return (bm_img - bm_ref) / (np.abs(bm_ref) + 1e-3)
 
 
-
 class _Batches:
     """Weighted Welford over batches: n samples, P batches, mean, M2 = sum k_p (m_p - mean)^2."""
 
@@ -144,9 +143,8 @@ class PassNoise:
     With independent samples (``rng="hash"``) the batches are what the formula assumes. With the
     stratified Sobol sampler (the default) the passes' means are more alike than independent
     ones, and the estimate is higher still (1.04-1.09x at 1e-3, 1.14-1.22x at 1e-2, 1.4-1.55x at
-    0.04). A bias (a clamp, a missing
-    light path) does not show: this is the noise only. ``relmse`` returns None before
-    ``min_passes`` passes (at least 4: two in each half).
+    0.04). A bias (a clamp, a missing light path) does not show: this is the noise only.
+    ``relmse`` returns None before ``min_passes`` passes (at least 4: two in each half).
     """
 
     def __init__(self, min_passes: int = 4):
