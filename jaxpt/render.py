@@ -64,8 +64,10 @@ LANE_BLOCK = 32
 # (paths to a small bright light not yet drawn).
 NOISE_MIN_PASSES = 8
 # With noise=True and no spp_per_pass, a pass holds at most spp / NOISE_PASSES samples per
-# pixel: small images would otherwise render their spp in a handful of long passes.
+# pixel, and at most NOISE_MAX_SPP_PER_PASS: small images would otherwise render their spp in a
+# handful of long passes, and a target could be reached only after NOISE_MIN_PASSES of them.
 NOISE_PASSES = 32
+NOISE_MAX_SPP_PER_PASS = 16
 
 
 def default_pool_size() -> int:
@@ -220,8 +222,8 @@ class RenderSession:
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then copies the film to the host, which costs little on a CPU and a large share
         of a GPU's short passes, so it is off by default. Without ``spp_per_pass``, a pass
-        then holds at most ``spp // 32`` samples per cell, so that there are passes to
-        estimate from.
+        then holds at most ``spp // 32`` and at most 16 samples per cell, so that there are
+        passes to estimate from, and a target is seen soon after it is met.
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
@@ -254,7 +256,7 @@ class RenderSession:
         else:
             k = spp_per_pass or default_spp_per_pass(layout.n_cells, spp)
         if noise and spp_per_pass is None:  # passes enough for the estimate to rest on
-            k = min(k, max(1, int(spp) // NOISE_PASSES))
+            k = min(k, max(1, int(spp) // NOISE_PASSES), NOISE_MAX_SPP_PER_PASS)
         pool = int(pool_size or default_pool_size())
         pool = round_up(max(1, min(pool, k * layout.n_cells)), LANE_BLOCK)
         depth = scene.depth if depth is None else int(depth)

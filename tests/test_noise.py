@@ -82,8 +82,9 @@ def test_estimated_relmse_errs_high_but_close(seed_scene_24, rng, low, high):
 
 
 def test_noise_sessions_run_passes_enough_to_estimate_from():
-    """With noise=True and no spp_per_pass, a pass holds at most spp // 32 samples per cell (a
-    small image would render its spp in one pass otherwise); a given spp_per_pass is kept."""
+    """With noise=True and no spp_per_pass, a pass holds at most spp // 32 samples per cell, and
+    at most 16 (a small image would render its spp in a few long passes otherwise, and meet a
+    target only after 8 of them); a given spp_per_pass is kept."""
     from conftest import box_scene
     from jaxpt.scene_file import parse_scene
 
@@ -91,4 +92,5 @@ def test_noise_sessions_run_passes_enough_to_estimate_from():
     assert RenderSession(sc, spp=64).cfg.k == 64
     assert RenderSession(sc, spp=64, noise=True).cfg.k == 2
     assert RenderSession(sc, spp=16, noise=True).cfg.k == 1
+    assert RenderSession(sc, spp=100000, noise=True).cfg.k == 16
     assert RenderSession(sc, spp=64, noise=True, spp_per_pass=16).cfg.k == 16
