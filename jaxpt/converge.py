@@ -9,6 +9,9 @@ compilation (compile time is reported on its own), and compares each image with 
 - ``relmse * spp``: flat for an unbiased estimator with independent samples (``rng="hash"``),
   whose variance falls as ``1/spp``; falling for the default stratified sampler (``"sobol"``),
   whose error falls faster;
+- ``estimated_relmse``: the relMSE estimated from the session's own passes, with no reference
+  (:class:`jaxpt.metrics.PassNoise`; None before 8 passes), beside the measured one, so that
+  the estimate behind ``jaxpt render --target-relmse`` can be checked on any scene;
 - the least-squares slope of ``log relMSE`` against ``log spp`` (:func:`fit_slope`): about -1 for
   an unbiased estimator; a slope flatter than ``-0.8`` is flagged: a bias (the error stops
   falling) or fireflies (rare huge samples that dominate the mean squared error).
@@ -190,13 +193,14 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
 
     Returns:
       ``{"scene", "reference", "device", "compile_seconds", "slope", "points": [{"spp",
-      "seconds", "samples_per_second", "relmse", "rmse", "delta_e", "relmse_spp"}, ...], ...}``
+      "seconds", "samples_per_second", "relmse", "rmse", "delta_e", "relmse_spp",
+      "estimated_relmse"}, ...], ...}``
       plus ``width``, ``height``, ``seed``, ``nee``, ``depth``, ``variant``, ``filter``,
       ``spp_per_pass``, ``slope_flagged``, ``slope_threshold``, ``reference_seed``,
       ``reference_spp`` and ``reference_seconds`` (None for a file), ``stopped_by_time_budget``.
     """
     from .build import build_scene
-    from .render import RenderSession, device_kind
+    from .render import NOISE_MIN_PASSES, RenderSession, device_kind
 
     pts = [int(p) for p in spp_points]
     if not pts or pts[0] < 1 or any(b <= a for a, b in zip(pts, pts[1:], strict=False)):
@@ -235,16 +239,22 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     pixels = width * height
     points = []
     stopped = False
+    noise = metrics.PassNoise(min_passes=NOISE_MIN_PASSES)  # from the passes, outside the seconds
+    before, done = 0.0, 0
     for p in pts:
         session.spp = p  # passes end exactly at this point (the last one may be cut short)
         while not session.done:
-            session.step()
+            info = session.step()
+            now = np.asarray(session.running_sum(), np.float64)
+            noise.add(now - before, info.spp_done - done)
+            before, done = now, info.spp_done
         img = session.image()
         secs = session.render_seconds
         pt = {"spp": p, "seconds": secs,
               "samples_per_second": pixels * p / secs if secs > 0 else None,
               **point_metrics(img, ref)}
         pt["relmse_spp"] = pt["relmse"] * p
+        pt["estimated_relmse"] = noise.relmse()
         points.append(pt)
         if progress is not None:
             progress(pt)
@@ -286,7 +296,7 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
 # Output
 # ---------------------------------------------------------------------------------------------
 
-TABLE_HEADER = ("spp", "seconds", "samples/s", "relMSE", "RMSE", "mean dE2000", "relMSE*spp")
+TABLE_HEADER = ("spp", "seconds", "samples/s", "relMSE", "RMSE", "mean dE2000", "relMSE*spp", "est. relMSE")
 
 
 def _fmt(v, spec):
@@ -299,7 +309,8 @@ def format_table(points: Sequence[dict]) -> str:
     for p in points:
         rows.append((str(p["spp"]), _fmt(p["seconds"], ".3f"), _fmt(p["samples_per_second"], ".3e"),
                      _fmt(p["relmse"], ".4g"), _fmt(p["rmse"], ".4g"), _fmt(p["delta_e"], ".3f"),
-                     _fmt(p.get("relmse_spp", p["relmse"] * p["spp"]), ".4g")))
+                     _fmt(p.get("relmse_spp", p["relmse"] * p["spp"]), ".4g"),
+                     _fmt(p.get("estimated_relmse"), ".4g")))
     widths = [max(len(r[i]) for r in rows) for i in range(len(TABLE_HEADER))]
     return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
 

@@ -119,6 +119,22 @@ def test_unbiased_relmse_times_spp_is_flat(box):
     assert "relMSE*spp" in text and "slope of log relMSE against log spp" in text
 
 
+def test_the_estimate_from_the_passes_sits_beside_the_measured_relmse(box):
+    """One sample per pass: from the eighth pass on, each point carries the relMSE estimated
+    from the passes with no reference (jaxpt.metrics.PassNoise). It errs high, most at few
+    samples (about 30x at 8 spp on this box with its small light), and at 64 spp it is 1.2-1.4x the
+    relMSE measured against the reference (seeds 0-2), which itself holds 1/16 of the image's
+    variance; it falls from point to point."""
+    desc, _, ref = box
+    rep = convergence(desc, spp_points=PTS, reference=ref, seed=0, rng="hash", spp_per_pass=1)
+    est = [p["estimated_relmse"] for p in rep["points"]]
+    assert est[:3] == [None, None, None] and all(e is not None for e in est[3:])
+    assert all(b < a for a, b in zip(est[3:], est[4:], strict=False)), est
+    last = rep["points"][-1]
+    assert 1.0 < last["estimated_relmse"] / last["relmse"] < 2.0, (last["estimated_relmse"], last["relmse"])
+    assert "est. relMSE" in format_report(rep)
+
+
 def test_biased_estimators_are_flagged(box):
     _, scene, ref = box
     # One sample per pass: the pass increments are single samples, clamped one by one.
@@ -178,7 +194,8 @@ def test_cli_converge_json_and_table(tmp_path):
     assert (rep["width"], rep["height"]) == (16, 16)
     assert [p["spp"] for p in rep["points"]] == [1, 2, 4]
     for p in rep["points"]:
-        assert set(p) >= {"spp", "seconds", "samples_per_second", "relmse", "rmse", "delta_e"}
+        assert set(p) >= {"spp", "seconds", "samples_per_second", "relmse", "rmse", "delta_e",
+                          "estimated_relmse"}
         assert p["relmse"] > 0 and p["samples_per_second"] > 0
     assert rep["reference_spp"] == 64 and "16x the largest spp" in rep["reference"]
 
@@ -194,7 +211,7 @@ def test_cli_converge_json_and_table(tmp_path):
     lines = r.stdout.splitlines()
     header = next(ln for ln in lines if ln.lstrip().startswith("spp"))
     assert header.split() == ["spp", "seconds", "samples/s", "relMSE", "RMSE", "mean", "dE2000",
-                              "relMSE*spp"]
+                              "relMSE*spp", "est.", "relMSE"]
     ref_line = next(ln for ln in lines if ln.startswith("reference: "))
     assert "(16x the largest spp, seed" in ref_line
     assert any(ln.startswith("slope of log relMSE against log spp") for ln in lines)
