@@ -95,19 +95,43 @@ def block_mean_error(img, ref, block: int):
     return (bm_img - bm_ref) / (np.abs(bm_ref) + 1e-3)
 
 
+def _welford(mean, m2, m_p, w, k):
+    """One weighted Welford step: a batch mean ``m_p`` of ``k`` samples, ``w = k / (n + k)``."""
+    delta = m_p - mean
+    mean = mean + delta * w
+    return mean, m2 + k * delta * (m_p - mean)
+
+
+def _cross_relmse(ma, sa, mb, sb, n, eps):
+    """Each half's variance of the image over the other half's mean squared, averaged."""
+    return 0.5 * ((sa / n / (mb * mb + eps)).mean() + (sb / n / (ma * ma + eps)).mean())
+
+
+_JITTED: dict = {}
+
+
+def _on_device(name, fn):
+    """``fn`` jitted (lazily: this module needs JAX only for device arrays)."""
+    if name not in _JITTED:
+        import jax
+
+        _JITTED[name] = jax.jit(fn)
+    return _JITTED[name]
+
+
 class _Batches:
-    """Weighted Welford over batches: n samples, P batches, mean, M2 = sum k_p (m_p - mean)^2."""
+    """Weighted Welford over batches: n samples, P batches, mean, M2 = sum k_p (m_p - mean)^2.
+    The arrays stay where the batches come from: numpy (float64) or a JAX device."""
 
     def __init__(self):
         self.n, self.passes, self.mean, self.m2 = 0, 0, None, None
 
-    def add(self, m_p, k):
+    def add(self, m_p, k, device: bool):
         if self.mean is None:
-            self.mean, self.m2 = m_p.copy(), np.zeros_like(m_p)
+            self.mean, self.m2 = m_p, m_p * 0
         else:
-            delta = m_p - self.mean
-            self.mean += delta * (k / (self.n + k))
-            self.m2 += k * delta * (m_p - self.mean)
+            step = _on_device("welford", _welford) if device else _welford
+            self.mean, self.m2 = step(self.mean, self.m2, m_p, k / (self.n + k), float(k))
         self.n += k
         self.passes += 1
 
@@ -150,6 +174,7 @@ class PassNoise:
     def __init__(self, min_passes: int = 4):
         self.min_passes = max(4, int(min_passes))
         self._half = (_Batches(), _Batches())
+        self._device = False
 
     @property
     def passes(self) -> int:
@@ -160,26 +185,37 @@ class PassNoise:
         return self._half[0].n + self._half[1].n
 
     def add(self, pass_sum, k: int) -> None:
-        """Add one pass: ``pass_sum`` (H, W, C), the sum of its ``k`` samples per pixel."""
+        """Add one pass: ``pass_sum`` (H, W, C), the sum of its ``k`` samples per pixel. A numpy
+        array is kept in float64 on the host; a JAX array stays on its device, in its dtype (a
+        render's passes: no copy to the host, which cost 4x the render's time on an H200)."""
         k = int(k)
         if k < 1:
             raise ValueError(f"a pass has at least one sample per pixel, got k={k}")
-        self._half[self.passes % 2].add(np.asarray(pass_sum, dtype=np.float64) / k, k)
+        if self.passes == 0:
+            self._device = not isinstance(pass_sum, (np.ndarray, np.generic, float, int))
+        if self._device:
+            m_p = pass_sum / float(k)
+        else:
+            m_p = np.asarray(pass_sum, dtype=np.float64) / k
+        self._half[self.passes % 2].add(m_p, k, self._device)
 
     def mean(self):
         """The image: the mean of every sample added, (H, W, C) float64 (None before a pass)."""
         a, b = self._half
+        if a.mean is None:
+            return None
         if b.mean is None:
-            return None if a.mean is None else a.mean.copy()
-        return (a.n * a.mean + b.n * b.mean) / (a.n + b.n)
+            return np.asarray(a.mean, np.float64)
+        return (a.n * np.asarray(a.mean, np.float64) + b.n * np.asarray(b.mean, np.float64)) / (a.n + b.n)
 
     def variance(self):
         """Per-pixel variance of the image's estimate, (H, W, C) float64 (None below 2 passes)."""
-        a, b = self._half
         if self.passes < 2:
             return None
+        a, b = self._half
+        ma, m2a, mb, m2b = (np.asarray(x, np.float64) for x in (a.mean, a.m2, b.mean, b.m2))
         n = a.n + b.n
-        m2 = a.m2 + b.m2 + (a.n * b.n / n) * (a.mean - b.mean) ** 2  # the halves combined
+        m2 = m2a + m2b + (a.n * b.n / n) * (ma - mb) ** 2  # the halves combined
         return m2 / (self.passes - 1) / n
 
     def relmse(self, eps: float = 1e-2) -> float | None:
@@ -187,6 +223,5 @@ class PassNoise:
         if self.passes < self.min_passes:
             return None
         a, b = self._half
-        n = self.samples
-        return float(0.5 * (np.mean(a.sigma2() / n / (b.mean ** 2 + eps))
-                            + np.mean(b.sigma2() / n / (a.mean ** 2 + eps))))
+        fn = _on_device("cross", _cross_relmse) if self._device else _cross_relmse
+        return float(fn(a.mean, a.sigma2(), b.mean, b.sigma2(), float(self.samples), float(eps)))

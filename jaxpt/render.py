@@ -220,8 +220,8 @@ class RenderSession:
         docs/PERF.md, session 15).
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
-        pass then copies the film to the host, which costs little on a CPU and a large share
-        of a GPU's short passes, so it is off by default. Without ``spp_per_pass``, a pass
+        pass then updates its statistics on the device (four more film-sized arrays), so it
+        is off by default. Without ``spp_per_pass``, a pass
         then holds at most ``spp // 32`` and at most 16 samples per cell, so that there are
         passes to estimate from, and a target is seen soon after it is met.
     """
@@ -394,10 +394,10 @@ class RenderSession:
             for d, (_, kv) in enumerate(self._sharded.plan[index]):
                 self._sharded.device_spp[d] += kv
             nonfinite, segments = host_value(nonfinite), host_value(segments)
-        if self.noise is not None:
-            now = np.asarray(self._host_total(), np.float64)
+        if self.noise is not None:  # on the device: the pass's sum is the film's increment
+            now = self._host_total()
             self.noise.add(now - self._noise_prev, k_valid)
-            self._noise_prev = now
+            self._noise_prev = now.copy()  # the next pass donates the film's buffer
         nf = int(nonfinite)
         self.nonfinite_samples += nf
         self.segments += int(segments)
