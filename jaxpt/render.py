@@ -211,7 +211,7 @@ class RenderSession:
         spheres baked in as constants, so every change of a scene value compiles a new pass; no
         meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
         is slow). The hits are the same; on an H200 the seed scene's pass
-        gained 3% samples/s (docs/PERF.md, sessions 15-16).
+        gained 3-6% samples/s (docs/PERF.md, sessions 15-16).
       state: the path pool's lane state between segments: ``"f32"`` (default, the working
         precision) or ``"packed"`` (throughput and eta2 stored as float16 and computed in
         float32: 8 fewer bytes per lane; each stored throughput is rounded by up to 2^-11
