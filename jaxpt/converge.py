@@ -240,12 +240,12 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     points = []
     stopped = False
     noise = metrics.PassNoise(min_passes=NOISE_MIN_PASSES)  # from the passes, outside the seconds
-    before, done = 0.0, 0
+    before, done = 0, 0
     for p in pts:
         session.spp = p  # passes end exactly at this point (the last one may be cut short)
         while not session.done:
             info = session.step()
-            now = np.asarray(session.running_sum(), np.float64)
+            now = session.device_sum()  # the statistics stay on the device
             noise.add(now - before, info.spp_done - done)
             before, done = now, info.spp_done
         img = session.image()

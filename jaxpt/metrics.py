@@ -147,8 +147,9 @@ class PassNoise:
     independent estimate of the pixel with variance ``sigma^2 / k_p`` (independent samples).
     The passes are batches (batch means): over ``P`` passes and ``n = sum k_p`` samples, the
     image is ``m = sum k_p m_p / n`` and ``M2 = sum k_p (m_p - m)^2`` (weighted Welford
-    updates in float64), so ``sigma^2 ~ M2 / (P - 1)`` and ``variance() = sigma^2 / n`` per
-    pixel and channel (unbiased for P >= 2 passes of any sizes).
+    updates: in float64 for numpy arrays, on the device for JAX ones), so
+    ``sigma^2 ~ M2 / (P - 1)`` and ``variance() = sigma^2 / n`` per pixel and channel
+    (unbiased for P >= 2 passes of any sizes).
 
     ``relmse(eps)`` estimates :func:`relmse` against the true image, whose ``ref^2`` it
     cannot know. Dividing each pixel's variance by its own ``m^2`` is biased low: a rare bright

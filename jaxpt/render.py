@@ -395,9 +395,9 @@ class RenderSession:
                 self._sharded.device_spp[d] += kv
             nonfinite, segments = host_value(nonfinite), host_value(segments)
         if self.noise is not None:  # on the device: the pass's sum is the film's increment
-            now = self._host_total()
+            now = self.device_sum()
             self.noise.add(now - self._noise_prev, k_valid)
-            self._noise_prev = now.copy()  # the next pass donates the film's buffer
+            self._noise_prev = now
         nf = int(nonfinite)
         self.nonfinite_samples += nf
         self.segments += int(segments)
@@ -411,6 +411,12 @@ class RenderSession:
 
     def _host_total(self):
         return self._total.addressable_data(0) if self._sharded is not None else self._total
+
+    def device_sum(self):
+        """The film's running sum as a JAX array on its device (this host's copy with devices),
+        copied, since the next pass donates the film's buffer: for statistics kept on the
+        device (:class:`jaxpt.metrics.PassNoise`)."""
+        return self._host_total().copy()
 
     def running_sum(self) -> np.ndarray:
         """The film's running sum, (H, W, 3) in the scene's dtype: the image times ``spp_done``
