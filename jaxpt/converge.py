@@ -240,14 +240,11 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     points = []
     stopped = False
     noise = metrics.PassNoise(min_passes=NOISE_MIN_PASSES)  # from the passes, outside the seconds
-    before, done = 0, 0
     for p in pts:
         session.spp = p  # passes end exactly at this point (the last one may be cut short)
         while not session.done:
-            info = session.step()
-            now = session.device_sum()  # the statistics stay on the device
-            noise.add(now - before, info.spp_done - done)
-            before, done = now, info.spp_done
+            session.step()
+            noise.add_running_sum(session.device_sum(), session.spp_done)  # kept on the device
         img = session.image()
         secs = session.render_seconds
         pt = {"spp": p, "seconds": secs,

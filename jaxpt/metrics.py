@@ -176,6 +176,7 @@ class PassNoise:
         self.min_passes = max(4, int(min_passes))
         self._half = (_Batches(), _Batches())
         self._device = False
+        self._last_sum = 0  # the running sum that add_running_sum saw last
 
     @property
     def passes(self) -> int:
@@ -199,6 +200,13 @@ class PassNoise:
         else:
             m_p = np.asarray(pass_sum, dtype=np.float64) / k
         self._half[self.passes % 2].add(m_p, k, self._device)
+
+    def add_running_sum(self, running_sum, spp_done: int) -> None:
+        """Add the pass that brought a render's running sum (H, W, C) to ``running_sum`` and its
+        samples per pixel to ``spp_done``: the pass is the increment since the last call. A
+        JAX array must not be donated afterwards (``RenderSession.device_sum`` is a copy)."""
+        self.add(running_sum - self._last_sum, int(spp_done) - self.samples)
+        self._last_sum = running_sum
 
     def mean(self):
         """The image: the mean of every sample added, (H, W, C) float64 (None before a pass)."""

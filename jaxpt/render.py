@@ -221,9 +221,9 @@ class RenderSession:
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then updates its statistics on the device (four more film-sized arrays), so it
-        is off by default. Without ``spp_per_pass``, a pass
-        then holds at most ``spp // 32`` and at most 16 samples per cell, so that there are
-        passes to estimate from, and a target is seen soon after it is met.
+        is off by default. Without ``spp_per_pass``, a pass then holds at most ``spp // 32``
+        and at most 16 samples per cell, so that there are passes to estimate from, and a
+        target is seen soon after it is met.
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
@@ -288,7 +288,6 @@ class RenderSession:
         self.device_list = device_list
         self.reduction = reduction
         self.noise = PassNoise(min_passes=NOISE_MIN_PASSES) if noise else None
-        self._noise_prev = 0.0  # the film's running sum on the host after the last pass
         self._sharded = None
         if device_list is None:
             self._total = jnp.zeros((cam.height, cam.width, 3), scene.camera.eye.dtype)
@@ -394,10 +393,8 @@ class RenderSession:
             for d, (_, kv) in enumerate(self._sharded.plan[index]):
                 self._sharded.device_spp[d] += kv
             nonfinite, segments = host_value(nonfinite), host_value(segments)
-        if self.noise is not None:  # on the device: the pass's sum is the film's increment
-            now = self.device_sum()
-            self.noise.add(now - self._noise_prev, k_valid)
-            self._noise_prev = now
+        if self.noise is not None:  # on the device
+            self.noise.add_running_sum(self.device_sum(), self.spp_done)
         nf = int(nonfinite)
         self.nonfinite_samples += nf
         self.segments += int(segments)

@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.metrics import PassNoise, relmse
 from jaxpt.render import RenderSession, render
-from jaxpt.scene_file import load_scene
+from jaxpt.scene_file import load_scene, parse_scene
 
 SEED_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell.txt"
 
@@ -85,9 +86,6 @@ def test_noise_sessions_run_passes_enough_to_estimate_from():
     """With noise=True and no spp_per_pass, a pass holds at most spp // 32 samples per cell, and
     at most 16 (a small image would render its spp in a few long passes otherwise, and meet a
     target only after 8 of them); a given spp_per_pass is kept."""
-    from conftest import box_scene
-    from jaxpt.scene_file import parse_scene
-
     sc = build_scene(parse_scene(box_scene(res=(16, 16), spp=64)))
     assert RenderSession(sc, spp=64).cfg.k == 64
     assert RenderSession(sc, spp=64, noise=True).cfg.k == 2
