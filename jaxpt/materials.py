@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from . import sampling
+from .ad import score
 from .fusion import fence
 from .vecmath import dot, normalize, reflect
 
@@ -106,6 +107,10 @@ def has_continuous(features, mats, mid):
 def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel, ns=None) -> BSDFSample:
     """Pick a lobe by its weight, then sample it.
 
+    Derivatives (see :mod:`jaxpt.ad`): the lobe and Fresnel choices and the continuous lobes'
+    directions and densities are detached, so the weight's derivative is ``df / p``; a delta
+    lobe's direction stays attached (a refraction moves with the IOR).
+
     Args:
       mid: material id; wo: unit direction to the previous vertex; n: outward geometric
       normal; ns: shading normal (default n); u_lobe, u_fresnel: uniforms; u_dir: (2,).
@@ -138,12 +143,14 @@ def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel, ns=None) -
     if "mirror" in features.lobes:
         take = pick_reflect & ~is_glossy
         wi_m, w_m3 = _sample_mirror(mats, mid, wo, nf)
+        w_m3 = w_m3 * score(w_m)  # the pick probability cancelled out of the weight
         wi = jnp.where(take, wi_m, wi)
         weight = jnp.where(take, w_m3, weight)
         delta = delta | take
         valid = valid | (take & (dot(wi_m, ngf) > 0))
     if "glass" in features.lobes:
         wi_g, w_g3, e2 = _sample_glass(mats, mid, wo, n, nf, u_fresnel)
+        w_g3 = w_g3 * score(mats.w_glass[mid])
         eta2 = jnp.where(pick_glass, e2, eta2)
         wi = jnp.where(pick_glass, wi_g, wi)
         weight = jnp.where(pick_glass, w_g3, weight)
@@ -163,10 +170,12 @@ def _sample_continuous(features, mats, mid, wo, n, ns, nf, u_dir, use_glossy):
             r = reflect(-wo, nf)
             wi_g = sampling.to_world(sampling.phong_lobe(u_dir, mats.specex[mid]), r).astype(nf.dtype)
             wi = jnp.where(use_glossy, wi_g, wi)
-    wi = normalize(wi)
+    # Detached sampling: the direction and its density are those of the primal parameters.
+    wi = jax.lax.stop_gradient(normalize(wi))
     f_cos, p = fence(eval_bsdf(features, mats, mid, wo, wi, n, ns))
     ok = p > 0
-    return wi, jnp.where(ok, f_cos / jnp.where(ok, p, 1.0), 0.0), p, ok
+    p0 = jax.lax.stop_gradient(p)
+    return wi, jnp.where(ok, f_cos / jnp.where(ok, p0, 1.0), 0.0), p, ok
 
 
 @jax.named_scope("lobe_mirror")
@@ -186,6 +195,7 @@ def _sample_glass(mats, mid, wo, n, nf, u_fresnel):
     refl = u_fresnel < fr
     wt = -wo / eta + (cos_i / eta - cos_t) * nf
     wi = jnp.where(refl, reflect(-wo, nf), normalize(wt))
-    # Radiance is scaled by (n_i / n_t)^2 across a refraction.
+    # Radiance is scaled by (n_i / n_t)^2 across a refraction. The Fresnel choice's probability
+    # cancels its factor of the BSDF; its derivative comes back through the score.
     eta2 = jnp.where(refl, 1.0, eta * eta)
-    return wi, mats.specrgb[mid] / eta2, eta2
+    return wi, mats.specrgb[mid] / eta2 * score(jnp.where(refl, fr, 1.0 - fr)), eta2

@@ -47,6 +47,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from .ad import one_with_tangent
 from .shapes import KIND_CUBE, KIND_MESH, KIND_SPHERE, nearest_hit, offset_origin, surface_point
 from .vecmath import dot
 
@@ -76,15 +77,20 @@ def free_flight(media, m, beta, t_hit, u_ch, u_t):
     tmax = jnp.where(jnp.isfinite(t_hit), jnp.minimum(t_hit, _BIG), _BIG).astype(dt)
     bsum = jnp.sum(jnp.maximum(beta, 0.0))
     q = jnp.where(bsum > 0, jnp.maximum(beta, 0.0) / jnp.where(bsum > 0, bsum, 1.0), 1.0 / 3.0)
-    q = 0.5 * q + 1.0 / 6.0
+    # Detached sampling (jaxpt.ad): the channel pick, the free path and their densities are
+    # those of the primal coefficients; the weights' numerators carry the derivatives.
+    q = jax.lax.stop_gradient(0.5 * q + 1.0 / 6.0)
     s_c = jnp.where(u_ch < q[0], st[0], jnp.where(u_ch < q[0] + q[1], st[1], st[2]))
-    t = jnp.where(s_c > 0, -jnp.log1p(-u_t) / jnp.where(s_c > 0, s_c, 1.0), jnp.inf)
+    t = jax.lax.stop_gradient(jnp.where(s_c > 0, -jnp.log1p(-u_t) / jnp.where(s_c > 0, s_c, 1.0), jnp.inf))
     scat = on & (ss > 0) & (t < tmax)
     tt = jnp.where(scat, t, tmax)
     x = st * tt
-    e = jnp.exp(-(x - jnp.min(x)))  # channel exponentials relative to the largest: in (0, 1]
-    w_scat = ss * e / jnp.maximum(jnp.sum(q * st * e), 1e-30)
-    w_pass = e / jnp.sum(q * e)
+    x_min = jnp.min(x)
+    e = jnp.exp(-(x - x_min))  # channel exponentials relative to the largest: in (0, 1]
+    e0 = jax.lax.stop_gradient(e)
+    e = e * one_with_tangent(-x_min)  # exp(-x) / exp(-x_min) with the derivative of exp(-x)
+    w_scat = ss * e / jnp.maximum(jnp.sum(q * jax.lax.stop_gradient(st) * e0), 1e-30)
+    w_pass = e / jnp.sum(q * e0)
     w_absorb = jnp.exp(-sa * tmax)  # sigma_s = 0: exact transmittance, no sampling
     w = jnp.where(ss > 0, jnp.where(scat, w_scat, w_pass), w_absorb)
     return scat, tt, jnp.where(on, w, 1.0)

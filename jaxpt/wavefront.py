@@ -440,8 +440,9 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         eta2 = eta2 * b_eta2
         end = end | ~valid | jnp.all(beta <= 0, axis=-1)
 
-        # Russian roulette, unbiased: survivors are reweighted by 1/p.
-        p_cont = jnp.clip(jnp.max(beta, axis=-1) * eta2, 0.0, 1.0)
+        # Russian roulette, unbiased: survivors are reweighted by 1/p (p detached, so that the
+        # derivative gathered before a survival is kept: jaxpt.ad).
+        p_cont = jax.lax.stop_gradient(jnp.clip(jnp.max(beta, axis=-1) * eta2, 0.0, 1.0))
         u_rr = rand(P_RR, 1)[:, 0]
         roulette = bounce >= cfg.rr_start
         if med:  # not at a matched boundary: no scattering vertex (optional, stays unbiased)
