@@ -36,36 +36,99 @@ Exit status:
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import re
 import signal
 import sys
+import tempfile
 import threading
 import time
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from . import __version__
-from .build import build_scene
-from .bundled import bundled_scene
-from .description import SceneDesc
+if TYPE_CHECKING:  # imported on first use (``_api``): ``--help`` and bad arguments never start JAX
+    from .build import build_scene
+    from .bundled import bundled_scene
+    from .description import SceneDesc
+    from .image import output_path, unwritable_reason, write_image
+    from .render import RenderSession, device_kind
+    from .scene_file import load_scene
+
 from .errors import SceneError
-from .image import output_path, write_image
-from .render import RenderSession, device_kind
-from .scene_file import load_scene
-from .wavefront import DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS
 
 __all__ = ["main"]
 
 PROG = "jaxpt"
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_ENVIRONMENT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 _COMMANDS = ("render", "info", "converge", "grad", "bench", "check")
 _DELEGATED = {"bench": "jaxpt.bench", "check": "jaxpt.check"}
+# The renderer's choices, spelt out here so that building the parser imports no JAX
+# (tests/test_first_use.py checks that they match jaxpt.wavefront's).
+RNGS = ("sobol", "hash", "threefry")
+DEFAULT_RNG = "sobol"
+LIGHT_SAMPLINGS = ("area", "solid_angle")
+VARIANTS = ("regen", "mask", "compact", "sort")
+EPILOG = ("Exit status: 0 done, 1 unexpected failure, 2 rejected scene or bad arguments, "
+          "3 environment error (output not writable, disk full, out of memory), "
+          "130 interrupted (the image so far is written). "
+          "The compiled render program is cached in $JAXPT_CACHE_DIR (default "
+          "$XDG_CACHE_HOME/jaxpt/xla or ~/.cache/jaxpt/xla; empty, 0 or off: no cache; "
+          "--no-cache: not this run).")
+
+# The library, imported on first use by the commands that need it (``_api``). A test may
+# replace one of these names on the module (``monkeypatch.setattr(cli, "RenderSession", ...)``).
+_LAZY = {"build_scene": "build", "bundled_scene": "bundled", "SceneDesc": "description",
+         "output_path": "image", "write_image": "image", "unwritable_reason": "image",
+         "RenderSession": "render", "device_kind": "render", "load_scene": "scene_file"}
+
+
+def _api() -> None:
+    """Import the library's names that the commands use (JAX among them), once."""
+    import importlib
+
+    g = globals()
+    for name, module in _LAZY.items():
+        if name not in g:
+            g[name] = getattr(importlib.import_module(f".{module}", __package__), name)
+
+
+def __getattr__(name: str):  # ``cli.RenderSession`` and friends, imported when first asked for
+    if name in _LAZY:
+        _api()
+        return globals()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("jaxpt")
+    except metadata.PackageNotFoundError:  # a source tree that is not installed
+        return "0.0.0+unknown"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``, looked up only when asked for."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{PROG} {_version()}")
+        parser.exit()
 
 
 class UsageError(Exception):
     """Bad arguments found after argparse (exit status 2)."""
+
+
+class EnvironmentProblem(Exception):
+    """The machine, not the scene or the arguments: an output that cannot be written, a full
+    disk, not enough memory (exit status 3)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -98,14 +161,13 @@ def _int_at_least(lo: int):
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, description="A physically based wavefront path tracer in JAX.",
-        epilog="Exit status: 0 done, 1 unexpected failure, 2 rejected scene or bad arguments, "
-               "130 interrupted (the image so far is written).")
-    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+        epilog=EPILOG)
+    p.add_argument("--version", action=_VersionAction, help="print the version and exit")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     scene_help = "scene file, also written scene=FILE (default: the bundled cornell.txt)"
 
-    r = sub.add_parser("render", help="render a scene to an image file",
+    r = sub.add_parser("render", help="render a scene to an image file", epilog=EPILOG,
                        description="Render a scene progressively and write the image (.exr linear, "
                                    ".png sRGB; other extensions are written as .png beside them).")
     r.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
@@ -131,7 +193,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="no next-event estimation (plain path tracing)")
     r.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
                    "(default per device; rounded up to a multiple of 32)")
-    r.add_argument("--variant", choices=("regen", "mask", "compact", "sort"), default="regen",
+    r.add_argument("--variant", choices=VARIANTS, default="regen",
                    help="path pool strategy (default regen)")
     r.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
                    help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
@@ -139,11 +201,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--light-sampling", choices=LIGHT_SAMPLINGS, default="area",
                    help="cube lights: area (default; the faces the point sees, by area) or solid_angle "
                         "(near faces uniformly in solid angle: fewer samples, dearer ones on a CPU)")
-    r.add_argument("--target-relmse", type=_positive_float, metavar="X",
+    r.add_argument("--target-relmse", type=_positive_relmse, metavar="X",
                    help="stop once the relMSE estimated from the passes (no reference: "
                         "jaxpt.metrics.PassNoise) is at most X, the spp being the most; the estimate "
                         "errs high, so the render stops late rather than early")
     r.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
+    r.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent compilation cache (see JAXPT_CACHE_DIR below)")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no summary line")
     r.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
                    help="samples per pixel per pass, per device (default from the image size, device "
@@ -177,7 +241,7 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true", help="print one JSON object")
 
     c = sub.add_parser(
-        "converge", help="measure error against spp and render time (convergence table)",
+        "converge", epilog=EPILOG, help="measure error against spp and render time (convergence table)",
         description="Render progressively, stop at each spp point, and compare with a reference: "
                     "relMSE, RMSE, mean CIEDE2000 and relMSE*spp (flat for an unbiased estimator with "
                     "independent samples, --rng hash; falling with the default sobol sampler), "
@@ -203,7 +267,7 @@ def _parser() -> argparse.ArgumentParser:
                    "(replaces DEPTH)")
     c.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
                    help="pixel reconstruction filter (default box)")
-    c.add_argument("--variant", choices=("regen", "mask", "compact", "sort"), default="regen",
+    c.add_argument("--variant", choices=VARIANTS, default="regen",
                    help="path pool strategy (default regen)")
     c.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
                    help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
@@ -215,10 +279,12 @@ def _parser() -> argparse.ArgumentParser:
                         "one device per core")
     c.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
                    "(default per device; rounded up to a multiple of 32)")
+    c.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent compilation cache (see JAXPT_CACHE_DIR below)")
     c.add_argument("--quiet", "-q", action="store_true", help="no per-point progress on stderr")
 
     g = sub.add_parser(
-        "grad", help="render the derivative of the image with respect to a camera parameter",
+        "grad", epilog=EPILOG, help="render the derivative of the image with respect to a camera parameter",
         description="Render d image / d parameter (focus distance FOCAL, or FOVY in degrees) by "
                     "forward-mode AD through the renderer and write it as a linear float .exr "
                     "(signed), with the primal image beside it as NAME.primal.exr. The exact method "
@@ -241,6 +307,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--out", metavar="D.exr", help="derivative image (.exr), relative to the current "
                    "directory; the primal goes to D.primal.exr (default: STEM.d_WRT.exr from the "
                    "scene's FILE)")
+    g.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent compilation cache (see JAXPT_CACHE_DIR below)")
     g.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
 
     for name, what in (("bench", "throughput and compile-time benchmarks (jaxpt.bench)"),
@@ -278,6 +346,16 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number of seconds, found {text!r}") from None
     if not v > 0 or v == float("inf"):
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, found {text!r}")
+    return v
+
+
+def _positive_relmse(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive relMSE (e.g. 0.01), found {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive relMSE (e.g. 0.01), found {text!r}")
     return v
 
 
@@ -400,6 +478,12 @@ def _render_frames(args, worker_pool) -> int:
     if args.workers is not None and args.target_relmse is not None:
         raise UsageError("--target-relmse estimates the error from every pass's image, which the workers "
                          "keep until the end: use it without --workers")
+    scene_path, desc = _load(args.scene)
+    desc = _with_overrides(desc, args)
+    cam = desc.camera
+    if cam.depth == 0:
+        _note("warning: --depth 0 (DEPTH 0) traces no path segment: the image is black")
+    frames = list(range(desc.num_frames)) if args.all_frames else [args.frame]
     device_list = None if args.workers is not None else _init_devices(args)
     import jax
 
@@ -410,13 +494,9 @@ def _render_frames(args, worker_pool) -> int:
     writer = jax.process_index() == 0  # multi-host: process 0 writes and prints
     if not writer:
         args.quiet, args.json = True, False
-    scene_path, desc = _load(args.scene)
-    desc = _with_overrides(desc, args)
-    cam = desc.camera
-    frames = list(range(desc.num_frames)) if args.all_frames else [args.frame]
 
-    # Build every frame and name every output before the first pass: a rejected scene or frame
-    # writes nothing.
+    # Build every frame and name every output before the first pass: a rejected scene or frame,
+    # an output that cannot be written or an image too large for memory writes nothing.
     scenes = [build_scene(desc, frame=f) for f in frames]
     outputs = []
     for f in frames:
@@ -425,10 +505,16 @@ def _render_frames(args, worker_pool) -> int:
             _note(f"warning: {warning}")
         if out.is_dir():
             raise UsageError(f"output {str(out)!r} is a directory")
+        if writer:
+            reason = unwritable_reason(out)
+            if reason is not None:
+                raise EnvironmentProblem(f"cannot write the output {str(out)!r}: {reason}")
         outputs.append(out)
     n_dev = args.workers or (1 if device_list is None else len(device_list))
+    _check_memory(cam.width, cam.height, n_dev, noise=args.target_relmse is not None)
 
     show = not args.quiet and sys.stderr.isatty()
+    status = not args.quiet
     pixels = cam.width * cam.height
     runs = []
     interrupted = False
@@ -437,6 +523,7 @@ def _render_frames(args, worker_pool) -> int:
                    pool_size=args.pool_size, variant=args.variant, spp_per_pass=args.spp_per_pass,
                    rng=args.rng, light_sampling=args.light_sampling)
     for f, scene, out in zip(frames, scenes, outputs, strict=True):
+        t_frame = time.perf_counter()
         label = f"frame {f}" if args.all_frames else "render"
         if n_dev > 1:
             label += f" ({n_dev} {'workers' if args.workers else 'devices'})"
@@ -448,15 +535,24 @@ def _render_frames(args, worker_pool) -> int:
         else:
             session = RenderSession(scene, spp=cam.iterations, devices=device_list, reduction=args.reduction,
                                     noise=args.target_relmse is not None, **options)
-        estimate, reached = None, False
+        estimate, reached, cached = None, False, None
         with _StopAfterPass() as stop:
             try:
+                if status:
+                    _note(f"compiling the render program{f' for frame {f}' if args.all_frames else ''} "
+                          f"({cam.width}x{cam.height}, depth {cam.depth}) ...")
+                mark = args.cache.mark()
                 session.compile()
+                if args.workers is None:  # the workers compile in their own processes
+                    cached = args.cache.cached_since(mark, session.compile_seconds)
+                if status:
+                    _note(f"compiled in {session.compile_seconds or 0.0:.2f} s"
+                          + (" (cached)" if cached else ""))
                 bar = _progress(pixels * session.spp, label, show)
                 try:
                     done = 0
                     last_write = time.perf_counter()
-                    for info in session.passes():
+                    for info in (() if stop.requested else session.passes()):  # Ctrl-C while compiling
                         if bar is not None:
                             bar.update(pixels * (info.spp_done - done))
                         done = info.spp_done
@@ -474,7 +570,7 @@ def _render_frames(args, worker_pool) -> int:
                                 and time.perf_counter() - last_write >= args.write_every):
                             so_far = session.snapshot().image if args.workers is not None else session.image()
                             if writer:
-                                write_image(out, so_far)
+                                _write(out, so_far)
                             checkpoints += 1
                             last_write = time.perf_counter()
                 finally:
@@ -482,12 +578,13 @@ def _render_frames(args, worker_pool) -> int:
                         bar.close()
             except KeyboardInterrupt:  # a second Ctrl-C, or one during compilation
                 stop.requested = True
-        interrupted = stop.requested
+        # A Ctrl-C after the last pass (or once the target was met) stops nothing.
+        interrupted = stop.requested and session.spp_done < session.spp and not reached
         if interrupted and session.spp_done == 0:
             _note("interrupted before the first pass finished; nothing written")
             return EXIT_INTERRUPTED
         image = session.image()  # every process: its copy of the replicated image
-        written = write_image(out, image) if writer else out
+        written = _write(out, image) if writer else out
         if interrupted:
             _note(f"interrupted: wrote {written} with {session.spp_done} of {session.spp} spp")
         runs.append(dict(frame=f, output=str(written), spp=session.spp_done,
@@ -496,12 +593,16 @@ def _render_frames(args, worker_pool) -> int:
                          segments=session.segments, features=session.features, pool_size=session.cfg.pool,
                          spp_per_pass=getattr(session.cfg, "k", None),
                          spp_per_device=list(getattr(session, "device_spp", [session.spp_done])),
-                         estimated_relmse=estimate, reached_target=reached))
+                         estimated_relmse=estimate, reached_target=reached, compile_cached=cached))
         if not args.quiet and not args.json:
             on = f", {n_dev} devices" if n_dev > 1 else ""
             est = "" if estimate is None else f", estimated relMSE {estimate:.3g}"
-            print(f"wrote {written} ({cam.width}x{cam.height}, {session.spp_done} spp{on}, "
-                  f"{session.render_seconds:.2f} s{est})", flush=True)
+            dropped = (f"; {session.nonfinite_samples} non-finite samples dropped"
+                       if session.nonfinite_samples else "")
+            print(f"wrote {written} ({cam.width}x{cam.height}, {session.spp_done} spp{on}{est}; "
+                  f"{time.perf_counter() - t_frame:.2f} s: compile {session.compile_seconds or 0.0:.2f} s"
+                  f"{' (cached)' if cached else ''}, render {session.render_seconds:.2f} s{dropped})",
+                  flush=True)
         if interrupted:
             break
 
@@ -546,7 +647,9 @@ def _render_frames(args, worker_pool) -> int:
             "target_relmse": args.target_relmse,
             "estimated_relmse": runs[0]["estimated_relmse"] if one else [r["estimated_relmse"] for r in runs],
             "reached_target": runs[0]["reached_target"] if one else [r["reached_target"] for r in runs],
-            "version": __version__,
+            "compile_cached": runs[0]["compile_cached"] if one else [r["compile_cached"] for r in runs],
+            "compilation_cache": None if args.cache.dir is None else str(args.cache.dir),
+            "version": _version(),
         }
         if not one:
             report["per_frame"] = [{k: v for k, v in r.items()
@@ -554,6 +657,58 @@ def _render_frames(args, worker_pool) -> int:
                                   for r in runs]
         print(json.dumps(report, indent=2), flush=True)
     return EXIT_INTERRUPTED if interrupted else EXIT_OK
+
+
+def _write(out: Path, image) -> Path:
+    """``write_image``; when that fails for the machine's reasons (disk full, a directory made
+    read-only meanwhile), the image goes to the system's temporary directory instead, and the
+    failure is an :class:`EnvironmentProblem` that says where it went."""
+    try:
+        return write_image(out, image)
+    except OSError as e:
+        reason = _environment_problem(e) or f"{type(e).__name__}: {e.strerror or e}"
+        safe = Path(tempfile.gettempdir()) / f"jaxpt-{os.getpid()}-{Path(out).name}"
+        try:
+            saved = write_image(safe, image)
+        except OSError:
+            raise EnvironmentProblem(f"cannot write {str(out)!r} ({reason}), nor a copy in "
+                                     f"{tempfile.gettempdir()!r}: the image is lost") from None
+        raise EnvironmentProblem(f"cannot write {str(out)!r} ({reason}); the image was written to "
+                                 f"{str(saved)!r} instead") from None
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (MemAvailable; else the physical memory)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+# Film-sized float32 RGB buffers a render holds at once, about: per device its running sum and
+# the pass's new one; on the host the sum, the image and the file's encoding (PNG: float64).
+_FILM_BUFFERS_PER_DEVICE, _FILM_BUFFERS_HOST, _NOISE_BUFFERS = 2, 6, 4
+
+
+def film_bytes(width: int, height: int, devices: int = 1, noise: bool = False) -> int:
+    """An estimate of the memory a ``width`` x ``height`` render needs for its images alone."""
+    per_px = 12 * (_FILM_BUFFERS_PER_DEVICE * devices + _FILM_BUFFERS_HOST + (_NOISE_BUFFERS if noise else 0))
+    return int(width) * int(height) * per_px
+
+
+def _check_memory(width: int, height: int, devices: int, noise: bool) -> None:
+    need, have = film_bytes(width, height, devices, noise), _available_memory()
+    if have is not None and need > have:
+        raise EnvironmentProblem(
+            f"a {width}x{height} image needs about {need / 2**30:.1f} GiB of memory for its film and "
+            f"buffers, and {have / 2**30:.1f} GiB is available: give a smaller --resolution")
 
 
 def _info(args) -> int:
@@ -640,6 +795,115 @@ def _converge(args) -> int:
         if args.plot is not None:
             print(f"wrote {report['plot']}", flush=True)
     return EXIT_OK
+
+
+_CACHE_OFF = ("", "0", "off", "no", "false", "none")
+_CACHE_CONFIG = {"jax_compilation_cache_dir": None,  # set to the directory
+                 "jax_persistent_cache_min_compile_time_secs": 0.0,  # the pass program, however quick
+                 "jax_persistent_cache_min_entry_size_bytes": -1}  # and however small
+_CACHE_EVENTS = {"/jax/compilation_cache/cache_hits": "hits",
+                 "/jax/compilation_cache/cache_misses": "misses"}
+
+
+def cache_dir() -> Path | None:
+    """Where the command line keeps JAX's persistent compilation cache, or None for none:
+    ``$JAXPT_CACHE_DIR`` (empty, ``0`` or ``off``: none), else ``$XDG_CACHE_HOME/jaxpt/xla``,
+    else ``~/.cache/jaxpt/xla``. The library (``jaxpt.render``) never turns the cache on."""
+    env = os.environ.get("JAXPT_CACHE_DIR")
+    if env is not None:
+        return None if env.strip().lower() in _CACHE_OFF else Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxpt" / "xla"
+
+
+class _Cache:
+    """The compilation cache of one command: its directory (None: off) and the cache hits and
+    misses JAX reported while it was on."""
+
+    def __init__(self, directory: Path | None):
+        self.dir = directory
+        self.hits = self.misses = 0
+        self.observed = False  # JAX's monitoring events are being counted
+
+    def _listener(self, event, *args, **kwargs):
+        what = _CACHE_EVENTS.get(event)
+        if what is not None:
+            setattr(self, what, getattr(self, what) + 1)
+
+    def mark(self) -> tuple[int, int]:
+        return self.hits, self.misses
+
+    def cached_since(self, mark: tuple[int, int], compile_seconds: float | None) -> bool | None:
+        """Whether what compiled since ``mark`` came from the cache (None: the cache is off)."""
+        if self.dir is None:
+            return None
+        if self.observed:
+            return self.hits > mark[0] and self.misses == mark[1]
+        # No monitoring events (another JAX): a compile from the cache takes well under a second.
+        return compile_seconds is not None and compile_seconds < 0.5
+
+
+class _compilation_cache:
+    """While active, JAX's persistent compilation cache is on in ``cache_dir()`` (unless
+    ``off``) for this process (``--workers`` processes compile for themselves, as before); on
+    exit the previous settings come back, so that ``cli.main`` called in a process leaves that
+    process's JAX as it found it."""
+
+    def __init__(self, off: bool):
+        self.cache = _Cache(None if off else cache_dir())
+        self._saved_config: dict = {}
+
+    def __enter__(self) -> _Cache:
+        cache = self.cache
+        if cache.dir is None:
+            return cache
+        try:
+            cache.dir.mkdir(parents=True, exist_ok=True)
+            if not os.access(cache.dir, os.W_OK | os.X_OK):
+                raise PermissionError(errno.EACCES, "not writable", str(cache.dir))
+        except OSError as e:
+            _note(f"warning: compilation cache off: cannot use {str(cache.dir)!r} "
+                  f"({e.strerror or e}); set JAXPT_CACHE_DIR to another directory, or to off")
+            cache.dir = None
+            return cache
+        import jax
+
+        values = {**_CACHE_CONFIG, "jax_compilation_cache_dir": str(cache.dir)}
+        for name, value in values.items():
+            try:
+                self._saved_config[name] = getattr(jax.config, name)
+                jax.config.update(name, value)
+            except (AttributeError, KeyError, ValueError):  # a JAX without this option
+                pass
+        try:
+            import jax.monitoring
+
+            jax.monitoring.register_event_listener(cache._listener)
+            cache.observed = True
+        except (ImportError, AttributeError):
+            pass
+        return cache
+
+    def __exit__(self, *exc):
+        cache = self.cache
+        if cache.dir is None:
+            return False
+        import jax
+
+        if cache.observed:
+            try:
+                jax.monitoring.unregister_event_listener(cache._listener)
+            except (AttributeError, ValueError):
+                pass
+        for name, value in self._saved_config.items():
+            jax.config.update(name, value)
+        try:  # forget the cache JAX opened, so that later compiles in this process do not use it
+            from jax._src import compilation_cache
+
+            compilation_cache.reset_cache()
+        except Exception:  # noqa: BLE001 -- private API; without it the settings are still restored
+            pass
+        return False
 
 
 class _CompileClock:
@@ -750,7 +1014,7 @@ def _grad(args) -> int:
             "mean_abs_derivative": float(np.mean(np.abs(d_img), dtype=np.float64)),
             "nonfinite_derivative_values": nonfinite,
             "device": device_kind(),
-            "version": __version__,
+            "version": _version(),
         }
         print(json.dumps(report, indent=2), flush=True)
     else:
@@ -783,20 +1047,28 @@ def _delegate(name: str, rest: list[str]) -> int:
 
 def _normalise_argv(argv: list[str]) -> list[str]:
     """``jaxpt scene=FILE ...`` and ``jaxpt FILE ...`` mean ``jaxpt render ...``."""
-    if not argv or (argv[0] not in _COMMANDS and argv[0] not in ("-h", "--help", "--version")):
+    if argv and argv[0] not in _COMMANDS and argv[0] not in ("-h", "--help", "--version"):
         return ["render", *argv]
     return argv
 
 
+_NEEDS_JAX = ("render", "converge", "grad", "bench", "check")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (see the module docstring)."""
-    argv = _normalise_argv(list(sys.argv[1:] if argv is None else argv))
-    from .distributed import use_cpu_cores
-
     try:
-        use_cpu_cores()  # one CPU device per core, while JAX has not started (see --devices)
-    except ValueError as e:
-        _note(f"error: {e}")
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C before or after a command's own handling
+        _note("interrupted")
+        return EXIT_INTERRUPTED
+
+
+def _main(argv: list[str] | None) -> int:
+    argv = _normalise_argv(list(sys.argv[1:] if argv is None else argv))
+    if not argv:  # a bare ``jaxpt``: what it can do, not an 800x800 render of the default scene
+        _parser().print_help(sys.stderr)
+        _note("error: no command given (e.g. 'jaxpt render scene.txt', or 'jaxpt SCENE')")
         return EXIT_USAGE
     delegated = argv[0] in _DELEGATED
     if not delegated:
@@ -805,24 +1077,63 @@ def main(argv: list[str] | None = None) -> int:
             args = parser.parse_args(argv)
         except SystemExit as e:  # argparse has printed its message (or the help)
             return e.code if isinstance(e.code, int) else EXIT_USAGE
+    command = argv[0] if delegated else args.command
     try:
+        if command in _NEEDS_JAX:
+            from .distributed import use_cpu_cores
+
+            try:
+                use_cpu_cores()  # one CPU device per core, while JAX has not started (see --devices)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
         if delegated:  # the rest of argv goes through unparsed
             return _delegate(argv[0], argv[1:])
-        return {"render": _render, "info": _info, "converge": _converge,
-                "grad": _grad}[args.command](args)
+        _api()
+        with _compilation_cache(getattr(args, "no_cache", True)) as cache:
+            args.cache = cache
+            return {"render": _render, "info": _info, "converge": _converge,
+                    "grad": _grad}[command](args)
     except (SceneError, UsageError) as e:
         _note(f"error: {e}")
         return EXIT_USAGE
     except KeyboardInterrupt:
         _note("interrupted; nothing written")
         return EXIT_INTERRUPTED
+    except EnvironmentProblem as e:
+        _note(f"error: {e}")
+        return EXIT_ENVIRONMENT
     except Exception as e:  # noqa: BLE001 -- the last line of defence: a message, not a traceback
         if os.environ.get("JAXPT_TRACEBACK"):
             traceback.print_exc()
+        problem = _environment_problem(e)
+        if problem is not None:
+            _note(f"error: {problem}")
+            return EXIT_ENVIRONMENT
         _note(f"error: unexpected {type(e).__name__}: {e}")
         if not os.environ.get("JAXPT_TRACEBACK"):
             _note("set JAXPT_TRACEBACK=1 to see the traceback")
         return EXIT_FAILURE
+
+
+def _environment_problem(e: BaseException) -> str | None:
+    """A one-line message for failures that come from the machine (exit status 3), else None."""
+    if isinstance(e, MemoryError):
+        return "out of memory" + (f" ({e})" if str(e) else "") + \
+            ": try a smaller --resolution, --pool-size or --spp-per-pass"
+    if "RESOURCE_EXHAUSTED" in str(e):  # XLA: the device ran out of memory
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        return f"the device ran out of memory ({first[:200]}): try a smaller --resolution or --pool-size"
+    if isinstance(e, OSError):
+        where = f" {e.filename!r}" if getattr(e, "filename", None) else ""
+        if e.errno == errno.ENOSPC:
+            return f"no space left on the device{where}"
+        if e.errno == errno.EDQUOT:
+            return f"disk quota exceeded{where}"
+        if e.errno == errno.EROFS:
+            return f"read-only file system{where}"
+        if e.errno in (errno.EACCES, errno.EPERM):
+            return f"permission denied{where}"
+    return None
 
 
 if __name__ == "__main__":

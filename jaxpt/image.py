@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["output_path", "read_image", "write_image"]
+__all__ = ["output_path", "read_image", "unwritable_reason", "write_image"]
 
 _EXR = ".exr"
 _PNG = ".png"
@@ -118,6 +118,33 @@ def write_image(path: str | os.PathLike, img) -> Path:
             pass
         raise
     return final
+
+
+def unwritable_reason(path: str | os.PathLike) -> str | None:
+    """Why :func:`write_image` could not write ``path`` (the file it would really write), or
+    ``None`` when it can, as far as can be told before writing: the directory, or the nearest
+    one above it that exists (``write_image`` creates the rest), must be a directory in which a
+    file can be created. Creating one is the test (the permission bits do not tell for root or
+    for a read-only file system); it is removed at once."""
+    final, _ = output_path(path)
+    final = Path(os.path.abspath(final))
+    if final.is_dir():
+        return f"{str(final)!r} is a directory"
+    probe = final.parent
+    while not probe.exists() and not probe.is_symlink() and probe.parent != probe:
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"cannot create the directory {str(final.parent)!r}: {str(probe)!r} is not a directory"
+    try:
+        fd, tmp = tempfile.mkstemp(dir=probe, prefix=".jaxpt-probe.")
+    except OSError as e:
+        return f"cannot write into the directory {str(probe)!r} ({e.strerror or e})"
+    os.close(fd)
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
+    return None
 
 
 def _read_exr(path: Path) -> np.ndarray:

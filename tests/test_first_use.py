@@ -1,0 +1,340 @@
+"""First use of the command line without surprises: help and bad arguments at once (no JAX),
+a bare ``jaxpt`` that explains itself, a persistent compilation cache, status and summary lines,
+outputs that cannot be written found before rendering, environment errors with their own exit
+status, plans that do not grow with spp, and Ctrl-C. Renders are tiny (8x8 or 16x16)."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax
+import numpy as np
+import pytest
+
+import jaxpt
+from jaxpt import cli, read_image
+from jaxpt import wavefront
+from test_cli import _FakeSession, box_scene
+
+ROOT = Path(jaxpt.__file__).resolve().parent.parent
+
+
+def _env(**extra) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.pop("JAXPT_TRACEBACK", None)
+    env.update(extra)
+    return env
+
+
+def _run(*args: str, cwd: Path, timeout: float = 300, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "jaxpt", *args], cwd=cwd, env=_env(**env),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+# The command-line module on its own, in a fresh interpreter: the package's __init__ is not run
+# (it imports the renderer), so that this measures what jaxpt/cli.py itself imports.
+_CLI_ALONE = textwrap.dedent("""
+    import importlib.util, io, json, sys, time, types, contextlib
+    t0 = time.perf_counter()
+    spec = importlib.util.find_spec("jaxpt")
+    pkg = types.ModuleType("jaxpt")
+    pkg.__path__ = list(spec.submodule_search_locations)
+    sys.modules["jaxpt"] = pkg
+    from jaxpt import cli
+    out = {}
+    for args in json.loads(sys.argv[1]):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            try:
+                code = cli.main(args)
+            except SystemExit as e:
+                code = e.code
+        out[" ".join(args)] = [code, err.getvalue()]
+    out["seconds"] = time.perf_counter() - t0
+    out["modules"] = sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "jaxlib", "numpy"))
+    print(json.dumps(out))
+""")
+
+
+def test_help_and_bad_arguments_import_no_jax(tmp_path):
+    """``--help``, each command's help, argument errors and a bare ``jaxpt`` import neither JAX
+    nor numpy and take well under half a second; a bare ``jaxpt`` prints the usage, exits 2 and
+    renders nothing."""
+    (tmp_path / "box.txt").write_text(box_scene("box.png"))
+    cases = [["--help"], ["render", "--help"], ["grad", "--help"], ["converge", "--help"],
+             ["render", "box.txt", "--spp", "0"], ["render", "box.txt", "--target-relmse", "-1"],
+             ["render", "box.txt", "--resolution", "16x"], ["grad", "box.txt"],
+             ["bogus-flag-only", "--x"], []]
+    r = subprocess.run([sys.executable, "-c", _CLI_ALONE, json.dumps(cases)], cwd=tmp_path, env=_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["modules"] == [], out["modules"]
+    assert out["seconds"] < 0.5, out["seconds"]
+    assert [out[" ".join(a)][0] for a in cases] == [0, 0, 0, 0, 2, 2, 2, 2, 2, 2]
+    assert "positive relMSE" in out["render box.txt --target-relmse -1"][1]
+    bare = out[""][1]
+    assert "usage: jaxpt" in bare and "no command given" in bare and "Exit status" in bare
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt"]  # nothing rendered, nothing cached
+
+
+def test_cli_constants_match_the_renderer():
+    assert cli.RNGS == wavefront.RNGS and cli.DEFAULT_RNG == wavefront.DEFAULT_RNG
+    assert cli.LIGHT_SAMPLINGS == wavefront.LIGHT_SAMPLINGS and cli.VARIANTS == wavefront.VARIANTS
+    helps = cli._parser()._subparsers._group_actions[0].choices
+    rng = next(a for a in helps["render"]._actions if "--rng" in a.option_strings)
+    assert all(name in rng.help for name in ("sobol", "hash", "threefry"))
+
+
+def test_bare_jaxpt_as_users_run_it(tmp_path):
+    """The real entry (``python -m jaxpt``): a bare call exits 2 with the usage and writes no file.
+    With a package whose ``__init__`` imports no JAX, ``--help`` also imports none."""
+    t0 = time.perf_counter()
+    r = _run(cwd=tmp_path, timeout=60)
+    wall = time.perf_counter() - t0
+    assert r.returncode == 2 and "usage: jaxpt" in r.stderr and r.stdout == ""
+    assert list(tmp_path.iterdir()) == [] and wall < 30
+    probe = "import sys, jaxpt.cli; print('jax' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", probe], env=_env(), capture_output=True, text=True, timeout=60)
+    if r.stdout.strip() == "True":
+        pytest.xfail("jaxpt/__init__.py imports the renderer, and so JAX, before the command line runs")
+    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "jaxpt", "--help"], env=_env(),
+                       cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "usage: jaxpt" in r.stdout
+    imported = {ln.split("|")[-1].strip() for ln in r.stderr.splitlines() if ln.startswith("import time:")}
+    assert "jax" not in imported and "numpy" not in imported
+
+
+def test_library_does_not_turn_on_the_cache(tmp_path, monkeypatch, capsys):
+    """``jaxpt.render`` leaves JAX's persistent cache alone; ``cli.main`` in a process turns it on
+    for the command only, then restores JAX's settings."""
+    assert jax.config.jax_compilation_cache_dir is None
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=2))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cli, "RenderSession", _FakeSession)
+    monkeypatch.setenv("JAXPT_CACHE_DIR", str(tmp_path / "cache"))
+    seen = {}
+    real_compile = _FakeSession.compile
+
+    def compile_(self):
+        seen["dir"] = jax.config.jax_compilation_cache_dir
+        seen["min_secs"] = jax.config.jax_persistent_cache_min_compile_time_secs
+        return real_compile(self)
+
+    monkeypatch.setattr(_FakeSession, "compile", compile_)
+    monkeypatch.setattr(_FakeSession, "passes", lambda self: iter(()))  # no Ctrl-C here
+    assert cli.main(["render", "box.txt", "--json", "--quiet"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert seen == {"dir": str(tmp_path / "cache"), "min_secs": 0.0}
+    assert rep["compilation_cache"] == str(tmp_path / "cache") and rep["compile_cached"] is False
+    assert jax.config.jax_compilation_cache_dir is None
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 1.0
+    assert cli.main(["render", "box.txt", "--json", "--quiet", "--no-cache"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["compilation_cache"] is None and rep["compile_cached"] is None
+    assert seen["dir"] is None
+    for off in ("", "0", "off", "OFF"):
+        monkeypatch.setenv("JAXPT_CACHE_DIR", off)
+        assert cli.cache_dir() is None
+    monkeypatch.delenv("JAXPT_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.cache_dir() == tmp_path / "xdg" / "jaxpt" / "xla"
+
+
+def test_second_render_comes_from_the_cache(tmp_path):
+    """The same tiny render twice in fresh processes: the second one's pass program comes from
+    the persistent cache (``compile_cached``), compiles in less time, says so on its status
+    line, and writes the same image."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=2))
+    env = dict(JAXPT_CACHE_DIR=str(tmp_path / "cache"), JAXPT_CPU_DEVICES="1")
+    reps = []
+    for name in ("a.exr", "b.exr"):
+        r = _run("render", "box.txt", "--out", name, "--json", cwd=tmp_path, **env)
+        assert r.returncode == 0, r.stderr
+        reps.append((json.loads(r.stdout), r.stderr))
+    (first, err1), (second, err2) = reps
+    assert first["compile_cached"] is False and second["compile_cached"] is True, (first, second)
+    assert first["compilation_cache"] == str(tmp_path / "cache")
+    assert second["compile_seconds"] < first["compile_seconds"]
+    assert "compiling the render program (8x8, depth 3) ..." in err1 and "(cached)" not in err1
+    assert "(cached)" in err2
+    assert any((tmp_path / "cache").iterdir())
+    np.testing.assert_array_equal(read_image(tmp_path / "a.exr"), read_image(tmp_path / "b.exr"))
+
+
+class _DroppingSession(_FakeSession):
+    """Two passes, no Ctrl-C, three non-finite samples dropped."""
+
+    def passes(self):
+        while self.spp_done < self.spp:
+            self.spp_done += 1
+            self.render_seconds += 0.25
+            self.nonfinite_samples += 3 if self.spp_done == 1 else 0
+            yield SimpleNamespace(spp_done=self.spp_done)
+
+
+def test_status_and_summary_lines(tmp_path, monkeypatch, capsys):
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=2))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("JAXPT_CACHE_DIR", "off")
+    monkeypatch.setattr(cli, "RenderSession", _DroppingSession)
+    assert cli.main(["render", "box.txt"]) == 0
+    cap = capsys.readouterr()
+    assert cap.err.splitlines()[0] == "jaxpt: compiling the render program (16x16, depth 3) ..."
+    assert cap.err.splitlines()[1].startswith("jaxpt: compiled in ")
+    line = cap.out.strip()
+    assert line.startswith("wrote box.exr (16x16, 2 spp") and ": compile 0.00 s, " in line
+    assert "render 0.50 s" in line and line.endswith("; 3 non-finite samples dropped)")
+    assert cli.main(["render", "box.txt", "--quiet"]) == 0
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err == ""
+
+
+def _one_line(err: str, needle: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert needle in lines[0] and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_output_that_cannot_be_written_fails_before_rendering(tmp_path, monkeypatch, capsys):
+    """An output under a file, or in a directory where nothing can be created, is an environment
+    error (exit 3) named in one line before anything renders; a missing directory is still
+    created (as before)."""
+    (tmp_path / "box.txt").write_text(box_scene("box.png", spp=2))
+    (tmp_path / "plain").write_text("a file, not a directory")
+    r = _run("render", "box.txt", "--out", "plain/sub/x.png", cwd=tmp_path, timeout=120,
+             JAXPT_CACHE_DIR="off")
+    assert r.returncode == 3, r.stderr
+    line = _one_line(r.stderr, "plain/sub/x.png")
+    assert "not a directory" in line and "compiling" not in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt", "plain"]
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("JAXPT_CACHE_DIR", "off")
+    monkeypatch.setattr(cli, "RenderSession", _DroppingSession)
+    for out in ("/proc/jaxpt-out.png", "/sys/jaxpt-out.png"):
+        if cli.unwritable_reason(out) is None:
+            continue  # a machine where it can be written after all
+        assert cli.main(["render", "box.txt", "--out", out]) == 3
+        line = _one_line(capsys.readouterr().err, out)
+        assert "cannot write the output" in line
+    assert "3 environment error" in cli.EPILOG
+    assert cli.main(["render", "box.txt", "--out", "new/dir/x.exr", "--quiet"]) == 0
+    assert (tmp_path / "new" / "dir" / "x.exr").is_file()
+
+
+def test_environment_errors_after_rendering(tmp_path, monkeypatch, capsys):
+    """A full disk at the final write: the image goes to the temporary directory instead and the
+    one-line message says where (exit 3). Out of memory: exit 3 with a one-line message, not
+    'unexpected'."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=2))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("JAXPT_CACHE_DIR", "off")
+    monkeypatch.setattr(cli, "RenderSession", _DroppingSession)
+    real_write = cli.write_image
+
+    def full_disk(path, img):
+        if Path(path).parent == Path(tempfile.gettempdir()):
+            return real_write(path, img)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(cli, "write_image", full_disk)
+    assert cli.main(["render", "box.txt", "--quiet"]) == 3
+    line = _one_line(capsys.readouterr().err, "no space left")
+    saved = Path(line.split("written to ")[1].split("'")[1])
+    try:
+        assert saved.parent == Path(tempfile.gettempdir()) and "box.exr" in saved.name
+        assert np.allclose(read_image(saved), 0.5)  # the fake session's image after 2 spp
+    finally:
+        saved.unlink(missing_ok=True)
+    monkeypatch.setattr(cli, "write_image", real_write)
+
+    def no_memory(self):
+        raise MemoryError()
+
+    monkeypatch.setattr(_DroppingSession, "compile", no_memory)
+    assert cli.main(["render", "box.txt", "--quiet"]) == 3
+    line = _one_line(capsys.readouterr().err, "out of memory")
+    assert "unexpected" not in line
+    monkeypatch.undo()
+
+
+def test_huge_resolution_fails_fast(tmp_path, monkeypatch, capsys):
+    """``--resolution 100000x100000`` is refused from a memory estimate before anything is
+    compiled or allocated, with the size it needs (exit 3)."""
+    (tmp_path / "box.txt").write_text(box_scene("box.png", spp=2))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("JAXPT_CACHE_DIR", "off")
+    t0 = time.perf_counter()
+    assert cli.main(["render", "box.txt", "--resolution", "100000x100000"]) == 3
+    assert time.perf_counter() - t0 < 10
+    line = _one_line(capsys.readouterr().err, "100000x100000")
+    assert "GiB" in line and "--resolution" in line
+    assert cli.film_bytes(100000, 100000) >= 10**10 * 12 * 8  # 1e10 pixels, 8 float32 RGB buffers
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt"]
+
+
+def test_early_ctrl_c_in_main(monkeypatch, capsys):
+    """Ctrl-C while the arguments are parsed (the first thing main does): one line, exit 130."""
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_parser", interrupted)
+    assert cli.main(["render", "x.txt"]) == 130
+    assert capsys.readouterr().err == "jaxpt: interrupted\n"
+
+
+def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
+    """``--spp 5000000000`` at 16x16: the render starts compiling about as soon as JAX is up (no
+    plan of every pass), and a Ctrl-C once passes have run stops it with exit 130, one line that
+    says so, and the image of the passes done. A Ctrl-C during compilation (the second run's,
+    from the cache) writes nothing."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=1))
+    args = [sys.executable, "-m", "jaxpt", "render", "box.txt", "--spp", "5000000000", "--depth", "1",
+            "--spp-per-pass", "1", "--json"]
+    for stop_after, out in (("compiled in", "late.exr"), ("compiling", "early.exr")):
+        t0 = time.perf_counter()
+        p = subprocess.Popen([*args, "--out", out], cwd=tmp_path,
+                             env=_env(JAXPT_CPU_DEVICES="1", JAXPT_CACHE_DIR=str(tmp_path / "cache")),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            lines = []
+            while True:
+                ln = p.stderr.readline()
+                assert ln, "".join(lines)
+                lines.append(ln)
+                if "compiling" in ln:
+                    t_plan = time.perf_counter() - t0
+                if stop_after in ln:
+                    break
+            time.sleep(1.0 if stop_after == "compiled in" else 0.2)
+            p.send_signal(signal.SIGINT)
+            stdout, rest = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert t_plan < 30, t_plan  # JAX's start-up and the scene: no list of ~5e9 passes
+        assert p.returncode == 130, (lines, rest)
+        if stop_after == "compiled in":
+            line = _one_line(rest, "interrupted: wrote")
+            assert "of 5000000000 spp" in line
+            rep = json.loads(stdout)
+            assert rep["interrupted"] is True and 0 < rep["spp"] < 5000000000
+            assert rep["compile_cached"] is False and rep["spp_requested"] == 5000000000
+            assert read_image(tmp_path / out).shape == (16, 16, 3)
+        else:  # the compilation finishes, then no pass runs
+            said = [ln for ln in rest.splitlines() if "interrupted" in ln]
+            assert said == ["jaxpt: interrupted before the first pass finished; nothing written"], rest
+            assert "Traceback" not in rest and not (tmp_path / out).exists()
