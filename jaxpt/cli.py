@@ -18,7 +18,13 @@
 
 SCENE may be written ``scene=FILE`` (the seed program's form) and defaults to the bundled
 ``cornell.txt``. Without a command, ``render`` is meant (``jaxpt scene=FILE`` works as the
-seed's program did).
+seed's program did); a bare ``jaxpt`` prints the usage and exits 2 without rendering.
+
+``--help`` and argument errors import no JAX (the library is imported by the commands that
+need it). ``render``, ``converge`` and ``grad`` keep JAX's persistent compilation cache in
+``$JAXPT_CACHE_DIR`` (default ``$XDG_CACHE_HOME/jaxpt/xla``, else ``~/.cache/jaxpt/xla``;
+empty, ``0`` or ``off``: none; ``--no-cache``: not this run); ``render --json`` reports
+``compile_cached``. The library API never turns the cache on.
 
 Exit status:
   0    done; the image(s) are written (``grad``: the derivative and the primal, both .exr).
@@ -28,9 +34,14 @@ Exit status:
        reported here too, before anything is rendered, and so are ``grad --filter box`` with
        ``--method exact`` (the exact derivative needs a smooth filter) and a ``grad --out``
        that is not .exr (the derivative is signed).
+  3    an environment error: the output cannot be written (found before rendering where it
+       can be), the disk is full, the memory is too small (an upfront estimate refuses a
+       resolution too large for the film); one line on stderr. If the final write fails,
+       the image is written to the system's temporary directory and the message says where.
   130  interrupted (Ctrl-C): the passes done so far are written as the image, and stderr says
        so; the status still tells scripts that the image has fewer samples than asked for.
-       A second Ctrl-C stops at once without writing.
+       A Ctrl-C while compiling stops once the compilation ends, writing nothing. A second
+       Ctrl-C stops at once without writing.
 """
 
 from __future__ import annotations

@@ -44,6 +44,31 @@ _MATERIAL_KEYS: dict[str, tuple[int, str, str]] = {
 }
 _KEY_ALIASES = {"SPECEX": "SPECX"}
 
+# The renderer computes in float32: every number must fit in one, and the keywords below are
+# held further from its limits, where products and sums formed while rendering overflow it or
+# the scene degenerates. keyword -> (largest magnitude, why); the smallest non-zero one after it.
+FLOAT32_MAX = 3.4028234663852886e38
+_INT_MAX = 2**63 - 1
+_LIMITS: dict[str, tuple[float, str]] = {
+    "EMITTANCE": (1e30, "brighter overflows float32 when samples are summed"),
+    "SPECRGB": (1e30, "larger overflows float32 throughput"),
+    "ABSCOEFF": (1e30, "larger overflows float32 extinction"),
+    "RSCTCOEFF": (1e30, "larger overflows float32 extinction"),
+    "SPECX": (1e9, "sharper overflows the lobe's float32 density: SPECX 0 is a perfect mirror"),
+    "REFRIOR": (1e6, "larger overflows float32 Fresnel terms"),
+    "FOCAL": (1e15, "farther overflows float32 ray directions"),
+    "APERTURE": (1e15, "wider overflows float32 ray directions"),
+    "EYE": (1e15, "farther overflows float32 distances"),
+    "VIEW": (1e15, "larger overflows float32 when normalised"),
+    "UP": (1e15, "larger overflows float32 when normalised"),
+    "TRANS": (1e15, "farther overflows float32 distances"),
+    "SCALE": (1e15, "larger overflows float32 distances"),
+}
+_SMALLEST: dict[str, tuple[float, str]] = {
+    "SCALE": (1e-10, "smaller makes the inverse transform overflow float32"),
+}
+_NON_NEGATIVE = ("EMITTANCE", "SPECRGB", "ABSCOEFF", "RSCTCOEFF", "SPECX", "FOCAL", "APERTURE")
+
 _CAMERA_STATIC: dict[str, tuple[int, str, str]] = {
     "RES": (2, "int", "width height"),
     "FOVY": (1, "float", "half-angle in degrees"),
@@ -137,7 +162,28 @@ class _Parser:
             found = " ".join(vals) if vals else "nothing"
             raise self.fail(
                 f"{key}: expected {count} {plural} ({meaning}), found {len(vals)}: {found}", ln.no)
-        return tuple(self._number(t, kind, key, ln) for t in vals)
+        out = tuple(self._number(t, kind, key, ln) for t in vals)
+        self._check_range(ln, key, kind, out)
+        return out
+
+    def _check_range(self, ln: _Line, where: str, kind: str, vals: tuple) -> None:
+        """Numbers that parse but that float32 (or the keyword's use) cannot hold."""
+        name = _KEY_ALIASES.get(ln.key, ln.key)
+        found = " ".join(ln.values)
+        each = " values each" if len(vals) > 1 else ""
+        if kind == "int":
+            if any(abs(v) > _INT_MAX for v in vals):
+                raise self.fail(f"{where}{each} must lie in [{-_INT_MAX}, {_INT_MAX}], found {found}", ln.no)
+            return
+        lim, why = _LIMITS.get(name, (FLOAT32_MAX, "float32's range"))
+        if any(abs(v) > lim for v in vals):
+            lo = 0 if name in _NON_NEGATIVE else -lim
+            raise self.fail(f"{where}{each} must lie in [{lo:g}, {lim:g}] ({why}), found {found}", ln.no)
+        if name in _SMALLEST:
+            small, why = _SMALLEST[name]
+            if any(v != 0 and abs(v) < small for v in vals):
+                raise self.fail(f"{where}{each} must be at least {small:g} in magnitude ({why}), "
+                                f"found {found}", ln.no)
 
     # -- lexing ------------------------------------------------------------------------------
 

@@ -199,6 +199,9 @@ def test_status_and_summary_lines(tmp_path, monkeypatch, capsys):
     assert cli.main(["render", "box.txt", "--quiet"]) == 0
     cap = capsys.readouterr()
     assert cap.out == "" and cap.err == ""
+    # --depth 0 renders only black: said in one warning line, even with --quiet.
+    assert cli.main(["render", "box.txt", "--quiet", "--depth", "0"]) == 0
+    assert _one_line(capsys.readouterr().err, "warning: --depth 0").endswith("the image is black")
 
 
 def _one_line(err: str, needle: str) -> str:

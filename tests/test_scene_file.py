@@ -279,7 +279,38 @@ BAD_LINE_CASES = [
     ("up-parallel", ("UP 0 1 0", "UP 0 0 2"), "UP 0 0 2", ["parallel"]),
     ("frame-bad-number", ("frame 0\nTRANS", "frame x\nTRANS"), "frame x", ["expected 'frame 0'"]),
     ("camera-values", ("CAMERA", "CAMERA 1"), "CAMERA 1", ["no values"]),
+    # Numbers that parse but that float32, or the renderer's use of them, cannot hold.
+    ("emittance-beyond-float32", ("RGB 1 1 1", "RGB 1 1 1\nEMITTANCE 1e39"), "EMITTANCE",
+     ["MATERIAL 0: EMITTANCE must lie in [0, 1e+30]", "float32", "found 1e39"]),
+    ("emittance-overflows-sums", ("RGB 1 1 1", "RGB 1 1 1\nEMITTANCE 1e35"), "EMITTANCE",
+     ["EMITTANCE must lie in [0, 1e+30]"]),
+    ("focal-1e30", ("FOVY 30", "FOVY 30\nFOCAL 1e30"), "FOCAL", ["CAMERA: FOCAL must lie in [0, 1e+15]"]),
+    ("aperture-huge", ("FOVY 30", "FOVY 30\nAPERTURE 1e20"), "APERTURE", ["[0, 1e+15]"]),
+    ("scale-tiny", ("SCALE 1 1 1", "SCALE 1e-30 1 1"), "SCALE",
+     ["OBJECT 0 frame 0: SCALE values each must be at least 1e-10", "found 1e-30 1 1"]),
+    ("scale-huge", ("SCALE 1 1 1", "SCALE 1 1e20 1"), "SCALE", ["[-1e+15, 1e+15]"]),
+    ("trans-beyond-float32", ("TRANS 0 0 0", "TRANS 0 4e38 0"), "TRANS", ["TRANS values each", "1e+15"]),
+    ("rotat-beyond-float32", ("ROTAT 0 0 0", "ROTAT 0 0 3.5e38"), "ROTAT", ["float32's range"]),
+    ("rgb-beyond-float32", ("RGB 1 1 1", "RGB 1 1 -1e39"), "RGB", ["float32's range"]),
+    ("eye-huge", ("EYE 0 0 5", "EYE 0 0 1e16"), "EYE", ["CAMERA frame 0: EYE values each must lie"]),
+    ("view-huge", ("VIEW 0 0 -1", "VIEW 0 0 -1e30"), "VIEW", ["[-1e+15, 1e+15]"]),
+    ("specx-huge", ("RGB 1 1 1", "SPECX 1e12"), "SPECX", ["[0, 1e+09]", "SPECX 0 is a perfect mirror"]),
+    ("specex-huge", ("RGB 1 1 1", "SPECEX 1e12"), "SPECEX", ["SPECEX must lie in [0, 1e+09]"]),
+    ("ior-huge", ("RGB 1 1 1", "REFR 1\nREFRIOR 1e20"), "REFRIOR", ["1e+06"]),
+    ("absorption-huge", ("RGB 1 1 1", "SCATTER 1\nABSCOEFF 1 1e31 1"), "ABSCOEFF", ["1e+30"]),
+    ("iterations-beyond-int64", ("ITERATIONS 4", "ITERATIONS 99999999999999999999"), "ITERATIONS",
+     ["ITERATIONS must lie in"]),
 ]
+
+
+def test_extreme_but_representable_values_still_parse():
+    """The range checks leave every value that renders: bright small lights, big and small
+    scenes, sharp lobes."""
+    text = good().replace("RGB 1 1 1", "RGB 1 1 1\nEMITTANCE 1e29\nSPECX 1e7").replace(
+        "SCALE 1 1 1", "SCALE 1e-9 1e14 -1e-9").replace("TRANS 0 0 0", "TRANS -1e14 0 1e-40").replace(
+        "FOVY 30", "FOVY 30\nFOCAL 1e14\nAPERTURE 1e-30")
+    desc = parse_scene(text, source="scene.txt")
+    assert desc.materials[0].emittance == 1e29 and desc.camera.focal == 1e14
 
 
 @pytest.mark.parametrize("old_new, needle, words", [c[1:] for c in BAD_LINE_CASES],
