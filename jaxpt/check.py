@@ -1218,8 +1218,14 @@ def format_table(rows) -> str:
 def main(argv: list[str] | None = None) -> int:
     """``jaxpt check [SCENE] [--json] [--quick]``: 0 if every case passes, else 1."""
     ap = argparse.ArgumentParser(prog="jaxpt check", description="Run the stability battery, or the "
-                                 "checks that apply to SCENE (scale, finite output, float32 vs float64).")
-    ap.add_argument("scene", nargs="?", help="a scene file (default: the whole battery)")
+                                 "checks that apply to SCENE (scale, finite output, float32 vs float64). "
+                                 "Unlike the other commands, a missing SCENE does not mean the bundled "
+                                 "cornell.txt: it runs the whole battery (many renders: minutes; "
+                                 "--quick for a subset).",
+                                 epilog="Exit status: 0 every case passed, 1 a case failed, 2 a rejected "
+                                        "scene or bad arguments.")
+    ap.add_argument("scene", nargs="?", help="a scene file: the checks that apply to it (default: the "
+                    "whole stability battery, not a scene)")
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
     ap.add_argument("--quick", action="store_true", help="a quick subset of the battery")
     ap.add_argument("--case", action="append", default=None, help="run only cases whose name contains this")
@@ -1236,6 +1242,11 @@ def main(argv: list[str] | None = None) -> int:
         cases = battery(quick=args.quick)
     if args.case:
         cases = [c for c in cases if any(s in c.name for s in args.case)]
+    if not args.json:
+        what = f"the checks for {args.scene}" if args.scene else (
+            "the quick stability battery" if args.quick else "the whole stability battery")
+        print(f"jaxpt check: {what}: {len(cases)} case{'s' if len(cases) != 1 else ''}"
+              + ("" if args.scene else " (give a SCENE for one scene's checks)"), file=sys.stderr, flush=True)
     rows = []
     for c in cases:
         r = run_case(c)

@@ -960,6 +960,25 @@ class _CompileClock:
         return total
 
 
+# The library's keyword arguments as the command line spells them, for its error messages.
+_FLAG_OF = {"filter": "--filter", "gradient": "--method", "method": "--method", "spp": "--spp",
+            "depth": "--depth", "wrt": "--wrt", "key": "--seed", "spp_per_pass": "--spp-per-pass",
+            "pool_size": "--pool-size", "variant": "--variant", "rng": "--rng"}
+_WORDS_OF = {"focus_distance": "focal"}
+
+
+def _cli_spelling(message: str) -> str:
+    """``use filter='tent'`` -> ``use --filter tent``: a message from the library, for the CLI."""
+    def flag(m):
+        name = m.group(1)
+        return f"{_FLAG_OF[name]} {m.group(2)}" if name in _FLAG_OF else m.group(0)
+
+    message = re.sub(r"\b(\w+)=['\"]?([\w.+-]+)['\"]?", flag, message)
+    for word, cli_word in _WORDS_OF.items():
+        message = re.sub(rf"\b{word}\b", cli_word, message)
+    return message
+
+
 def _grad_outputs(args, cam) -> tuple[Path, Path]:
     if args.out is not None:
         out = Path(args.out)
@@ -999,7 +1018,7 @@ def _grad(args) -> int:
         except ValueError as e:
             if isinstance(e, SceneError):
                 raise
-            raise UsageError(str(e)) from None
+            raise UsageError(_cli_spelling(str(e))) from None
     total_render = time.perf_counter() - t_render
     compile_s = min(clock.seconds, total_render)
     written = write_image(out, d_img)

@@ -341,3 +341,31 @@ def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
             said = [ln for ln in rest.splitlines() if "interrupted" in ln]
             assert said == ["jaxpt: interrupted before the first pass finished; nothing written"], rest
             assert "Traceback" not in rest and not (tmp_path / out).exists()
+
+
+def test_grad_errors_speak_in_flags(tmp_path, monkeypatch, capsys):
+    """The library's keyword names in a rejected ``jaxpt grad`` become the CLI's flags."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=1))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("JAXPT_CACHE_DIR", "off")
+    assert cli.main(["grad", "box.txt", "--wrt", "fovy", "--filter", "box"]) == 2
+    err = capsys.readouterr().err
+    assert "--filter tent" in err and "--method naive" in err, err
+    assert "filter=" not in err and "gradient=" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt"]
+    assert cli._cli_spelling("use method='naive' or spp=4 with focus_distance") == \
+        "use --method naive or --spp 4 with focal"
+
+
+def test_check_without_a_scene_says_what_it_runs(capsys):
+    """``jaxpt check`` without SCENE runs the stability battery, not the bundled scene: its help
+    says so, and so does its first line (here with no case selected, so nothing renders)."""
+    from jaxpt import check
+
+    with pytest.raises(SystemExit):
+        check.main(["--help"])
+    out = capsys.readouterr().out
+    assert "whole battery" in out and "cornell.txt" in out and "Exit status" in out
+    assert cli.main(["check", "--quick", "--case", "no-such-case"]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith("jaxpt check: the quick stability battery: 0 cases (give a SCENE")
