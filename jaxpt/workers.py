@@ -211,7 +211,7 @@ class WorkerSession:
         if k != probe.cfg.k:  # the workers' own configuration (its pool size is reported)
             probe = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
         self.spp, self.n_workers, self.cfg, self.features = int(spp), n, probe.cfg, probe.features
-        self._plan = [[entries[w] for entries in distributed.plan(spp, k, n)] for w in range(n)]
+        self._plan = [_SubPasses(w, n, int(spp), int(k)) for w in range(n)]
         # numpy leaves and an int seed: nothing the workers unpickle may start their JAX early
         self._args = (jax.tree_util.tree_map(np.asarray, scene), spp, probe.seed, k, session_kw)
         self._x64 = np.dtype(self._args[0].camera.eye.dtype) == np.float64
@@ -405,6 +405,25 @@ class WorkerSession:
                     self._pool.close()
                     self._ended = True
         return None
+
+
+@dataclass(frozen=True)
+class _SubPasses:
+    """Worker ``w``'s share of :func:`jaxpt.distributed.plan` ``(spp, k, n)``: the ``(q, k_valid)``
+    of sub-passes ``q = w, w + n, w + 2n, ...``, made as they are iterated, so that a plan's size
+    (and the job sent to the worker) does not grow with spp."""
+
+    w: int
+    n: int
+    spp: int
+    k: int
+
+    def __iter__(self):
+        from .distributed import num_global_passes, sub_pass_valid
+
+        for g in range(num_global_passes(self.spp, self.k, self.n)):
+            q = g * self.n + self.w
+            yield q, sub_pass_valid(self.spp, self.k, q)
 
 
 def _estimate(sums, spp: int) -> np.ndarray:

@@ -369,3 +369,22 @@ def test_check_without_a_scene_says_what_it_runs(capsys):
     assert cli.main(["check", "--quick", "--case", "no-such-case"]) == 0
     err = capsys.readouterr().err
     assert err.startswith("jaxpt check: the quick stability battery: 0 cases (give a SCENE")
+
+
+def test_worker_plans_do_not_grow_with_spp():
+    """``--workers``: each worker's share of the passes is made as it is iterated, the same
+    sub-passes as jaxpt.distributed.plan, and costs nothing to build or send for 5e9 spp."""
+    import pickle
+
+    from jaxpt import distributed
+    from jaxpt.workers import _SubPasses
+
+    for spp, k, n in ((1, 1, 2), (7, 2, 2), (16, 4, 3), (100, 7, 4)):
+        full = distributed.plan(spp, k, n)
+        for w in range(n):
+            assert list(_SubPasses(w, n, spp, k)) == [entries[w] for entries in full], (spp, k, n, w)
+    t0 = time.perf_counter()
+    huge = _SubPasses(1, 2, 5_000_000_000, 256)
+    first = [next(iter(huge)) for _ in range(1)]
+    assert first == [(1, 256)] and len(pickle.dumps(huge)) < 200
+    assert time.perf_counter() - t0 < 0.1
