@@ -20,6 +20,7 @@ from .description import CameraDesc, CameraFrame, MaterialDesc, ObjectDesc, Scen
 from .errors import SceneError
 from .grad import camera_gradient, focus_gradient, fovy_gradient
 from .image import read_image, write_image
+from .params import parameters, replace_parameters
 from .render import RenderSession, render
 from .scene import Features, Scene
 from .scene_file import load_scene, parse_scene
@@ -48,8 +49,10 @@ __all__ = [
     "fovy_gradient",
     "metrics",
     "load_scene",
+    "parameters",
     "parse_scene",
     "read_image",
     "render",
+    "replace_parameters",
     "write_image",
 ]

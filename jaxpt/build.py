@@ -119,6 +119,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
         w_diffuse=arr(w[:, 0]), w_mirror=arr(w[:, 1]), w_glass=arr(w[:, 2]),
         ior=arr([m.ior if m.ior > 0 else 1.0 for m in mats]),
         emittance=arr([m.emittance if m.is_emitter else 0.0 for m in mats]),
+        refl=arr([m.refl for m in mats]), refr=arr([m.refr for m in mats]),
     )
 
     # Transforms and emitter power per object, grouped by kind.
@@ -255,7 +256,8 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
             outer_sphere=arr(by_kind["sphere"], np.int32) if groups["sphere"] else None,
             outer_mesh=arr(mesh_outer, np.int32) if meshes is not None else None,
             # A convex boundary is crossed at most twice; meshes may need more (capped).
-            shadow_steps=min(2 * n_matched, 16) + 1)
+            shadow_steps=min(2 * n_matched, 16) + 1,
+            medium_ids=tuple(i for i, m in enumerate(mats) if m.scatter == 1.0))
     return Scene(camera=camera, materials=materials, cubes=shapes["cube"], spheres=shapes["sphere"],
                  meshes=meshes, emitters=emitters, features=features, depth=cam.depth, media=media)
 

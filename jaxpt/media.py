@@ -47,7 +47,6 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .ad import one_with_tangent
 from .shapes import KIND_CUBE, KIND_MESH, KIND_SPHERE, nearest_hit, offset_origin, surface_point
 from .vecmath import dot
 
@@ -85,10 +84,10 @@ def free_flight(media, m, beta, t_hit, u_ch, u_t):
     scat = on & (ss > 0) & (t < tmax)
     tt = jnp.where(scat, t, tmax)
     x = st * tt
-    x_min = jnp.min(x)
-    e = jnp.exp(-(x - x_min))  # channel exponentials relative to the largest: in (0, 1]
+    # Channel exponentials relative to the largest, in (0, 1]; the shift is detached, so each
+    # carries the derivative of exp(-x) itself.
+    e = jnp.exp(-(x - jax.lax.stop_gradient(jnp.min(x))))
     e0 = jax.lax.stop_gradient(e)
-    e = e * one_with_tangent(-x_min)  # exp(-x) / exp(-x_min) with the derivative of exp(-x)
     w_scat = ss * e / jnp.maximum(jnp.sum(q * jax.lax.stop_gradient(st) * e0), 1e-30)
     w_pass = e / jnp.sum(q * e0)
     w_absorb = jnp.exp(-sa * tmax)  # sigma_s = 0: exact transmittance, no sampling

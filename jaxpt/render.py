@@ -130,37 +130,104 @@ _pass_step = partial(jax.jit, static_argnames=("cfg",), donate_argnums=(1,))(_pa
 _pass_step_traced = partial(jax.jit, static_argnames=("cfg",))(_pass_body)
 
 GRADIENTS = ("exact", "naive")
-_REVERSE_HINT = (
-    "jaxpt.render(loop='while') uses lax.while_loop with path regeneration, which JAX can only "
-    "differentiate in forward mode: use jax.jvp / jax.jacfwd, or pass loop='scan' (a bounded "
-    "lax.scan over DEPTH without regeneration) to use jax.grad / jax.vjp.")
+
+# The leaves of a Scene that derivatives are taken with respect to: material, medium and camera
+# lens values (jaxpt.params names them). Sampling probabilities and geometry are not among them.
+DIFFERENTIABLE_LEAVES = (
+    ".materials.rgb", ".materials.specex", ".materials.specrgb", ".materials.w_diffuse",
+    ".materials.w_mirror", ".materials.w_glass", ".materials.ior", ".materials.emittance",
+    ".materials.refl", ".materials.refr", ".media.sigma_a", ".media.sigma_s",
+    ".camera.focus_distance", ".camera.fovy", ".camera.aperture")
+# Derivative columns traced together (one forward-mode pass carries this many tangents).
+TANGENT_CHUNK = 8
 
 
 def _is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _is_reverse_traced(tree) -> bool:
-    """Whether a leaf is being linearized for reverse mode (jax.grad / jax.vjp)."""
-    names = ("LinearizeTracer", "JaxprTracer")
-    return any(type(x).__name__ in names for x in jax.tree_util.tree_leaves(tree))
-
-
-def _render_traced(scene: Scene, cfg: PassConfig, seed: int, spp: int):
-    """Differentiable render: passes are jitted, accumulated as traced values."""
+def _render_passes(scene: Scene, cfg: PassConfig, seed: int, spp: int):
+    """The image as a traced value: every pass of ``spp`` samples traced in order."""
     cam = scene.camera
     total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
-    n_pass = math.ceil(spp / cfg.k)
-    for pi in range(n_pass):
+    for pi in range(math.ceil(spp / cfg.k)):
         kv = min(cfg.k, spp - pi * cfg.k)
-        try:
-            total, _, _ = _pass_step_traced(scene, total, np.uint32(seed), np.int32(pi), np.int32(kv),
-                                            cfg=cfg)
-        except ValueError as e:
-            if "Reverse-mode differentiation does not work" in str(e):
-                raise ValueError(_REVERSE_HINT) from e
-            raise
+        total, _, _ = _pass_step_traced(scene, total, np.uint32(seed), np.int32(pi), np.int32(kv), cfg=cfg)
     return total / spp
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
+def _render_ad(cfg: PassConfig, seed: int, spp: int, method: str, scene: Scene):
+    """``_render_passes`` with the derivative rule below: forward and reverse mode alike."""
+    return _render_passes(scene, cfg, seed, spp)
+
+
+def _perturbed(scene: Scene, d_scene):
+    """[(name, primal leaf, tangent leaf)] of the leaves being differentiated."""
+    from jax.custom_derivatives import SymbolicZero
+
+    leaves = jax.tree_util.tree_flatten_with_path(scene)[0]
+    tangents = jax.tree_util.tree_leaves(d_scene, is_leaf=lambda x: isinstance(x, SymbolicZero))
+    out = []
+    for (path, x), t in zip(leaves, tangents, strict=True):
+        if isinstance(t, SymbolicZero) or not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+            continue
+        name = jax.tree_util.keystr(path)
+        if name not in DIFFERENTIABLE_LEAVES:
+            raise ValueError(
+                f"jaxpt differentiates material, medium and camera lens values (jaxpt.parameters); "
+                f"the derivative with respect to scene{name} is not implemented (moving geometry "
+                f"changes silhouettes, which needs a reparametrisation jaxpt does not have)")
+        out.append((name, x, t))
+    return out
+
+
+def _render_ad_jvp(cfg, seed, spp, method, primals, tangents):
+    """Derivative columns by forward mode, one per perturbed scalar, contracted with the
+    tangents. The columns depend on the primal values only, so under reverse mode they are
+    computed in the forward sweep and the backward sweep is one contraction: memory is that of
+    the columns ((scalars, H, W, 3)), whatever DEPTH and spp, and jax.grad equals jax.jvp on
+    the same key (the same columns)."""
+    (scene,), (d_scene,) = primals, tangents
+    moved = _perturbed(scene, d_scene)
+    if not moved:
+        out = _render_passes(scene, cfg, seed, spp)
+        return out, jnp.zeros_like(out)
+    names = {n for n, _, _ in moved}
+    camera_moved = bool(names & {".camera.focus_distance", ".camera.fovy"})
+    if camera_moved and method == "exact" and cfg.layout.filter == "box":
+        raise ValueError(
+            "the exact derivative with respect to focus_distance or fovy does not exist with the box "
+            "filter (its weights are discontinuous): use filter='tent' or filter='gaussian', or "
+            "gradient='naive' for the per-ray derivative")
+    cfg_d = dataclasses.replace(cfg, gradient="exact" if camera_moved and method == "exact" else "none")
+    dt = scene.camera.eye.dtype
+    flat = [jnp.ravel(x).astype(dt) for _, x, _ in moved]
+    sizes = [f.shape[0] for f in flat]
+    x0 = jnp.concatenate(flat)
+    x_dot = jnp.concatenate([jnp.ravel(t).astype(dt) for _, _, t in moved])
+    where = {n: i for i, (n, _, _) in enumerate(moved)}
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(scene)
+
+    def image(x):
+        parts = jnp.split(x, np.cumsum(sizes)[:-1])
+        new = [parts[where[jax.tree_util.keystr(p)]].reshape(jnp.shape(v)).astype(v.dtype)
+               if jax.tree_util.keystr(p) in where else v for p, v in leaves]
+        return _render_passes(jax.tree_util.tree_unflatten(treedef, new), cfg_d, seed, spp)
+
+    n = x0.shape[0]
+    basis = jnp.eye(n, dtype=dt)
+    out, t_out = None, None
+    for lo in range(0, n, TANGENT_CHUNK):
+        cols = basis[lo:lo + TANGENT_CHUNK]
+        prim, jac = jax.vmap(lambda t: jax.jvp(image, (x0,), (t,)), out_axes=(None, 0))(cols)
+        part = jnp.tensordot(x_dot[lo:lo + TANGENT_CHUNK], jac, axes=1)
+        out = prim if out is None else out
+        t_out = part if t_out is None else t_out + part
+    return out, t_out
+
+
+_render_ad.defjvp(_render_ad_jvp, symbolic_zeros=True)
 
 
 @dataclass
@@ -443,9 +510,9 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
         are formed: ``"exact"`` moves each sample's film position instead of its ray, so the
         derivative includes visibility changes at silhouettes (needs filter 'tent' or
         'gaussian'); ``"naive"`` differentiates each ray (misses visibility; for comparison).
-      loop: ``"while"`` (path regeneration; forward-mode AD only) or ``"scan"`` (a bounded
-        ``lax.scan`` over DEPTH, one pool per pass; reverse-mode AD works, memory grows with
-        DEPTH x pixels x spp_per_pass).
+      loop: ``"while"`` (path regeneration, the default) or ``"scan"`` (a bounded ``lax.scan``
+        over DEPTH without regeneration, one pool per pass; for comparison). Both are
+        differentiable in forward and reverse mode (docs/GRADIENTS.md).
       devices: ``None`` (one device), ``"all"``, a count or a sequence of devices: samples split
         across them, one image reduction per pass (primal renders with ``loop="while"`` only).
       reduction: with ``devices``, ``"psum"`` or ``"ordered"`` (see :class:`RenderSession`).
@@ -466,20 +533,11 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
         for _ in s.passes():
             pass
         return s.image()
-    if loop == "while" and _is_reverse_traced(scene):
-        raise ValueError(_REVERSE_HINT)
-    cam = scene.camera
-    if gradient == "exact" and filter == "box" and _is_traced((cam.focus_distance, cam.fovy)):
-        raise ValueError(
-            "the exact derivative with respect to focus_distance or fovy does not exist with the box "
-            "filter (its weights are discontinuous): use filter='tent' or filter='gaussian', or "
-            "gradient='naive' for the per-ray derivative")
     base = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
                          pool_size=pool_size, variant=variant, rng=rng, light_sampling=light_sampling,
                          fences=fences, spp_per_pass=spp_per_pass or (1 if loop == "scan" else None))
-    cfg = dataclasses.replace(base.cfg, loop=loop,
-                              gradient="exact" if (gradient == "exact" and filter != "box") else "none")
-    return _render_traced(scene, cfg, base.seed, int(spp))
+    cfg = dataclasses.replace(base.cfg, loop=loop, gradient="none")
+    return _render_ad(cfg, base.seed, int(spp), gradient, scene)
 
 
 del sampling

@@ -111,10 +111,12 @@ class Meshes:
 
 @pytree_dataclass
 class Materials:
-    """Per-material arrays (M of them): rgb (M,3), specex (M,), specrgb (M,3),
-    w_diffuse / w_mirror / w_glass (M,) lobe weights, ior (M,), emittance (M,) EMITTANCE.
+    """Per-material arrays (M of them): rgb (M,3), specex (M,) SPECX, specrgb (M,3),
+    w_diffuse / w_mirror / w_glass (M,) lobe weights (derived from refl and refr), ior (M,),
+    emittance (M,) EMITTANCE, refl / refr (M,) the file's REFL and REFR.
     The emitted radiance ``EMITTANCE * RGB`` is formed in the kernels so that derivatives
-    with respect to RGB include its emission."""
+    with respect to RGB include its emission. Change values with
+    :func:`jaxpt.replace_parameters`, which keeps the derived weights in step."""
 
     rgb: jax.Array
     specex: jax.Array
@@ -124,6 +126,8 @@ class Materials:
     w_glass: jax.Array
     ior: jax.Array
     emittance: jax.Array
+    refl: jax.Array | None = None
+    refr: jax.Array | None = None
 
     def emission(self, mid):
         """Emitted radiance (3,) of material ``mid`` (any leading shape of ``mid``)."""
@@ -160,7 +164,7 @@ class Media:
     outer_cube / outer_sphere / outer_mesh (N,) int32 per primitive (mesh: per triangle, BVH
     order; None when absent): the medium a ray is in after leaving that primitive's inside.
     shadow_steps (static): surfaces a shadow ray may pass through (index-matched boundaries)
-    plus one.
+    plus one. medium_ids (static): the material ids with SCATTER 1.
     """
 
     sigma_a: jax.Array
@@ -172,6 +176,7 @@ class Media:
     outer_sphere: jax.Array | None
     outer_mesh: jax.Array | None
     shadow_steps: int = static_field(default=1)
+    medium_ids: tuple[int, ...] = static_field(default=())
 
 
 @pytree_dataclass

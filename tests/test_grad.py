@@ -136,21 +136,20 @@ def _material_loss(sc, loop):
     return loss
 
 
-def test_reverse_mode_needs_scan_and_agrees_with_forward_mode():
-    """jax.grad through the while_loop path fails with a message naming what to use; with
-    loop='scan' the gradient with respect to every material RGB and EMITTANCE agrees with
-    forward mode (same samples) and with a central difference of one wall albedo."""
+@pytest.mark.parametrize("loop", ["while", "scan"])
+def test_reverse_mode_agrees_with_forward_mode(loop):
+    """jax.grad works with either loop: the gradient with respect to every material RGB and
+    EMITTANCE equals forward mode (the same derivative columns) and a central difference of
+    one wall albedo."""
     sc = build_scene(parse_scene(box_scene(res=(8, 8), spp=2, depth=3)))
     rgb, em = sc.materials.rgb, sc.materials.emittance
-    with pytest.raises(ValueError, match="loop='scan'"):
-        jax.grad(_material_loss(sc, "while"))(rgb, em)
-    g_rgb, g_em = jax.grad(_material_loss(sc, "scan"), argnums=(0, 1))(rgb, em)
-    loss_w = _material_loss(sc, "while")
+    g_rgb, g_em = jax.grad(_material_loss(sc, loop), argnums=(0, 1))(rgb, em)
+    loss_w = _material_loss(sc, loop)
     e00 = jnp.zeros_like(rgb).at[0, 0].set(1.0)
     fwd_rgb = jax.jvp(lambda r: loss_w(r, em), (rgb,), (e00,))[1]
     fwd_em = jax.jvp(lambda e: loss_w(rgb, e), (em,), (jnp.zeros_like(em).at[1].set(1.0),))[1]
-    np.testing.assert_allclose(g_rgb[0, 0], fwd_rgb, rtol=1e-4)
-    np.testing.assert_allclose(g_em[1], fwd_em, rtol=1e-4)
+    np.testing.assert_allclose(g_rgb[0, 0], fwd_rgb, rtol=1e-5)
+    np.testing.assert_allclose(g_em[1], fwd_em, rtol=1e-5)
     h = 0.01
     fd = (loss_w(rgb + h * e00, em) - loss_w(rgb - h * e00, em)) / (2 * h)
     np.testing.assert_allclose(g_rgb[0, 0], fd, rtol=2e-2)
