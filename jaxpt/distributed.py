@@ -29,6 +29,7 @@ tests/test_distributed.py):
 
 from __future__ import annotations
 
+import bisect
 import functools
 import inspect
 import math
@@ -183,13 +184,87 @@ def num_global_passes(spp: int, k: int, n_devices: int) -> int:
     return math.ceil(math.ceil(spp / k) / n_devices)
 
 
-def plan(spp: int, k: int, n_devices: int, start: int = 0) -> list[list[tuple[int, int]]]:
+class Plan(Sequence):
+    """Per global pass, per device: (sub-pass index q, samples per cell k_valid), computed from
+    the pass index when asked for (``len``, ``plan[g]``, iteration, slices), so that a plan of
+    5e9 samples costs nothing to make. A plan is a chain of segments, each ``(spp, k, n_devices,
+    start, lo, hi)``: global passes ``lo <= g < hi`` of :func:`plan` ``(spp, k, n_devices,
+    start)``; slicing and ``+`` (:meth:`ShardedState.replan`) make new chains."""
+
+    __slots__ = ("_segments", "_offsets", "_len")
+
+    def __init__(self, segments):
+        self._segments = tuple(seg for seg in segments if seg[5] > seg[4])
+        offsets, n = [], 0
+        for seg in self._segments:
+            offsets.append(n)
+            n += seg[5] - seg[4]
+        self._offsets, self._len = tuple(offsets), n
+
+    def __len__(self) -> int:
+        return self._len
+
+    @staticmethod
+    def _entries(seg, g: int) -> list[tuple[int, int]]:
+        spp, k, n, start, _, _ = seg
+        return [(start * n + g * n + d, sub_pass_valid(spp, k, g * n + d)) for d in range(n)]
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            lo, hi, step = i.indices(self._len)
+            if step != 1:
+                return [self[j] for j in range(lo, hi, step)]
+            return self._sub(lo, max(lo, hi))
+        i = int(i)
+        if i < 0:
+            i += self._len
+        if not 0 <= i < self._len:
+            raise IndexError(f"global pass {i} out of range (plan of {self._len})")
+        j = bisect.bisect_right(self._offsets, i) - 1
+        seg = self._segments[j]
+        return self._entries(seg, seg[4] + i - self._offsets[j])
+
+    def _sub(self, lo: int, hi: int) -> Plan:
+        out = []
+        for seg, off in zip(self._segments, self._offsets, strict=True):
+            n = seg[5] - seg[4]
+            a, b = max(lo - off, 0), min(hi - off, n)
+            if a < b:
+                out.append(seg[:4] + (seg[4] + a, seg[4] + b))
+        return Plan(out)
+
+    def __iter__(self):
+        for seg in self._segments:
+            for g in range(seg[4], seg[5]):
+                yield self._entries(seg, g)
+
+    def __add__(self, other):
+        if isinstance(other, Plan):
+            return Plan(self._segments + other._segments)
+        return NotImplemented
+
+    def __eq__(self, other):
+        if isinstance(other, Plan) and self._segments == other._segments:
+            return True
+        if isinstance(other, (Plan, list, tuple)):
+            return len(self) == len(other) and all(a == list(b) for a, b in zip(self, other, strict=True))
+        return NotImplemented
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        return f"Plan({list(self._segments)!r})"
+
+
+def plan(spp: int, k: int, n_devices: int, start: int = 0) -> Plan:
     """Per global pass, per device: (sub-pass index q, samples per cell k_valid), for ``spp``
     more samples per cell from global pass ``start`` on (sub-passes ``q < start * n_devices``
-    are taken: a progressive session that raises its spp continues with fresh sample indices)."""
-    q0 = start * n_devices
-    return [[(q0 + g * n_devices + d, sub_pass_valid(spp, k, g * n_devices + d)) for d in range(n_devices)]
-            for g in range(num_global_passes(spp, k, n_devices))]
+    are taken: a progressive session that raises its spp continues with fresh sample indices).
+    A lazy :class:`Plan`: pass ``g``'s entries are computed from ``g`` when they are asked for."""
+    spp, k, n_devices, start = int(spp), int(k), int(n_devices), int(start)
+    if k < 1 or n_devices < 1:
+        raise ValueError(f"plan needs k >= 1 and n_devices >= 1, got k={k}, n_devices={n_devices}")
+    return Plan([(spp, k, n_devices, start, 0, num_global_passes(max(spp, 0), k, n_devices))])
 
 
 def balanced_spp_per_pass(n_cells: int, spp: int, n_devices: int) -> int:
@@ -278,7 +353,7 @@ class ShardedState:
     step_fn: object
     scene: object  # replicated on the mesh
     seed: object
-    plan: list  # per global pass: [(q, k_valid)] per device
+    plan: Plan  # per global pass: [(q, k_valid)] per device (lazy)
     device_spp: list  # samples per cell done, per device
 
     def replan(self, start: int, remaining: int, k: int) -> None:

@@ -212,6 +212,45 @@ def test_replanned_passes_take_fresh_sample_indices():
             assert [q for e in passes for q, _ in e] == list(range(len(passes) * n))
 
 
+def _eager_plan(spp, k, n, start=0):
+    """The plan as every pass's entries in one list (what plan() built before it was lazy)."""
+    return [[(start * n + g * n + d, dist.sub_pass_valid(spp, k, g * n + d)) for d in range(n)]
+            for g in range(dist.num_global_passes(spp, k, n))]
+
+
+def test_plan_is_lazy_and_equals_the_eager_plan():
+    """plan() computes pass g's entries from g: len, indexing (negative too), iteration, slices
+    and a replanned chain (prefix + plan(start=...)) equal the eager list on small cases, and a
+    plan of 5e9 samples on 2 devices (9.8 million passes; 32 s and 2.9 GiB eager) is made and
+    indexed at once."""
+    import time
+
+    for spp in (0, 1, 5, 7, 13, 64, 100):
+        for k in (1, 2, 3, 8):
+            for n in (1, 2, 3, 4):
+                for start in (0, 3):
+                    p, e = dist.plan(spp, k, n, start), _eager_plan(spp, k, n, start)
+                    assert len(p) == len(e) and list(p) == e and p == e
+                    assert [p[g] for g in range(len(p))] == e
+                    if e:
+                        assert p[-1] == e[-1]
+                    for cut in range(len(e) + 1):
+                        chained = p[:cut] + dist.plan(5, k, n, start + cut)
+                        assert list(chained) == e[:cut] + _eager_plan(5, k, n, start + cut)
+    with pytest.raises(IndexError):
+        dist.plan(5, 2, 2)[2]
+    t0 = time.perf_counter()
+    huge = dist.plan(5_000_000_000, 256, 2)
+    assert len(huge) == 9_765_625
+    assert huge[0] == [(0, 256), (1, 256)] and huge[len(huge) - 1] == [(19531248, 256), (19531249, 256)]
+    state = dist.ShardedState(devices=[0, 1], mesh=None, reduction="psum", step_fn=None, scene=None,
+                              seed=None, plan=huge, device_spp=[0, 0])
+    state.replan(7, 1000, 256)  # raise/lower spp after 7 passes, as RenderSession.spp does
+    assert len(state.plan) == 9 and state.plan[7] == [(14, 256), (15, 256)]
+    assert state.plan[8] == [(16, 256), (17, 232)]
+    assert time.perf_counter() - t0 < 0.1
+
+
 def test_second_render_compiles_nothing(child):
     """The sharded pass is cached per (config, mesh, reduction): rendering the same
     configuration again with devices=4 runs the compiled program (before: 3 s of compile
