@@ -201,18 +201,25 @@ def _first_below(points, reference, target, max_seconds) -> dict:
             "note": f"not reached in {max_seconds} s"}
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxpt bench", description=__doc__.splitlines()[0])
     p.add_argument("--scenes", nargs="*", default=None, help="scene files (default: the seed scene)")
-    p.add_argument("--resolution", default="800x800")
+    p.add_argument("--resolution", default="800x800", metavar="WxH",
+                   help="film size every scene is rendered at (default 800x800)")
     p.add_argument("--spp", type=int, default=None, help="spp per throughput run")
-    p.add_argument("--variants", default="regen,mask")
-    p.add_argument("--nee", default="on,off")
+    p.add_argument("--variants", default="regen,mask",
+                   help="comma list of pool variants to time: regen (path regeneration), mask "
+                        "(refill when all lanes are done), compact, sort (default regen,mask)")
+    p.add_argument("--nee", default="on,off",
+                   help="comma list: on (next-event estimation with MIS), off (plain path "
+                        "tracing); each is timed (default on,off)")
     p.add_argument("--pool-sizes", default=None, help="comma list of pool sizes to sweep")
     p.add_argument("--reference", default=None, help="reference image (.exr or .npy) for "
                    "time-to-relMSE; box-downsampled to the resolution (first scene only)")
-    p.add_argument("--target", type=float, default=1e-2)
-    p.add_argument("--max-seconds", type=float, default=120.0)
+    p.add_argument("--target", type=float, default=1e-2,
+                   help="relMSE against --reference that time-to-error stops at (default 1e-2)")
+    p.add_argument("--max-seconds", type=float, default=120.0,
+                   help="give up time-to-error after this many seconds of rendering (default 120)")
     p.add_argument("--mitsuba", choices=("auto", "on", "off"), default="auto",
                    help="run Mitsuba 3 on the same scenes (auto: when importable)")
     p.add_argument("--mi-variant", default=None,
@@ -232,7 +239,13 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="render on N CPU worker processes (jaxpt.workers) instead of the devices; "
                         "time-to-error reads the workers' snapshots as they go on")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true",
+                   help="print every run's figures as JSON on stdout (the log lines go to stderr)")
+    return p
+
+
+def main(argv=None) -> int:
+    p = _parser()
     a = p.parse_args(argv)
     if a.workers is not None and a.workers < 1:
         p.error(f"--workers {a.workers}: expected at least 1")

@@ -301,3 +301,12 @@ def test_mitsuba_time_to_error_reads_its_points_as_jaxpt_does(monkeypatch):
     seeds.clear()
     r = peer_mitsuba.peer_time_to_error(None, ref, increment=4, target=1e-9, max_seconds=2)
     assert r["seconds"] is None and r["spp"] == 16 and "not reached in 2" in r["note"]
+
+
+def test_every_bench_option_has_help():
+    """``jaxpt bench --help`` explains every option (none is listed bare)."""
+    actions = [a for a in bench._parser()._actions if a.option_strings and a.dest != "help"]
+    bare = [a.option_strings[0] for a in actions if not (a.help or "").strip()]
+    assert not bare, f"options without help text: {bare}"
+    assert {"--resolution", "--variants", "--nee", "--target", "--max-seconds", "--json"} <= {
+        a.option_strings[0] for a in actions}
