@@ -43,7 +43,8 @@ def _run(*args: str, cwd: Path, timeout: float = 300, **env) -> subprocess.Compl
 
 
 # The command-line module on its own, in a fresh interpreter: the package's __init__ is not run
-# (it imports the renderer), so that this measures what jaxpt/cli.py itself imports.
+# (it imports nothing heavy either: test_bare_jaxpt_as_users_run_it runs it), so that this
+# measures what jaxpt/cli.py itself imports.
 _CLI_ALONE = textwrap.dedent("""
     import importlib.util, io, json, sys, time, types, contextlib
     t0 = time.perf_counter()
@@ -99,21 +100,54 @@ def test_cli_constants_match_the_renderer():
 
 def test_bare_jaxpt_as_users_run_it(tmp_path):
     """The real entry (``python -m jaxpt``): a bare call exits 2 with the usage and writes no file.
-    With a package whose ``__init__`` imports no JAX, ``--help`` also imports none."""
+    The package's ``__init__`` loads its names on first use, so ``import jaxpt`` and
+    ``import jaxpt.cli`` import no JAX and no numpy, ``jaxpt --help`` imports neither and answers
+    in under half a second (the fastest of three runs, interpreter start included: 0.1-0.2 s on
+    the 2-core test machine), and the public names still load when asked for."""
     t0 = time.perf_counter()
     r = _run(cwd=tmp_path, timeout=60)
     wall = time.perf_counter() - t0
     assert r.returncode == 2 and "usage: jaxpt" in r.stderr and r.stdout == ""
     assert list(tmp_path.iterdir()) == [] and wall < 30
-    probe = "import sys, jaxpt.cli; print('jax' in sys.modules)"
+    probe = ("import sys, jaxpt, jaxpt.cli; heavy = sorted(m for m in sys.modules if m.split('.')[0] in "
+             "('jax', 'jaxlib', 'numpy')); print(heavy); assert not heavy")
     r = subprocess.run([sys.executable, "-c", probe], env=_env(), capture_output=True, text=True, timeout=60)
-    if r.stdout.strip() == "True":
-        pytest.xfail("jaxpt/__init__.py imports the renderer, and so JAX, before the command line runs")
+    assert r.returncode == 0, r.stdout + r.stderr
     r = subprocess.run([sys.executable, "-X", "importtime", "-m", "jaxpt", "--help"], env=_env(),
                        cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "usage: jaxpt" in r.stdout
     imported = {ln.split("|")[-1].strip() for ln in r.stderr.splitlines() if ln.startswith("import time:")}
     assert "jax" not in imported and "numpy" not in imported
+    walls = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "jaxpt", "--help"], env=_env(), cwd=tmp_path,
+                           capture_output=True, text=True, timeout=60)
+        walls.append(time.perf_counter() - t0)
+        assert r.returncode == 0 and "usage: jaxpt" in r.stdout
+    assert min(walls) < 0.5, walls
+
+
+def test_public_names_load_on_first_use():
+    """Every name of ``jaxpt.__all__`` is there (``dir``, attribute, ``from jaxpt import``) and is
+    the object its submodule defines; ``jaxpt.render`` stays the function after the submodule
+    ``jaxpt.render`` is imported."""
+    import importlib
+
+    import jaxpt.render as _submodule  # noqa: F401  (the import that would rebind jaxpt.render)
+    from jaxpt import load_scene, metrics, parameters, render, replace_parameters
+
+    assert set(jaxpt.__all__) <= set(dir(jaxpt))
+    assert callable(jaxpt.render) and render is jaxpt.render is sys.modules["jaxpt.render"].render
+    assert metrics is sys.modules["jaxpt.metrics"] and load_scene.__module__ == "jaxpt.scene_file"
+    assert parameters.__module__ == replace_parameters.__module__ == "jaxpt.params"
+    for name in jaxpt.__all__:
+        where = jaxpt._LAZY.get(name)
+        if where:
+            assert getattr(jaxpt, name) is getattr(importlib.import_module(where, "jaxpt"), name), name
+    assert isinstance(jaxpt.__version__, str)
+    with pytest.raises(AttributeError):
+        jaxpt.no_such_name  # noqa: B018
 
 
 def test_library_does_not_turn_on_the_cache(tmp_path, monkeypatch, capsys):
