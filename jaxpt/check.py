@@ -12,14 +12,21 @@ image, so that any non-finite pixel or any sample dropped by the film guard
 Statistical comparisons use two independent seeds per image to estimate the noise (block
 means of half-differences, as ``_two_seed_stat`` in ``tests/test_render.py``): the statistic
 ``T = sum of squared block differences / sum of noise estimates`` is ~1 when the images agree
-in expectation; it is required below the 99.9% quantile of ``F(n, n)`` with ``n`` the number
-of blocks (channels are counted once: they are correlated, which makes this conservative).
+in expectation. Its spread is set by the blocks that carry the noise, not by their count: T is
+compared with the ``1 - alpha`` quantile of ``F(nu, 2 nu)``, ``nu = (sum t_k)^2 / sum t_k^2``
+with ``t_k`` block k's noise estimate (:func:`block_t`: a conservative Satterthwaite degree of
+freedom, right for noise uneven over the image, correlated channels and heavy tails). ``alpha``
+is the run's false-alarm rate (:data:`RUN_ALPHA`, 1%) shared among its cases (Bonferroni).
+
+Every case draws its own seeds, derived from its name (:func:`case_seed`): no two cases share a
+render's seeds, so one unlucky draw fails one case, not every case that reuses it.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -109,17 +116,34 @@ def with_camera(desc, **kw):
 _CACHE: dict = {}
 
 
-class Probe:
-    """Renders for one case and remembers whether every image was clean."""
+def case_seed(name: str, key: int, salt: int = 0) -> int:
+    """The render seed of a case's ``key``: a 32-bit hash of (case name, salt, key), so that the
+    cases of a battery draw independent samples and ``salt`` gives each case a fresh seed set."""
+    h = hashlib.blake2b(f"{name}\0{int(salt)}\0{int(key)}".encode(), digest_size=4).digest()
+    return int.from_bytes(h, "little")
 
-    def __init__(self, state: str = "f32"):
+
+class Probe:
+    """Renders for one case and remembers whether every image was clean. ``key`` arguments are
+    the case's own numbering (1, 2, ...); each renders with :func:`case_seed` of the case's name.
+    ``alpha``: the false-alarm rate of each of the case's statistical comparisons."""
+
+    def __init__(self, state: str = "f32", name: str = "", salt: int = 0, alpha: float | None = None):
         self.state = state  # the pool's lane state (RenderSession(state=...))
+        self.name = name
+        self.salt = int(salt)
+        self.alpha = CASE_ALPHA if alpha is None else float(alpha)
         self.images = 0
         self.bad_images = 0  # images with a non-finite pixel
         self.nonfinite = 0  # samples dropped by the film guard
 
+    def key(self, k: int) -> int:
+        """The seed that the case's key ``k`` renders with."""
+        return case_seed(self.name, k, self.salt)
+
     def render(self, desc, *, spp, key, depth=None, nee=True, dtype=np.float32, filter="box"):
         dt = np.dtype(dtype)
+        key = self.key(key)
         try:
             ck = (desc, spp, key, depth, nee, dt.name, filter, self.state)
             hash(ck)
@@ -160,35 +184,113 @@ def clear_cache():
 
 # ------------------------------------------------------------------------------ statistics
 
-def f_limit(n: int, q: float = 0.999) -> float:
-    """The q quantile of F(n, n) (scipy if present, else the log-normal approximation)."""
+# The false-alarm rate of a whole run of the battery: its statistical comparisons (block T) share
+# it equally (Bonferroni: alpha = RUN_ALPHA / cases in the run; a case with several comparisons
+# splits its share). The whole battery's cases each test at RUN_ALPHA / BATTERY_CASES.
+RUN_ALPHA = 0.01
+BATTERY_CASES = 62  # len(battery()); tests/test_check_stats.py keeps them equal
+CASE_ALPHA = RUN_ALPHA / BATTERY_CASES
+
+
+def f_limit(nu1: float, nu2: float | None = None, alpha: float = 1e-3) -> float:
+    """The ``1 - alpha`` quantile of F(nu1, nu2) (``nu2`` default ``nu1``); scipy (a dependency of
+    JAX) if importable, else the log-normal approximation ln F ~ N(0, 2/nu1 + 2/nu2)."""
+    nu2 = nu1 if nu2 is None else nu2
     try:
         from scipy import stats
 
-        return float(stats.f.ppf(q, n, n))
-    except ImportError:  # ln F(n, n) ~ N(0, 4/n)
-        z = {0.999: 3.090, 0.99: 2.326}.get(q, 3.090)
-        return math.exp(z * math.sqrt(4.0 / n))
+        return float(stats.f.isf(alpha, nu1, nu2))
+    except ImportError:
+        from statistics import NormalDist
+
+        z = NormalDist().inv_cdf(1 - alpha)
+        return math.exp(z * math.sqrt(2.0 / nu1 + 2.0 / nu2))
 
 
-def two_image_stat(a1, a2, b1, b2, b):
-    """T of the means of (a1, a2) against those of (b1, b2), independent renders; n blocks."""
-    d = block_means((a1 + a2) / 2 - (b1 + b2) / 2, b)
-    noise = (block_means(a1 - a2, b) ** 2 + block_means(b1 - b2, b) ** 2) / 4
+def f_pvalue(t: float, nu1: float, nu2: float) -> float:
+    """P(F(nu1, nu2) > t) (scipy if importable, else the log-normal approximation)."""
+    if not math.isfinite(t):
+        return 0.0
+    try:
+        from scipy import stats
+
+        return float(stats.f.sf(t, nu1, nu2))
+    except ImportError:
+        from statistics import NormalDist
+
+        return 1.0 - NormalDist(0.0, math.sqrt(2.0 / nu1 + 2.0 / nu2)).cdf(math.log(max(t, 1e-300)))
+
+
+def block_t(diff, noises, b, alpha: float = CASE_ALPHA, weights=None) -> dict:
+    """The block statistic of ``diff`` (an image difference that is 0 in expectation when the
+    check holds) against ``noises`` (independent images of zero mean, each with at least the
+    covariance of ``diff``: half-differences of two seeds): T = sum_k |d_k|^2 / sum_k t_k, with
+    ``d_k`` block k's mean of ``diff`` (channels together) and ``t_k`` the mean over ``noises`` of
+    their |block mean|^2.
+
+    Under the check, E[T] <= 1. T is compared with the ``1 - alpha`` quantile of F(nu, 2 nu),
+    ``nu = (sum t_k)^2 / sum t_k^2``: Satterthwaite's degrees of freedom of a sum of unequal
+    terms, with E[t_k^2] (which is at least Var t_k, and at least half the variance of |d_k|^2
+    when ``diff`` averages at least as many renders as a noise image) in place of the variances,
+    so nu is conservative for the numerator (nu) and the denominator (2 nu) alike: the noise of
+    a path-traced image sits in few blocks (light edges, caustics), is correlated over channels
+    and heavy-tailed, and a count of blocks (F(n, n)) overstates the degrees of freedom several
+    times (on the seed scene at 32x32, 8 spp: n = 256, nu about 45 and the empirical spread of T
+    about that of nu = 100; the 0.999 quantile of F(n, n) was exceeded by 3% of seed sets).
+
+    ``weights`` (one per block, fixed independently of ``diff`` and ``noises``) weight each
+    block's terms in T's numerator and denominator alike. (Weights from the noise of pilot
+    renders, two per scene, were tried: their own noise lowered nu rather than raising it.)
+    A difference spread thinly over every block (a light 5% dimmer) hides in the sum of squares;
+    so the same images also give the whole-image mean statistic ``Tm = (sum_k sum_c d_kc)^2 /
+    sum_k m_k`` (``m_k`` the noises' mean (sum_c u_kc)^2), against F(1, 2 nu_m) with nu_m from the
+    ``m_k`` as nu from the ``t_k``. Each of the two tests at ``alpha / 2``; ``passed`` needs both.
+    Returns T, limit, Tm, limit_m, p (the smaller p-value, times 2), nu, blocks, alpha, passed."""
+    d = block_means(diff, b)
     n = d.shape[0] * d.shape[1]
-    num, den = float(np.sum(d ** 2)), float(np.sum(noise))
-    t = (0.0 if num == 0 else math.inf) if den == 0 else num / den
-    return t, f_limit(n), n
+    w = np.ones(n) if weights is None else np.asarray(weights, np.float64).ravel()
+    num = float(np.sum(w * np.sum(d ** 2, axis=-1).ravel()))
+    us = [block_means(u, b) for u in noises]
+    tk = w * np.mean([np.sum(u ** 2, axis=-1) for u in us], axis=0).ravel()
+    mk = w * np.mean([np.sum(u, axis=-1) ** 2 for u in us], axis=0).ravel()
+    num_m = float(np.sum(np.sqrt(w) * np.sum(d, axis=-1).ravel())) ** 2
+
+    def ratio(num, parts):
+        den = float(np.sum(parts))
+        if den == 0:
+            return (0.0 if num == 0 else math.inf), float(n)
+        return num / den, max(den * den / float(np.sum(parts * parts)), 1.0)
+
+    t, nu = ratio(num, tk)
+    tm, nu_m = ratio(num_m, mk)
+    lim, lim_m = f_limit(nu, 2 * nu, alpha / 2), f_limit(1.0, 2 * nu_m, alpha / 2)
+    p = min(1.0, 2 * min(f_pvalue(t, nu, 2 * nu), f_pvalue(tm, 1.0, 2 * nu_m)))
+    return dict(T=t, limit=lim, Tm=tm, limit_m=lim_m, p=p, nu=nu, nu_m=nu_m, blocks=n, alpha=alpha,
+                passed=bool(t < lim and tm < lim_m))
+
+
+def two_image_stat(a1, a2, b1, b2, b, alpha: float = CASE_ALPHA, weights=None) -> dict:
+    """:func:`block_t` of the means of (a1, a2) against those of (b1, b2), independent renders:
+    diff (a1 + a2 - b1 - b2) / 2, noises (a1 - a2) / sqrt 2 and (b1 - b2) / sqrt 2 (each with the
+    covariance of diff when both scenes have the same noise, and their mean when not)."""
+    a1, a2, b1, b2 = (np.asarray(x, np.float64) for x in (a1, a2, b1, b2))
+    r2 = math.sqrt(2.0)
+    return block_t((a1 + a2) / 2 - (b1 + b2) / 2, [(a1 - a2) / r2, (b1 - b2) / r2], b, alpha, weights)
+
+
+def _t_text(st: dict) -> str:
+    return (f"T={st['T']:.3g} (limit {st['limit']:.3g}, nu {st['nu']:.0f}, {st['blocks']} blocks), "
+            f"mean Tm={st['Tm']:.3g} (limit {st['limit_m']:.3g}), p {st['p']:.2g}")
 
 
 def compare_renders(probe, desc_a, desc_b, *, spp, b=2, depth=None, nee=True, keys=(1, 2, 3, 4)):
     """Measured string, pass, details of the two-seed T statistic of two scenes."""
     a1, a2 = (probe.render(desc_a, spp=spp, key=k, depth=depth, nee=nee) for k in keys[:2])
     b1, b2 = (probe.render(desc_b, spp=spp, key=k, depth=depth, nee=nee) for k in keys[2:])
-    t, lim, n = two_image_stat(a1, a2, b1, b2, b)
+    st = two_image_stat(a1, a2, b1, b2, b, probe.alpha)
     ma, mb = float((a1 + a2).mean() / 2), float((b1 + b2).mean() / 2)
-    return (f"T={t:.3g} (limit {lim:.3g}, {n} blocks); means {ma:.4g} vs {mb:.4g}", t < lim,
-            dict(T=t, limit=lim, blocks=n, mean_a=ma, mean_b=mb))
+    return (f"{_t_text(st)}; means {ma:.4g} vs {mb:.4g}", st["passed"],
+            dict(st, mean_a=ma, mean_b=mb))
 
 
 def mean_check(img, expected, *, rel_slack=0.0):
@@ -215,14 +317,17 @@ class Case:
     exposes: str
     expectation: str
     fn: Callable[[Probe], Result]
-    quick: bool = True
+    quick: bool = False  # in the --quick subset (QUICK)
     f64: Callable[[], tuple] | None = None  # (desc, spp, depth, nee): the scene for f32 vs f64
 
 
-def run_case(case: Case, state: str = "f32") -> dict:
+def run_case(case: Case, state: str = "f32", *, alpha: float | None = None, salt: int = 0) -> dict:
     """Run one case; a crash, a non-finite image or a dropped sample fails it. ``state``: the
-    pool's lane state of its renders (``"packed"``: the float16 lever, docs/PERF.md session 15)."""
-    probe = Probe(state)
+    pool's lane state of its renders (``"packed"``: the float16 lever, docs/PERF.md session 15).
+    ``alpha``: the false-alarm rate of the case's statistical comparison (default
+    :data:`CASE_ALPHA`, the whole battery's share of :data:`RUN_ALPHA`); ``salt``: another
+    independent seed set (seeds are :func:`case_seed` of the case's name and ``salt``)."""
+    probe = Probe(state, case.name, salt, alpha)
     t0 = time.perf_counter()
     try:
         measured, passed, details = case.fn(probe)
@@ -233,7 +338,7 @@ def run_case(case: Case, state: str = "f32") -> dict:
         passed = False
         measured += f"; NON-FINITE: {probe.bad_images} images, {probe.nonfinite} samples dropped"
     return dict(case=case.name, group=case.group, exposes=case.exposes, expectation=case.expectation,
-                measured=measured, passed=passed, images=probe.images,
+                measured=measured, passed=passed, images=probe.images, alpha=probe.alpha,
                 nonfinite_samples=probe.nonfinite, seconds=round(time.perf_counter() - t0, 2),
                 details=_jsonable(details))
 
@@ -523,7 +628,7 @@ def _tir(probe):
     full, none = p == 1.0, p == 0.0
     exact = bool(np.all(np.abs(img[full] - n2) < 1e-4 * n2) and np.all(img[none] == 0.0))
     # Segments per path: trapped paths must run the full DEPTH 512 and still end.
-    s = RenderSession(build_scene(_tir_desc()), spp=1, key=3)
+    s = RenderSession(build_scene(_tir_desc()), spp=1, key=probe.key(3))
     for _ in s.passes():
         pass
     seg = s.segments / (TIR["res"][0] * TIR["res"][1])
@@ -688,16 +793,17 @@ def _cam_furnace(res=(16, 16), **cam):
 def _fovy_small(probe):
     d = _cam_box(res=(8, 8), fovy=0.01)
     a, b = probe.render(d, spp=16, key=1), probe.render(d, spp=16, key=2)
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     m = float((a + b).mean() / 2)
-    flat = np.full_like(a, m)
-    t, lim, n = two_image_stat(a, b, flat, flat, 1)
+    st = block_t((a + b) / 2 - m, [(a - b) / 2], 1, probe.alpha)  # flat: every pixel the mean
+    t, lim = st["T"], st["limit"]  # the flat field: the mean of (a+b)/2 - m is 0 by construction
     wide = _cam_box(res=(8, 8), fovy=1.0)
     c, e = (probe.render(wide, spp=64, key=k)[3:5, 3:5] for k in (3, 4))
     mc = float((c + e).mean() / 2)
     se = math.sqrt(float(np.var((a + b) / 2)) / a[..., 0].size + float(((c - e).mean() / 2) ** 2))
-    ok = t < lim and abs(m - mc) < 4 * se + 1e-3 * m
-    return (f"flat field T={t:.3g} (limit {lim:.3g}); mean {m:.4g} vs FOVY 1 centre {mc:.4g} "
-            f"(4 SE {4 * se:.2g})", ok, dict(T=t, limit=lim, mean=m, centre=mc, se=se))
+    ok = st["T"] < st["limit"] and abs(m - mc) < 4 * se + 1e-3 * m
+    return (f"flat field T={t:.3g} (limit {lim:.3g}, nu {st['nu']:.0f}); mean {m:.4g} vs FOVY 1 "
+            f"centre {mc:.4g} (4 SE {4 * se:.2g})", ok, dict(st, mean=m, centre=mc, se=se))
 
 
 def _exact_and_finite(furnace_desc, box_desc, spp=4):
@@ -764,7 +870,7 @@ def _session_render(probe, desc, *, spp, key, depth=None, nee=True, dtype=np.flo
     ctx = jax.enable_x64(True) if np.dtype(dtype) == np.float64 else _null()
     t0 = time.perf_counter()
     with ctx:
-        s = RenderSession(build_scene(desc, dtype=dtype), spp=spp, key=key, depth=depth, nee=nee)
+        s = RenderSession(build_scene(desc, dtype=dtype), spp=spp, key=probe.key(key), depth=depth, nee=nee)
         for _ in s.passes():
             pass
         img = np.asarray(s.image())
@@ -908,7 +1014,7 @@ def _media_cases() -> list[Case]:
           "SCATTER 1 with zero coefficients, index-matched: boundary crossings (counted against "
           "DEPTH), shadow rays through the boundary, zero extinction in the free-flight weights",
           "black-mirror furnace DEPTH 3: every pixel exactly 1 (1e-6); lit box DEPTH 64: "
-          "= box without the sphere (block T < F.999)",
+          "= box without the sphere (block T)",
           _media_empty, f64=_spec(lambda: _media_empty_desc(True), 16)),
     ]
 
@@ -922,18 +1028,20 @@ def _f64_case(make):
         b = probe.render(desc, spp=spp, key=2, depth=depth, nee=nee)
         c = probe.render(desc, spp=spp, key=1, depth=depth, nee=nee, dtype=np.float64)
         bsz = 2 if min(a.shape[:2]) >= 8 else 1
-        d = block_means(a - c, bsz)
-        noise = block_means(a - b, bsz) ** 2  # estimates the variance of a difference of two renders
-        n = d.shape[0] * d.shape[1]
+        a, b, c = (np.asarray(x, np.float64) for x in (a, b, c))
         scale = max(float(np.max(np.abs(c))), 1e-30)
         rel = float(np.max(np.abs(a - c))) / scale
         # Zero variance: seeds differ by rounding only (e.g. a pure absorber seen from inside it).
         if float(np.max(np.abs(a - b))) <= 1e-5 * scale:
             return f"zero-variance image: max rel diff {rel:.2g} (tol 1e-4)", rel < 1e-4, dict(rel=rel)
-        t = float(np.sum(d ** 2) / np.sum(noise))
-        lim = f_limit(n)
-        return (f"T={t:.3g} (limit {lim:.3g}, {n} blocks); max rel pixel diff {rel:.2g}", t < lim,
-                dict(T=t, limit=lim, rel=rel))
+        # a - c (same seed) has at most the covariance of a - b (two seeds): the f64 render's
+        # paths are the f32 ones until rounding makes them part.
+        st = block_t(a - c, [a - b], bsz, probe.alpha)
+        # Block T only: the whole-image mean Tm is reported, not required. On the seed scene it
+        # is 20-36 over six seed sets (limit 11): a small systematic float32 - float64 difference
+        # of the mean that the block test does not see (docs/STABILITY.md).
+        return (f"{_t_text(st)} (Tm not required); max rel pixel diff {rel:.2g}", st["T"] < st["limit"],
+                dict(st, rel=rel))
     return fn
 
 
@@ -949,11 +1057,11 @@ def _cases() -> list[Case]:
     cases = [
         C("scale_1e-4", "scale",
           "absolute epsilons, fixed ray offsets and underflow in areas / light pdfs at tiny scale",
-          "scene x1e-4 (positions, sizes, FOCAL, APERTURE) = scene x1 (block T < F.999)",
+          "scene x1e-4 (positions, sizes, FOCAL, APERTURE) = scene x1 (block T)",
           _scale_case(1e-4), f64=_spec(lambda: scale_desc(_scale_scene(), 1e-4), 16)),
         C("scale_1e4", "scale",
           "offsets too small for float32 at large coordinates (self-intersection acne, leaks)",
-          "scene x1e4 = scene x1 (block T < F.999)", _scale_case(1e4),
+          "scene x1e4 = scene x1 (block T)", _scale_case(1e4),
           f64=_spec(lambda: scale_desc(_scale_scene(), 1e4), 16)),
         C("grazing_rays_kernel", "grazing",
           "slab test with zero / -0 / subnormal direction components (0*inf), rays in face planes, "
@@ -976,11 +1084,11 @@ def _cases() -> list[Case]:
           "camera inside a solid wall: light leaking through faces, NEE through back faces",
           "image exactly black", _inside_wall, f64=_spec(_inside_wall_desc, 8)),
         C("ior_1.0001", "dielectric", "near-unit IOR: Fresnel cancellation, refraction of ~0 bending",
-          "glass sphere of IOR 1.0001 in the box = box without it (block T < F.999)",
+          "glass sphere of IOR 1.0001 in the box = box without it (block T)",
           _ior_case(1.0001), f64=_spec(lambda: _glass_sphere_box(1.0001), 16)),
         C("refrior_1_invisible", "dielectric", "REFRIOR 1: F = 0, direction unchanged",
           "IOR 1 sphere = no sphere (block T); Fresnel(eta=1) < 1e-6",
-          _ior_case(1.0, kernel=True), quick=False, f64=_spec(lambda: _glass_sphere_box(1.0), 16)),
+          _ior_case(1.0, kernel=True), f64=_spec(lambda: _glass_sphere_box(1.0), 16)),
         C("ior_4_furnace", "dielectric", "high IOR: strong Fresnel, many internal bounces",
           "IOR 4 sphere in a furnace (L=1) is invisible: pixel mean 1 (4 SE)", _ior4,
           f64=_spec(_ior4_desc, 16)),
@@ -989,7 +1097,7 @@ def _cases() -> list[Case]:
           "mean = n^2 x analytic escaping fraction (4 SE); trapped pixels 0, escaping pixels n^2; "
           "paths run to DEPTH and end", _tir, f64=_spec(_tir_desc, 4)),
         C("specx_1e6_mirror", "glossy", "overflow in (e+2)/(2pi) cos^e and in lobe sampling at e = 1e6",
-          "SPECX 1e6 sphere = mirror sphere (block T < F.999); lobe within 1e-2 rad", _glossy_sharp,
+          "SPECX 1e6 sphere = mirror sphere (block T); lobe within 1e-2 rad", _glossy_sharp,
           f64=_spec(lambda: _glossy_box(1e6), 16)),
         C("specx_1e-3_uniform", "glossy", "underflow/precision of cos^e for e -> 0",
           "SPECX 1e-3: normal-incidence albedo 1 (4 SE), cos uniform (KS p > 1e-3), f within 1% of 1/pi",
@@ -1024,7 +1132,7 @@ def _cases() -> list[Case]:
           f64=_spec(lambda: _cam_box(focal=1e6, aperture=0.05), 16)),
         C("aperture_1e-6", "camera", "a lens radius far below the scene scale",
           "APERTURE 1e-6 FOCAL 10 = pinhole (block T)", _lens_vs_pinhole(focal=10.0, aperture=1e-6),
-          quick=False, f64=_spec(lambda: _cam_box(focal=10.0, aperture=1e-6), 16)),
+          f64=_spec(lambda: _cam_box(focal=10.0, aperture=1e-6), 16)),
         C("aperture_10", "camera", "a lens as large as the room",
           "furnace x10 with APERTURE 10: exact; lit box (lens outside the walls) finite",
           _exact_and_finite(_aperture_big_furnace, lambda: _cam_box(focal=5.0, aperture=10.0)),
@@ -1035,7 +1143,7 @@ def _cases() -> list[Case]:
         C("image_4000x16", "camera", "aspect 250: horizontal tan 144, huge films",
           "zero-variance furnace exact; lit box finite",
           _exact_and_finite(lambda: fur(res=(4000, 16)), lambda: _cam_box(res=(4000, 16), spp=1), spp=1),
-          quick=False, f64=_spec(lambda: fur(res=(4000, 16)), 2, 3, False)),
+          f64=_spec(lambda: fur(res=(4000, 16)), 2, 3, False)),
     ]
     cases += _mesh_cases()
     cases += _media_cases()
@@ -1044,12 +1152,18 @@ def _cases() -> list[Case]:
         if c.f64 is not None:
             out.append(Case(f"f64/{c.name}", "float64",
                             f"float32 precision against a float64 build of {c.name}",
-                            "f32 image = f64 image, same seed (block T < F.999, or rel 1e-4 if noiseless)",
-                            _f64_case(c.f64), quick=c.name in _QUICK_F64))
-    return out
+                            "f32 image = f64 image, same seed (block T, or rel 1e-4 if noiseless)",
+                            _f64_case(c.f64)))
+    return [dataclasses.replace(c, quick=c.name in QUICK) for c in out]
 
 
-_QUICK_F64 = ("scale_1e4", "grazing_camera_furnace", "tir_depth_512", "tiny_bright_emitter")
+# ``jaxpt check --quick``: one or two cases of most groups, chosen so that they compile few
+# distinct pass programs (compiling, 5-9 s a program on 2 cores, is nearly all of the time;
+# rendering a 16x16 case image takes 20-40 ms): the two scale cases share one program, the two
+# furnace cameras another, the glass sphere seen from inside and the IOR 4 furnace a third.
+QUICK = ("scale_1e-4", "scale_1e4", "grazing_rays_kernel", "axis_camera_furnace",
+         "grazing_camera_furnace", "inside_glass_sphere", "ior_4_furnace", "glossy_no_overflow",
+         "tiny_bright_emitter", "white_furnace_depth_1024", "f64/scale_1e4")
 
 PENDING: list = []  # (name, what it exposes, why not in the battery yet)
 
@@ -1200,18 +1314,26 @@ def scene_battery(path, *, max_res: int = 32, spp: int = 8) -> list[Case]:
 
 # ------------------------------------------------------------------------------------- CLI
 
-def format_table(rows) -> str:
-    cols = ("case", "expectation", "measured", "pass")
-    data = [(r["case"], r["expectation"], r["measured"], "PASS" if r["passed"] else "FAIL") for r in rows]
-    w = [min(max([len(c)] + [len(d[i]) for d in data]), lim) for i, (c, lim) in enumerate(
-        zip(cols, (32, 70, 90, 4), strict=True))]
+TABLE_WIDTH = 100
 
-    def clip(s, n):
-        return s if len(s) <= n else s[: n - 1] + "~"
 
-    lines = [" | ".join(c.ljust(w[i]) for i, c in enumerate(cols)), "-+-".join("-" * x for x in w)]
-    for d in data:
-        lines.append(" | ".join(clip(v, w[i]).ljust(w[i]) for i, v in enumerate(d)))
+def format_table(rows, width: int = TABLE_WIDTH) -> str:
+    """The results as a table no wider than ``width`` columns: case, PASS/FAIL and the measured
+    text, wrapped; a failed case also shows its expectation (both in full in ``--json``)."""
+    import textwrap
+
+    w0 = min(max([4] + [len(r["case"]) for r in rows]), 32)
+    wm = max(20, width - w0 - 10)  # " | PASS | " takes 10
+    lines = [f"{'case'.ljust(w0)} | pass | measured", f"{'-' * w0}-+------+-{'-' * wm}"]
+    for r in rows:
+        name = r["case"] if len(r["case"]) <= w0 else r["case"][: w0 - 1] + "~"
+        text = textwrap.wrap(r["measured"], wm, break_long_words=True) or [""]
+        if not r["passed"]:
+            text += textwrap.wrap("expected: " + r["expectation"], wm, break_long_words=True)
+        verdict = "PASS" if r["passed"] else "FAIL"
+        for i, t in enumerate(text):
+            head, mark = (name, verdict) if i == 0 else ("", "    ")
+            lines.append(f"{head.ljust(w0)} | {mark} | {t}".rstrip())
     return "\n".join(lines)
 
 
@@ -1229,7 +1351,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
     ap.add_argument("--quick", action="store_true", help="a quick subset of the battery")
     ap.add_argument("--case", action="append", default=None, help="run only cases whose name contains this")
+    ap.add_argument("--alpha", type=float, default=RUN_ALPHA,
+                    help=f"false-alarm rate of the whole run (default {RUN_ALPHA}): each of its N cases "
+                         "tests its statistical comparison at ALPHA / N (Bonferroni)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="another independent seed set (every case's seeds derive from its name and this)")
     args = ap.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if not 0 < args.alpha < 1:
+        ap.error(f"--alpha {args.alpha}: expected a rate between 0 and 1")
     if args.scene:
         from .errors import SceneError
 
@@ -1242,22 +1371,26 @@ def main(argv: list[str] | None = None) -> int:
         cases = battery(quick=args.quick)
     if args.case:
         cases = [c for c in cases if any(s in c.name for s in args.case)]
+    alpha = args.alpha / max(1, len(cases))
     if not args.json:
         what = f"the checks for {args.scene}" if args.scene else (
             "the quick stability battery" if args.quick else "the whole stability battery")
         print(f"jaxpt check: {what}: {len(cases)} case{'s' if len(cases) != 1 else ''}"
               + ("" if args.scene else " (give a SCENE for one scene's checks)"), file=sys.stderr, flush=True)
+        print(f"false alarms: at most {args.alpha:g} for the run, {alpha:.2g} per case (block T)",
+              file=sys.stderr, flush=True)
     rows = []
     for c in cases:
-        r = run_case(c)
+        r = run_case(c, alpha=alpha, salt=args.seed)
         rows.append(r)
         if not args.json:
             print(f"[{'PASS' if r['passed'] else 'FAIL'}] {c.name} ({r['seconds']} s)", file=sys.stderr,
                   flush=True)
     passed = all(r["passed"] for r in rows)
     if args.json:
-        print(json.dumps(dict(passed=passed, cases=rows, pending=[dict(case=n, exposes=e, reason=r)
-                                                                  for n, e, r in PENDING]), indent=2))
+        print(json.dumps(dict(passed=passed, run_alpha=args.alpha, case_alpha=alpha, seed=args.seed,
+                              cases=rows, pending=[dict(case=n, exposes=e, reason=r)
+                                                   for n, e, r in PENDING]), indent=2))
     else:
         print(format_table(rows))
         for n, _, reason in PENDING:

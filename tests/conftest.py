@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 
 # The suite compiles about 200 distinct pass programs, and compiling is most of its time. XLA's
 # legacy CPU fusion emitters compile them in less time than the default (newer) ones (the seed
@@ -15,6 +18,15 @@ FAST_CODEGEN_FLAG = "--xla_cpu_use_fusion_emitters=false"
 if (os.environ.get("JAXPT_TEST_CODEGEN", "fast") == "fast"
         and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "")):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_CODEGEN_FLAG).strip()
+
+# The CLI's persistent compilation cache ($JAXPT_CACHE_DIR, default ~/.cache/jaxpt/xla) goes to a
+# temporary directory of this test session, set before any CLI subprocess starts (they inherit
+# it) and removed at exit, so that the suite writes nothing into the user's cache; tests of the
+# cache set their own directory. The CLI tests of a session share it: a subprocess that renders
+# a program another one compiled loads it instead of compiling it.
+TEST_CACHE_DIR = tempfile.mkdtemp(prefix="jaxpt-test-cache-")
+os.environ["JAXPT_CACHE_DIR"] = TEST_CACHE_DIR
+atexit.register(shutil.rmtree, TEST_CACHE_DIR, ignore_errors=True)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -3,8 +3,9 @@
 sample may be dropped by the film guard (``nonfinite_samples == 0``).
 
 Statistical cases compare block means against a two-seed noise estimate: the ratio T must lie
-below the 99.9% quantile of F(n, n), n = number of blocks; mean checks allow 4 standard
-errors estimated from the pixels; zero-variance furnaces allow a relative 1e-5."""
+below the quantile of F(nu, 2 nu) at the case's share of the battery's 1% false-alarm rate
+(jaxpt.check.block_t; each case draws its own seeds); mean checks allow 4 standard errors
+estimated from the pixels; zero-variance furnaces allow a relative 1e-5."""
 
 from __future__ import annotations
 
