@@ -89,9 +89,16 @@ def parse(text):
 
 
 def scale_desc(desc, s: float):
-    """The same scene scaled by ``s``: TRANS, SCALE, EYE, FOCAL and APERTURE multiplied."""
+    """The same scene scaled by ``s``: TRANS, SCALE, EYE, FOCAL and APERTURE multiplied, and the
+    media's ABSCOEFF and RSCTCOEFF (per unit length) divided, so that every optical depth and
+    so the image stays the same (without that, scenes/medium.txt's scale cases differ by 8-15%
+    in mean, which the whole-image statistic rightly fails)."""
     def mul(v):
         return tuple(float(c) * s for c in v)
+
+    mats = tuple(dataclasses.replace(m, abscoeff=tuple(float(c) / s for c in m.abscoeff),
+                                     rsctcoeff=float(m.rsctcoeff) / s) for m in desc.materials)
+    desc = dataclasses.replace(desc, materials=mats)
 
     objs = tuple(dataclasses.replace(o, frames=tuple(dataclasses.replace(f, trans=mul(f.trans),
                                                                           scale=mul(f.scale))
