@@ -17,25 +17,31 @@ def pinhole_direction(cam, sx, sy):
     return cam.forward + (sx * tan_x) * cam.right + (sy * tan_y) * cam.up
 
 
-def generate_ray(cam, x, y, u_lens, thin_lens: bool):
+def generate_ray(cam, x, y, u_lens, thin_lens: bool, rim: bool = False):
     """World ray (origin, unit direction) for film pixel coordinates (x, y).
 
     Args:
       cam: Camera; x, y: film position in pixels (x right, y down); u_lens: (2,) uniforms.
       thin_lens: static; when False no lens code is traced.
+      rim: static; the lens point uniform on the lens's rim instead of its disk (the
+        aperture derivative's boundary term, ``jaxpt.render``).
     """
     sx = -1.0 + 2.0 * x / cam.width
     sy = 1.0 - 2.0 * y / cam.height
     d = pinhole_direction(cam, sx, sy)
     if not thin_lens:
         return cam.eye, normalize(d)
-    return _thin_lens(cam, d, u_lens)
+    return _thin_lens(cam, d, u_lens, rim)
 
 
 @jax.named_scope("thin_lens")
-def _thin_lens(cam, d, u_lens):
+def _thin_lens(cam, d, u_lens, rim=False):
     """Modify ray for depth of field: start on the lens, pass through the focal-plane point."""
-    lens = sampling.concentric_disk(u_lens).astype(d.dtype) * cam.aperture
+    lens = sampling.concentric_disk(u_lens).astype(d.dtype)
+    if rim:  # uniform points of the disk have uniform angles: project them to the circle
+        r = jnp.sqrt(jnp.sum(lens * lens))
+        lens = jnp.where(r > 0, lens / jnp.where(r > 0, r, 1.0), jnp.array([1.0, 0.0], d.dtype))
+    lens = lens * cam.aperture
     o = cam.eye + lens[0] * cam.right + lens[1] * cam.up
     focus = cam.eye + cam.focus_distance * d
     return o, normalize(focus - o)

@@ -202,6 +202,26 @@ def _render_ad_jvp(cfg, seed, spp, method, primals, tangents):
             "gradient='naive' for the per-ray derivative")
     cfg_d = dataclasses.replace(cfg, gradient="exact" if camera_moved and method == "exact" else "none")
     dt = scene.camera.eye.dtype
+    # The exact aperture derivative is a boundary term: for a lens of radius a, the image is
+    # the mean over the lens disk of L(p), so dI/da = 2/a (mean over the rim - mean over the
+    # disk). The rim mean is a second render with the same keys, lens points on the rim.
+    rim, t_a = None, None
+    if method == "exact" and ".camera.aperture" in names:
+        (t_a,) = [t for n, _, t in moved if n == ".camera.aperture"]
+        moved = [m for m in moved if m[0] != ".camera.aperture"]
+        if scene.features.thin_lens:  # (a pinhole's image is even in a: its derivative is 0)
+            rim = _render_passes(scene, dataclasses.replace(cfg, lens="rim"), seed, spp)
+    out, t_out = (_render_passes(scene, cfg, seed, spp), 0.0) if not moved else _columns(
+        scene, moved, cfg_d, seed, spp)
+    if rim is not None:
+        t_out = t_out + (2.0 / scene.camera.aperture) * (rim - out) * jnp.asarray(t_a, dt)
+    return out, jnp.zeros_like(out) + t_out
+
+
+def _columns(scene: Scene, moved, cfg: PassConfig, seed: int, spp: int):
+    """(image, its derivative along the tangents of ``moved``) by forward mode: one column per
+    perturbed scalar, in chunks of equal width traced as one vmapped pass."""
+    dt = scene.camera.eye.dtype
     flat = [jnp.ravel(x).astype(dt) for _, x, _ in moved]
     sizes = [f.shape[0] for f in flat]
     x0 = jnp.concatenate(flat)
@@ -213,15 +233,22 @@ def _render_ad_jvp(cfg, seed, spp, method, primals, tangents):
         parts = jnp.split(x, np.cumsum(sizes)[:-1])
         new = [parts[where[jax.tree_util.keystr(p)]].reshape(jnp.shape(v)).astype(v.dtype)
                if jax.tree_util.keystr(p) in where else v for p, v in leaves]
-        return _render_passes(jax.tree_util.tree_unflatten(treedef, new), cfg_d, seed, spp)
+        return _render_passes(jax.tree_util.tree_unflatten(treedef, new), cfg, seed, spp)
 
     n = x0.shape[0]
-    basis = jnp.eye(n, dtype=dt)
+    if n == 1:  # one column: a plain jvp (a vmapped pass of width 1 compiles twice as long)
+        out, col = jax.jvp(image, (x0,), (jnp.ones_like(x0),))
+        return out, col * x_dot[0]
+    # Chunks of equal width (one compiled program), the last padded with zero columns.
+    n_chunks = -(-n // TANGENT_CHUNK)
+    width = -(-n // n_chunks)
+    basis = jnp.eye(n_chunks * width, n, dtype=dt)
+    x_dot = jnp.concatenate([x_dot, jnp.zeros((n_chunks * width - n,), dt)])
     out, t_out = None, None
-    for lo in range(0, n, TANGENT_CHUNK):
-        cols = basis[lo:lo + TANGENT_CHUNK]
+    for lo in range(0, n_chunks * width, width):
+        cols = basis[lo:lo + width]
         prim, jac = jax.vmap(lambda t: jax.jvp(image, (x0,), (t,)), out_axes=(None, 0))(cols)
-        part = jnp.tensordot(x_dot[lo:lo + TANGENT_CHUNK], jac, axes=1)
+        part = jnp.tensordot(x_dot[lo:lo + width], jac, axes=1)
         out = prim if out is None else out
         t_out = part if t_out is None else t_out + part
     return out, t_out

@@ -62,6 +62,8 @@ class PassConfig:
     pallas: tuple | None = None  # the scene's cubes and spheres baked for the Pallas nearest hit
     # (jaxpt.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
     pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
+    lens: str = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
+    # lens's edge: the boundary term of the aperture derivative)
     state: str = "f32"  # the loop's lane state: "f32" (working precision) or "packed" (issue 9's
     # float16 lever: throughput and eta2 kept as float16 between segments, computed in
     # float32; an experiment, docs/PERF.md, session 15)
@@ -219,7 +221,7 @@ def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     else:
         key = jnp.zeros((), jnp.uint32)
     x, y = film_point(cfg.layout, cell, jit.astype(dt))
-    o, d = generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens)
+    o, d = generate_ray(scene.camera, x, y, u_lens.astype(dt), scene.features.thin_lens, cfg.lens == "rim")
     return o, d, key, jnp.asarray(s).astype(jnp.uint32)
 
 
