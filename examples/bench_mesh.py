@@ -1,4 +1,4 @@
-"""Render cost against triangle count (issue 4): the Cornell box with one icosphere of
+"""Render cost against triangle count: the Cornell box with one icosphere of
 80 ... 1.3 M triangles (subdivisions 1..6 of the 20-face icosahedron), BVH build seconds and
 samples/s of the render for each, on the present device.
 

@@ -1,4 +1,4 @@
-"""Issue 9's Pallas lever: the nearest hit of a batch of rays against the seed scene's
+"""The Pallas nearest-hit kernel: the nearest hit of a batch of rays against the seed scene's
 primitives, XLA's fused version (``shapes.nearest_hit_lanes``, as the renderer runs it: the
 scene's arrays passed in; and with the scene closed over, its values folded as constants)
 against one Pallas kernel (``jaxpt.pallas_hit``) at several block sizes.

@@ -1,4 +1,4 @@
-"""Where the BVH traversal's time goes (issue 4): steps per ray, loop iterations and lane-steps
+"""Where the BVH traversal's time goes: steps per ray, loop iterations and lane-steps
 of the staged traversal, and its time for a batch of rays, for icospheres of several sizes and
 several settings of the traversal's knobs (``jaxpt.bvh``: stages, shrink factor, steps per loop
 iteration in the small stages). Then, optionally, the mesh scene of ``bench_mesh.py`` rendered

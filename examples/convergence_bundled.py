@@ -6,8 +6,7 @@
 Per scene: a reference rendered by jaxpt at 16x the largest spp, with the independent sampler and
 a seed of its own (so its noise is independent of the measured runs), then
 ``examples/convergence_study.py`` against it: the four pool variants with NEE, the independent
-sampler, no NEE, and Mitsuba 3 when importable (media through its volpath integrator since
-session 15). Against a jaxpt reference Mitsuba's curve is the bias check: a Mitsuba relMSE that stops
+sampler, no NEE, and Mitsuba 3 when importable (media through its volpath integrator). Against a jaxpt reference Mitsuba's curve is the bias check: a Mitsuba relMSE that stops
 falling would mean the two renderers disagree. Prints one summary line per run and scene.
 
 Writes three files to ``--out``, each rewritten after every scene (so a run stopped by a time

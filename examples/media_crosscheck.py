@@ -1,5 +1,5 @@
 """Do jaxpt and Mitsuba 3 render the same image of a scene? A statistical cross-check, made for the
-media translation (issue 7; docs/CONVERGENCE.md, "Media against Mitsuba").
+media translation (docs/CONVERGENCE.md, "Media against Mitsuba").
 
     pip install mitsuba          # optional, for this check only (not a jaxpt dependency)
     PYTHONPATH=. python examples/media_crosscheck.py scenes/medium.txt [more scenes] \\

@@ -5,7 +5,7 @@
 #   bash examples/pack_mitsuba_wheels.sh        # then carry ".whl" (and ".refs") in the device call
 #
 # The mitsuba wheel (62 MB) holds every variant; only cuda_ad_rgb, llvm_ad_rgb and scalar_rgb (with
-# the mitsuba_alias and mitsuba_ext modules every variant imports; session 2 dropped them) and
+# the mitsuba_alias and mitsuba_ext modules every variant imports) and
 # the plugins the translated scenes use are kept, re-packed as one .tar.xz (29 MB) that
 # examples/gpu_session.sh unpacks into /tmp/site.
 set -eu

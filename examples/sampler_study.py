@@ -6,7 +6,7 @@
 Each point is one render of N spp from scratch (not progressive), so a sampler that stratifies
 within a pixel's N samples (Mitsuba's ``ldsampler``, ``multijitter``) is measured at its best;
 relMSE is averaged over ``--seeds`` seeds. Also prints samples/s of each, so that error
-against time follows (seconds = N * pixels / samples/s). See docs/PERF.md, session 5.
+against time follows (seconds = N * pixels / samples/s). See docs/PERF.md ("Samplers").
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ missed boxes never cost a step; a leaf step tests its one triangle, stored in th
 
 ``device_bvh(..., width=4)`` (or ``WIDTH = 4``) builds a 4-wide layout instead: 1.6-1.8x
 fewer steps, each dearer. The default (``WIDTH = None``) is per platform, ``default_width()``:
-4 on a GPU, where it traverses 1.36x faster (docs/PERF.md, session 7), 2 elsewhere, since on
-the CPU the 4-wide step is 2x slower (session 6). ``_TAIL_UNROLL`` and ``_SORT_NODES`` are
+4 on a GPU, where it traverses 1.36x faster (docs/PERF.md), 2 elsewhere, since on
+the CPU the 4-wide step is 2x slower. ``_TAIL_UNROLL`` and ``_SORT_NODES`` are
 traversal options (off; neither paid on the CPU or, at 80 triangles, on the GPU).
 
 Triangle test: Woop, Benthin & Wald, "Watertight Ray/Triangle Intersection", JCGT 2(1)

@@ -330,7 +330,7 @@ class Case:
 
 def run_case(case: Case, state: str = "f32", *, alpha: float | None = None, salt: int = 0) -> dict:
     """Run one case; a crash, a non-finite image or a dropped sample fails it. ``state``: the
-    pool's lane state of its renders (``"packed"``: the float16 lever, docs/PERF.md session 15).
+    pool's lane state of its renders (``"packed"``: float16 throughput, docs/PERF.md).
     ``alpha``: the false-alarm rate of the case's statistical comparison (default
     :data:`CASE_ALPHA`, the whole battery's share of :data:`RUN_ALPHA`); ``salt``: another
     independent seed set (seeds are :func:`case_seed` of the case's name and ``salt``)."""

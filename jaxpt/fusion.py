@@ -4,7 +4,7 @@ XLA fuses a cheap elementwise producer into every consumer, recomputing it there
 wavefront that is costly: a per-lane scalar chain (a Sobol hash, the face pick of a cube
 light, the compare chain of a nearest hit) that feeds a vector op of shape (P, 3) is
 evaluated once per component, and again in every fusion that reads it. On this project's
-2-core CPU that was a third of a pass (docs/PERF.md, session 9).
+2-core CPU that was a third of a pass (docs/PERF.md).
 
 ``fence(x)`` divides floating values by a traced 1.0. That is exact (x / 1 == x for every
 float, infinities and NaNs included; subnormals flush to zero, as in every XLA CPU

@@ -162,7 +162,7 @@ class PassNoise:
 
     That is nearly unbiased where the error is small, and errs high where it is large (a noisy
     mean in the denominator): on the seed scene, 1.03-1.12x the true relMSE at relMSE 1e-3 to
-    1e-2, 1.2-1.3x at 0.05, 1.5-2x at 0.2 (docs/CONVERGENCE.md, session 16). So as a stopping
+    1e-2, 1.2-1.3x at 0.05, 1.5-2x at 0.2 (docs/CONVERGENCE.md). So as a stopping
     rule it stops late rather than early.
 
     With independent samples (``rng="hash"``) the batches are what the formula assumes. With the

@@ -1,5 +1,5 @@
 """The nearest hit of a batch of rays against a scene's cubes and spheres as one Pallas kernel:
-issue 9's lever "Pallas kernels for intersection where XLA's fusion falls short".
+for scenes where XLA's fused nearest hit falls short.
 
 An option of the renderer, off by default (``RenderSession(intersect="pallas")``, ``jaxpt bench
 --intersect xla,pallas``): ``nearest_hit_pallas`` returns what

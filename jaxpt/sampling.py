@@ -418,7 +418,7 @@ def sobol_u32(index, dim_key, n: int):
     """``n`` (1 or 2) scrambled Sobol fractions (uint32, last axis) of sample ``index`` for one
     (pixel, dimension pair) key ``dim_key``. The work is jitted: a pass draws a dozen of them,
     and each draw's ~100 integer operations are traced once per shape instead of at every call
-    (0.2-0.3 s of a box scene's 0.5-0.8 s of tracing: docs/PERF.md, session 14); integer
+    (0.2-0.3 s of a box scene's 0.5-0.8 s of tracing); integer
     arithmetic, so the bits are the same."""
     return _sobol_u32(_u32(index), _u32(dim_key), n)
 

@@ -36,8 +36,7 @@ class Hit(NamedTuple):
 # ...), never on (3,) vectors, and loop over the primitives in Python: under ``vmap`` every
 # operation is then a flat (P,) loop that XLA fuses into a few large kernels. The (3,)-vector
 # form with a vmap over primitives made (P, N, 3) temporaries and reductions over their
-# short last axis, each of which ended a fusion; on the CPU it was 2x slower (docs/PERF.md,
-# session 3).
+# short last axis, each of which ended a fusion; on the CPU it was 2x slower.
 _UNROLL = 64  # primitives of one kind unrolled in Python; more go through a vmap
 
 
@@ -226,7 +225,7 @@ def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool 
     chain of row compares for its index. Reducing along the lanes' axis vectorizes on the
     CPU; the per-lane form's (P, N) concatenate and argmin over the minor axis did not, and
     without the barrier XLA recomputes every primitive test inside each consumer. Seed
-    scene, 8 192 rays: 589 -> 152 us (docs/PERF.md, session 8)."""
+    scene, 8 192 rays on the 2-core CPU: 589 -> 152 us."""
     def lane(o1, d1, tmax1):
         per_kind, mesh = _candidates(scene, o1, d1, tmin, tmax1, mesh_any_hit)
         # one (P,) row per unrolled primitive; a vmapped kind stays one (P, N) block

@@ -16,7 +16,7 @@ def round_up(n: int, multiple: int) -> int:
 def dot(a, b):
     """Dot product over the last axis (of size 3), unrolled into multiply-adds: a reduction
     ends an XLA CPU loop fusion, so a ``jnp.sum`` here split every kernel into many small
-    loops that each wrote their operands to memory (docs/PERF.md, session 3)."""
+    loops that each wrote their operands to memory."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
@@ -79,7 +79,7 @@ def _finite_tangent_jvp(primals, tangents):
 def sincos_quarter(t):
     """sin and cos of ``t`` in [-pi/4, pi/4] by their Taylor polynomials (to t^9 and t^10:
     truncation below 2e-9, so float32 rounding is the error). XLA's CPU sine and cosine take
-    ~8 ns an element, unvectorized (docs/PERF.md, session 8); these are ten multiply-adds."""
+    ~8 ns an element, unvectorized; these are ten multiply-adds."""
     t2 = t * t
     s = t * (1.0 + t2 * (-1.0 / 6 + t2 * (1.0 / 120 + t2 * (-1.0 / 5040 + t2 * (1.0 / 362880)))))
     c = 1.0 + t2 * (-0.5 + t2 * (1.0 / 24 + t2 * (-1.0 / 720 + t2 * (1.0 / 40320 + t2 * (-1.0 / 3628800)))))
@@ -101,7 +101,7 @@ def sincos_turns(v):
 
 def atan2_fast(y, x):
     """atan2 within 1e-6 rad by a minimax polynomial of atan on [0, 1] and octant selects
-    (XLA's CPU atan2 takes ~17 ns an element, unvectorized; docs/PERF.md, session 8). float64
+    (XLA's CPU atan2 takes ~17 ns an element, unvectorized). float64
     inputs get ``jnp.arctan2`` (the reference path)."""
     if jnp.result_type(y, x) == jnp.float64:
         return jnp.arctan2(y, x)

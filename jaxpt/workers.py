@@ -4,8 +4,7 @@ XLA's CPU client runs a program's independent kernels concurrently on one intra-
 of ``max(cores, devices)`` threads, shared by every device of the process. One render on one
 device is then spread over all cores at well under one core's pace, and two devices' renders
 interleave on the same threads. On the 2-core test machine, two processes pinned to a core each
-traced 1.2-1.25x the samples/s of one process with two devices at 800x800 (docs/PERF.md,
-session 11).
+traced 1.2-1.25x the samples/s of one process with two devices at 800x800 (docs/PERF.md).
 
 :func:`render_workers` starts ``workers`` processes (``spawn``). Each is pinned to its own
 cores before its JAX starts, so its pool has one thread per core it owns. Each runs the

@@ -9,7 +9,7 @@ import tempfile
 
 # The suite compiles about 200 distinct pass programs, and compiling is most of its time. XLA's
 # legacy CPU fusion emitters compile them in less time than the default (newer) ones (the seed
-# scene's pass in 43% less, the mesh scene's in 15% less: docs/PERF.md, session 12), from the
+# scene's pass in 43% less, the mesh scene's in 15% less: docs/PERF.md), from the
 # same optimized HLO; the images agree to float rounding (test_codegen.py checks
 # that, and renders the default codegen against the reference). JAXPT_TEST_CODEGEN=default
 # runs the whole suite with XLA's default instead. Set here, before JAX starts, so that the

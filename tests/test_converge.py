@@ -9,8 +9,7 @@ another seed:
 
 - relMSE*spp, averaged over seeds 0, 1 and 2, stays within a factor 2 across the points
   (max / min <= 2). Measured: 1.44. With 256 pixels the relMSE of one image is itself noisy
-  and heavy-tailed: one seed alone gave 1.64-2.62 over seeds 0-5 (session 8, after the light
-  sampling changed), so the bound is on the mean of three.
+  and heavy-tailed: one seed alone gave 1.64-2.62 over seeds 0-5, so the bound is on the mean of three.
 - the slope of log relMSE against log spp lies in [-1.25, -0.8] for each of the three seeds.
   Measured: -1.21, -1.03, -0.91.
 - biased estimators are flagged (slope flatter than -0.8): a per-sample clamped estimator (every

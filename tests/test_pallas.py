@@ -1,4 +1,4 @@
-"""The Pallas nearest-hit kernel (jaxpt.pallas_hit, issue 9's Pallas lever) in Pallas's
+"""The Pallas nearest-hit kernel (jaxpt.pallas_hit, ``intersect="pallas"``) in Pallas's
 interpreter on the CPU: the same nearest hits as ``shapes.nearest_hit_lanes``, on the seed
 scene (axis-aligned cubes, a uniformly scaled sphere: the world-space tests) and on a scene of
 rotated and stretched primitives (the object-space tests), for rays from inside and outside,
