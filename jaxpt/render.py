@@ -47,7 +47,7 @@ def _cpu_has_avx512() -> bool:
 def compiler_options(platform: str) -> dict | None:
     """XLA options for the pass program on ``platform``. On a CPU with AVX-512: 512-bit vectors
     (LLVM's default prefers 256; the pass measured 8-10% more samples/s on the 2-core test
-    machine's Xeon: docs/PERF.md, session 9). Nothing when ``XLA_FLAGS`` sets the width."""
+    machine's Xeon: docs/PERF.md). Nothing when ``XLA_FLAGS`` sets the width."""
     if platform != "cpu" or "xla_cpu_prefer_vector_width" in os.environ.get("XLA_FLAGS", ""):
         return None
     return {"xla_cpu_prefer_vector_width": 512} if _cpu_has_avx512() else None
@@ -56,7 +56,7 @@ def compiler_options(platform: str) -> dict | None:
 # Pool sizes are rounded up to a multiple of this many lanes. On a CPU every loop over the pool's
 # lanes then runs whole vectors (16 float32 lanes at 512 bits) with no scalar remainder, whose
 # code may round differently (one ulp apart on an AMD EPYC with AVX-512 and 512-bit vectors:
-# docs/PERF.md, session 13), so a sample's radiance does not depend on its lane.
+# docs/PERF.md), so a sample's radiance does not depend on its lane.
 LANE_BLOCK = 32
 
 # Passes before a session's noise estimate (RenderSession(noise=True)) is reported: with fewer,
@@ -80,8 +80,8 @@ def default_pool_size() -> int:
 def default_spp_per_pass(n_cells: int, spp: int) -> int:
     """Samples per cell per pass: enough that a pass is many pools long, so the pass's tail
     (lanes idle while the last paths finish) is short: 32 pools on a CPU (at 200x200, 7 spp
-    per pass instead of 1; 4-16 spp per pass measured 10-20% faster than 1: docs/PERF.md,
-    session 7), 4 on an accelerator."""
+    per pass instead of 1; 4-16 spp per pass measured 10-20% faster than 1: docs/PERF.md),
+    4 on an accelerator."""
     target = (32 if device_kind() == "cpu" else 4) * default_pool_size()
     return int(max(1, min(spp, 256, math.ceil(target / n_cells))))
 
@@ -297,21 +297,20 @@ class RenderSession:
         error on the seed scene, but 1.5-1.7x the time per sample on the CPU; docs/PERF.md).
       fences: fusion fences (:mod:`jaxpt.fusion`): each stage's outputs computed once and
         stored instead of recomputed inside every consumer. ``None`` (default): on when the
-        pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md,
-        session 9), off on an accelerator. The image is the same up to float rounding (bit
+        pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md),
+        off on an accelerator. The image is the same up to float rounding (bit
         for bit in most configurations measured).
       intersect: the nearest-hit kernel of camera and shadow rays: ``"xla"`` (default) or
         ``"pallas"`` (:mod:`jaxpt.pallas_hit`: one Pallas kernel with the scene's cubes and
         spheres baked in as constants, so every change of a scene value compiles a new pass; no
         meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
         is slow). The hits are the same; on an H200 the seed scene's pass
-        gained 3-6% samples/s (docs/PERF.md, sessions 15-16).
+        gained 3-6% samples/s (docs/PERF.md).
       state: the path pool's lane state between segments: ``"f32"`` (default, the working
         precision) or ``"packed"`` (throughput and eta2 stored as float16 and computed in
         float32: 8 fewer bytes per lane; each stored throughput is rounded by up to 2^-11
         relative, which can bias an image by about that much per segment where the rounding does
-        not average out: not for reference checks; an experiment for issue 9's lever;
-        docs/PERF.md, session 15).
+        not average out: not for reference checks; an experiment, docs/PERF.md).
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then updates its statistics on the device (four more film-sized arrays), so it
