@@ -58,15 +58,15 @@ class PassConfig:
     light_sampling: str = "area"  # cube lights: "area" or "solid_angle" (spherical rectangles
     # for near faces; fewer samples to an error, dearer per sample on the CPU: docs/PERF.md)
     fences: bool = False  # fusion fences (jaxpt.fusion): stage outputs computed once and
-    # stored, not recomputed in each consumer; on by default on a CPU (docs/PERF.md, session 9)
+    # stored, not recomputed in each consumer; on by default on a CPU (docs/PERF.md)
     pallas: tuple | None = None  # the scene's cubes and spheres baked for the Pallas nearest hit
     # (jaxpt.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
     pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
     lens: str = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
     # lens's edge: the boundary term of the aperture derivative)
-    state: str = "f32"  # the loop's lane state: "f32" (working precision) or "packed" (issue 9's
-    # float16 lever: throughput and eta2 kept as float16 between segments, computed in
-    # float32; an experiment, docs/PERF.md, session 15)
+    state: str = "f32"  # the loop's lane state: "f32" (working precision) or "packed"
+    # (float16: throughput and eta2 kept as float16 between segments, computed in
+    # float32; an experiment, docs/PERF.md)
 
 
 class PoolState(NamedTuple):
@@ -131,7 +131,7 @@ def _permute_lanes(st: PoolState, variant: str) -> PoolState:
 
 def _scoped(name: str, fn):
     """``fn`` run under ``jax.named_scope(name)``: the stages carry their names into the
-    compiled program, so a profile attributes time to them (docs/PERF.md, session 3)."""
+    compiled program, so a profile attributes time to them."""
     def run(*args):
         with jax.named_scope(name):
             return fn(*args)
@@ -149,7 +149,7 @@ def _keys(cfg: PassConfig, sid, pass_index):
 RNGS = ("sobol", "hash", "threefry")
 LIGHT_SAMPLINGS = ("area", "solid_angle")
 INTERSECTS = ("xla", "pallas")  # the nearest hit: XLA's nearest_hit_lanes or jaxpt.pallas_hit
-DEFAULT_RNG = "sobol"  # docs/PERF.md, session 5: 16% fewer samples to equal error on the seed scene
+DEFAULT_RNG = "sobol"  # docs/PERF.md: 16% fewer samples to equal error on the seed scene
 
 
 def lane_hash(seed, cell, s, bounce, rng: str = "hash"):
@@ -245,7 +245,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     seed = jnp.asarray(seed, jnp.uint32)
 
     cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
-    if cfg.pallas is not None:  # one Pallas kernel per batch of rays (issue 9's lever)
+    if cfg.pallas is not None:  # one Pallas kernel per batch of rays (intersect="pallas")
         from .pallas_hit import nearest_hit_baked
 
         counts = kind_counts(scene)
@@ -258,7 +258,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     if scene.meshes is None:
         def hit_fn(o, d, live):
             return nearest(o, d)
-    else:  # lanes without a path skip the BVH: tmax 0 (docs/PERF.md, session 7)
+    else:  # lanes without a path skip the BVH: tmax 0 (docs/PERF.md)
         def hit_fn(o, d, live):
             return nearest_hit_lanes(scene, o, d, mesh_tmax=jnp.where(live, jnp.inf, 0.0))
     surf_fn = jax.vmap(lambda h, o, d: surface_point(scene, h, o, d))
