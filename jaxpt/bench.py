@@ -136,7 +136,8 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 def _experiments(intersect: str, state: str) -> dict:
     """The session options of the experimental levers (``intersect``, ``state``), only where
-    they differ from the defaults (worker processes take the defaults only: ``main`` refuses the experiments with workers)."""
+    they differ from the defaults (worker processes take the defaults only: ``main`` refuses
+    the experiments with workers)."""
     chosen = (("intersect", intersect, "xla"), ("state", state, "f32"))
     return {k: v for k, v, default in chosen if v != default}
 

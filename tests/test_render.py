@@ -121,7 +121,8 @@ def test_seed_scene_matches_independent_reference(reference_100, light_sampling)
 
 def test_packed_state_is_unbiased_and_close_to_float32(reference_100):
     """state="packed" (throughput and eta2 as float16 between segments): the block test
-    against the independent reference as above, and seed 1's image within float16 rounding of the float32 state's: float16 changes
+    against the independent reference as above, and seed 1's image within float16 rounding of
+    the float32 state's: float16 changes
     some paths' later decisions, so the images differ, but by under 2% of the relMSE between
     two seeds (measured 0.2%), and the image means by under 1e-3 (measured 9e-5)."""
     sc = build_scene(seed_desc(100))
