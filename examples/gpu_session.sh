@@ -1,39 +1,43 @@
 #!/usr/bin/env bash
-# The GPU measurements of docs/PERF.md and docs/CONVERGENCE.md in one device call.
+# The GPU measurements of docs/PERF.md and docs/CONVERGENCE.md, grouped in parts that fit one
+# device call each.
 #
-#   bash examples/gpu_session.sh PARTS OUTDIR       (PARTS: a comma list of 1, 2, 3, 4, or all)
+#   bash examples/gpu_session.sh PARTS OUTDIR       (PARTS: a comma list of part numbers, or all)
 #
-# PART 1: correctness across pool sizes, jaxpt against Mitsuba 3 cuda_ad_rgb in one process
-#         (samples/s and seconds to relMSE 1e-2), the four pool variants with NEE on and off,
-#         a pool sweep and a 1024 spp render.
-# PART 2: the mesh series, the focus-derivative cost and the medium against SCATTER 0.
+# Results go to OUTDIR: log<PARTS>.txt (every command, its stderr, exit status and seconds, and the
+# GPU's name) and the JSON/Markdown files named below. Each step runs under its own time limit.
+#
+# PART 1: correctness across pool sizes (examples/gpu_check.py); jaxpt against Mitsuba 3
+#         cuda_ad_rgb in one process (samples/s and seconds to relMSE 1e-2); the four pool
+#         variants with NEE on and off; a pool-size sweep; the threefry sampler; a 1024 spp render.
+# PART 2: the mesh series, the focus-derivative cost, and the medium scene against SCATTER 0.
 # PART 3: the convergence study of the seed scene: jaxpt's variants, NEE off, and Mitsuba.
-# PART 4: the pool variants with NEE off alone, and the mesh series (80, 20 480, 1.31 M triangles).
-# PART 5: the traversal's knobs against mesh size (examples/bench_traversal.py), with and without
-#         XLA's device-side while loops (command buffers), and the seed scene's bench with both.
-# PART 6: the convergence study of the other bundled scenes at 400x400 (examples/convergence_bundled.py).
-# PART 7: parts 5 and 6 cut down for a short device budget.
-# PART 9: after idle lanes stopped walking the BVH (session 7): the mesh series of issue 4
-#         (80 to 1.31 M triangles, the default layout: 4-wide on a GPU), the binary layout at
-#         the two ends, and issue 7's missing GPU rows (mesh and medium at 400x400). ~6 min.
-# PART 10: session 8's changes on the seed scene (800x800, 256 spp): the batched nearest hit
-#         and one-emitter constants (throughput against sessions 5 and 7), and cube-light NEE by
-#         area (faces the point sees) against solid angle, each with its seconds to relMSE 1e-2,
-#         beside Mitsuba cuda_ad_rgb. ~2 min.
-# PART 11: session 9's fusion fences (off by default on a GPU) off and on, seed scene 800x800:
-#         samples/s and seconds to relMSE 1e-2. ~1.5 min.
-# PART 12: issue 7's Mitsuba row for the medium scene (media translated to volpath, session 15):
-#         examples/convergence_bundled.py --scenes medium at 400x400, every jaxpt run beside it. ~2 min.
-# PART 13: the Pallas nearest hit inside the pass (RenderSession(intersect="pallas"), session 15)
-#         against XLA's, and the packed (float16) lane state against float32, seed scene 800x800:
+# PART 4: the pool variants with NEE off, and the mesh series at 80, 20 480 and 1.31 M triangles.
+# PART 5: the BVH traversal's options against mesh size (examples/bench_traversal.py), with and
+#         without XLA's device-side while loops (command buffers), and the seed scene's bench
+#         with both.
+# PART 6: the convergence study of the other bundled scenes at 400x400
+#         (examples/convergence_bundled.py).
+# PART 7: parts 5 and 6 cut down to fit a short device budget.
+# PART 8: the mesh series' render cost with the 4-wide layout and command buffers, against the
+#         binary layout and the plain loop.
+# PART 9: the mesh series (80 to 1.31 M triangles, the default layout: 4-wide on a GPU), the
+#         binary layout at the two ends, and the mesh and medium scenes' convergence at 400x400.
+#         ~6 min.
+# PART 10: cube-light NEE by area against solid angle on the seed scene (800x800, 256 spp), each
+#         with its seconds to relMSE 1e-2, beside Mitsuba cuda_ad_rgb. ~2 min.
+# PART 11: fusion fences (off by default on a GPU) off and on, seed scene 800x800: samples/s and
+#         seconds to relMSE 1e-2. ~1.5 min.
+# PART 12: the medium scene's convergence beside Mitsuba's volpath integrator
+#         (examples/convergence_bundled.py --scenes medium, 400x400). ~2 min.
+# PART 13: the Pallas nearest hit inside the pass (RenderSession(intersect="pallas")) against
+#         XLA's, and the packed (float16) lane state against float32, seed scene 800x800:
 #         samples/s and seconds to relMSE 1e-2. ~3 min.
-# PART 14: the cost of the reference-free error estimate (RenderSession(noise=True), session 16):
-#         the seed scene at 800x800, 256 spp, with and without it (examples/bench_noise.py). ~1 min.
-# PART 8: the mesh series' render cost with the 4-wide layout and XLA's device-side while loops
-#         (command buffers), against the binary layout and the plain loop (issue 4).
+# PART 14: the cost of the reference-free error estimate (RenderSession(noise=True)): the seed
+#         scene at 800x800, 256 and 1024 spp, with and without it (examples/bench_noise.py). ~1 min.
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
-# .whl (see docs/PERF.md, "How the GPU figures are made").
+# .whl (examples/pack_mitsuba_wheels.sh; see docs/PERF.md, "Reproducing the GPU figures").
 set -u
 part=$1
 out=$2
