@@ -146,18 +146,19 @@ def _is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _render_passes(scene: Scene, cfg: PassConfig, seed: int, spp: int):
-    """The image as a traced value: every pass of ``spp`` samples traced in order."""
+def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
+    """The image as a traced value: every pass of ``spp`` samples traced in order (``seed``: a
+    uint32, possibly traced)."""
     cam = scene.camera
     total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
     for pi in range(math.ceil(spp / cfg.k)):
         kv = min(cfg.k, spp - pi * cfg.k)
-        total, _, _ = _pass_step_traced(scene, total, np.uint32(seed), np.int32(pi), np.int32(kv), cfg=cfg)
+        total, _, _ = _pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
     return total / spp
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
-def _render_ad(cfg: PassConfig, seed: int, spp: int, method: str, scene: Scene):
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _render_ad(cfg: PassConfig, spp: int, method: str, seed, scene: Scene):
     """``_render_passes`` with the derivative rule below: forward and reverse mode alike."""
     return _render_passes(scene, cfg, seed, spp)
 
@@ -182,13 +183,13 @@ def _perturbed(scene: Scene, d_scene):
     return out
 
 
-def _render_ad_jvp(cfg, seed, spp, method, primals, tangents):
+def _render_ad_jvp(cfg, spp, method, primals, tangents):
     """Derivative columns by forward mode, one per perturbed scalar, contracted with the
     tangents. The columns depend on the primal values only, so under reverse mode they are
     computed in the forward sweep and the backward sweep is one contraction: memory is that of
     the columns ((scalars, H, W, 3)), whatever DEPTH and spp, and jax.grad equals jax.jvp on
     the same key (the same columns)."""
-    (scene,), (d_scene,) = primals, tangents
+    (seed, scene), (_, d_scene) = primals, tangents
     moved = _perturbed(scene, d_scene)
     if not moved:
         out = _render_passes(scene, cfg, seed, spp)
@@ -272,7 +273,7 @@ class RenderSession:
     Args:
       scene: a built :class:`Scene` (one frame).
       spp: samples per pixel in all.
-      key: int seed or JAX PRNG key.
+      key: int seed or JAX PRNG key (to :func:`render` also a traced integer, under ``jax.jit``).
       depth: longest path in segments (default: the scene's DEPTH).
       filter: 'box' (the seed's), 'tent' or 'gaussian'.
       nee: next-event estimation with MIS (False: plain path tracing).
@@ -547,7 +548,7 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
         raise ValueError(f"unknown gradient {gradient!r}; expected one of {GRADIENTS}")
     if loop not in ("while", "scan"):
         raise ValueError(f"unknown loop {loop!r}; expected 'while' or 'scan'")
-    traced = _is_traced(scene)
+    traced = _is_traced(scene) or isinstance(key, jax.core.Tracer)
     if devices is not None and (traced or loop != "while"):
         raise ValueError("devices= renders the primal image with loop='while' only; differentiate "
                          "a single-device render (devices=None)")
@@ -559,11 +560,15 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
         for _ in s.passes():
             pass
         return s.image()
-    base = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
+    base = RenderSession(scene, spp=spp, key=0, depth=depth, filter=filter, nee=nee,
                          pool_size=pool_size, variant=variant, rng=rng, light_sampling=light_sampling,
                          fences=fences, spp_per_pass=spp_per_pass or (1 if loop == "scan" else None))
     cfg = dataclasses.replace(base.cfg, loop=loop, gradient="none")
-    return _render_ad(cfg, base.seed, int(spp), gradient, scene)
+    if isinstance(key, jax.core.Tracer) and jnp.issubdtype(key.dtype, jnp.integer):
+        seed = key.astype(jnp.uint32)  # a traced integer key (e.g. under jax.jit): the same bits
+    else:
+        seed = np.uint32(seed_from_key(key))
+    return _render_ad(cfg, int(spp), gradient, seed, scene)
 
 
 del sampling

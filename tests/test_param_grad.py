@@ -295,3 +295,6 @@ def test_render_under_jit():
     sc = camera_scene()
     img = jax.jit(lambda s: render(s, spp=1, key=0))(sc)
     np.testing.assert_allclose(np.asarray(img), render(sc, spp=1, key=0), rtol=1e-5, atol=1e-6)
+    by_key = jax.jit(lambda k: render(sc, spp=1, key=k))  # a traced integer key: one program
+    np.testing.assert_allclose(np.asarray(by_key(jnp.int32(7))), render(sc, spp=1, key=7),
+                               rtol=1e-4, atol=1e-5)
