@@ -56,6 +56,7 @@ import sys
 import tempfile
 import threading
 import time
+import warnings
 import traceback
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -1013,8 +1014,10 @@ def _grad(args) -> int:
     t_render = time.perf_counter()
     with _CompileClock() as clock:
         try:
-            img, d_img = camera_gradient(scene, args.wrt, spp=cam.iterations, key=args.seed,
-                                         filter=args.filter, method=args.method, depth=cam.depth)
+            with warnings.catch_warnings():  # the CLI has said so in its own words above
+                warnings.filterwarnings("ignore", message="the scene is a pinhole camera")
+                img, d_img = camera_gradient(scene, args.wrt, spp=cam.iterations, key=args.seed,
+                                             filter=args.filter, method=args.method, depth=cam.depth)
         except ValueError as e:
             if isinstance(e, SceneError):
                 raise

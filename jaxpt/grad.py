@@ -1,4 +1,6 @@
-"""Derivatives of images with respect to camera parameters, by forward-mode AD.
+"""Derivatives of images with respect to camera parameters, by forward-mode AD (every other
+scene parameter: :func:`jaxpt.parameters` and ``jax.jvp`` / ``jax.grad`` through
+:func:`jaxpt.render`).
 
 ``focus_gradient`` and ``fovy_gradient`` return (image, d image / d parameter) from one
 ``jax.jvp`` through :func:`jaxpt.render`. With ``method="exact"`` (the default) the
@@ -10,6 +12,7 @@ renderer would, and misses them. See docs/GRADIENTS.md.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +43,9 @@ def camera_gradient(scene: Scene, wrt: str, *, spp: int, key=0, filter: str = "t
     if wrt not in WRT:
         raise ValueError(f"unknown parameter {wrt!r}; expected one of {sorted(WRT)}")
     field = WRT[wrt]
+    if field == "focus_distance" and not scene.features.thin_lens:
+        warnings.warn("the scene is a pinhole camera (APERTURE 0 or FOCAL 0): the image does not depend "
+                      "on the focus distance, so its derivative is exactly 0", stacklevel=3)
     x0 = getattr(scene.camera, field)
 
     def f(x):

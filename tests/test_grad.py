@@ -118,7 +118,8 @@ def test_box_filter_has_no_exact_derivative():
 
 
 def test_pinhole_focus_derivative_is_exactly_zero():
-    img, d = focus_gradient(dof_scene(aperture=0.0), spp=2, key=1)
+    with pytest.warns(UserWarning, match="pinhole"):
+        img, d = focus_gradient(dof_scene(aperture=0.0), spp=2, key=1)
     assert np.all(d == 0.0) and img.max() > 0
 
 
