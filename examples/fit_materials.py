@@ -8,7 +8,7 @@ one render and the derivative from another, so the gradient is an unbiased estim
 gradient of |E[image] - target|^2.
 
     pip install -e '.[fit,plot]'
-    python examples/fit_materials.py                     # 80 steps at 32x32, 16 spp a render
+    python examples/fit_materials.py                     # 120 steps at 32x32, 16 spp a render
     python examples/fit_materials.py --plot fit.png      # and a plot of the loss and parameters
 
 Prints the loss and each parameter's error per step.
@@ -48,7 +48,7 @@ def main(argv=None):
     import optax
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=80)
+    ap.add_argument("--steps", type=int, default=120)
     ap.add_argument("--res", type=int, default=32, help="image width and height (default 32)")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel per step (default 16)")
     ap.add_argument("--target-spp", type=int, default=1024)

@@ -21,7 +21,8 @@ import types as _types
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerly
-    from . import metrics
+    from . import bundled, metrics
+    from .bundled import bundled_scene
     from .build import build_scene
     from .description import CameraDesc, CameraFrame, MaterialDesc, ObjectDesc, SceneDesc, TransformDesc
     from .errors import SceneError
@@ -58,6 +59,8 @@ _LAZY = {
     "load_scene": ".scene_file",
     "parse_scene": ".scene_file",
     "metrics": "",  # jaxpt.metrics: relmse, rmse, mean_delta_e, block_mean_error
+    "bundled": "",  # jaxpt.bundled: the scenes shipped with jaxpt
+    "bundled_scene": ".bundled",
 }
 
 __all__ = [
@@ -73,6 +76,8 @@ __all__ = [
     "TransformDesc",
     "__version__",
     "build_scene",
+    "bundled",
+    "bundled_scene",
     "camera_gradient",
     "focus_gradient",
     "fovy_gradient",
