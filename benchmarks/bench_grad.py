@@ -6,6 +6,9 @@ mode (jax.grad), with one and with five scalar parameters, on the bundled glass 
 Writes JSON (seconds after compilation, best of --repeat runs; compile seconds of the first
 call; the ratio of each to the primal) and prints a Markdown table. The device is whatever JAX
 runs on (name in the JSON).
+
+The camera's focus derivative (exact and naive ``jax.jvp`` on scenes/dof.txt, the "Cost" table
+of docs/GRADIENTS.md) has its own script, benchmarks/bench_focus_grad.py.
 """
 
 from __future__ import annotations
@@ -76,7 +79,8 @@ def main(argv=None):
     result = {"benchmark": "grad", "scene": "glass.txt", "resolution": args.res, "spp": args.spp,
               "device": getattr(dev, "device_kind", dev.platform), "platform": dev.platform,
               "host": platform.node(), "jax": jax.__version__, "rows": rows}
-    print(f"\n| {args.res}x{args.res}, {args.spp} spp, {result['device']} | seconds | x primal | first call s |")
+    print(f"\n| {args.res}x{args.res}, {args.spp} spp, {result['device']} "
+          "| seconds | x primal | first call s |")
     print("| --- | --- | --- | --- |")
     for name, r in rows.items():
         print(f"| {name} | {r['seconds']:.3f} | {r['ratio_to_primal']:.2f} | {r['first_call_seconds']:.1f} |")

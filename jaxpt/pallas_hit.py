@@ -10,7 +10,7 @@ running minimum in registers: no (N, P) table of distances in memory, which is w
 version stores behind its optimization barrier. The primitives are baked into the kernel as
 constants (one kernel per scene, as XLA would fold a scene closed over by ``jit``).
 
-``examples/bench_pallas.py`` times it against XLA's version on the device present (the GPU's
+``benchmarks/bench_pallas.py`` times it against XLA's version on the device present (the GPU's
 Triton backend; on a CPU, Pallas runs in interpret mode, which checks the values only).
 ``tests/test_pallas.py`` checks it against ``nearest_hit_lanes`` in interpret mode."""
 

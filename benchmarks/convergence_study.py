@@ -3,7 +3,7 @@
 NEE, and Mitsuba 3 (when importable) on the same scene, resolution,
 reference and spp points, measured back to back.
 
-    PYTHONPATH=. python examples/convergence_study.py scenes/cornell.txt --reference REF \\
+    PYTHONPATH=. python benchmarks/convergence_study.py scenes/cornell.txt --reference REF \\
         --resolution 200x200 --spp 1,2,4,...,256 [--variants regen,mask,compact,sort] \\
         [--mi-variant llvm_ad_rgb] [--devices auto|all|N|none] [--plot out.png] [--json out.json]
 

@@ -2,22 +2,22 @@
 # The GPU measurements of docs/PERF.md and docs/CONVERGENCE.md, grouped in parts that fit one
 # device call each.
 #
-#   bash examples/gpu_session.sh PARTS OUTDIR       (PARTS: a comma list of part numbers, or all)
+#   bash benchmarks/gpu_session.sh PARTS OUTDIR       (PARTS: a comma list of part numbers, or all)
 #
 # Results go to OUTDIR: log<PARTS>.txt (every command, its stderr, exit status and seconds, and the
 # GPU's name) and the JSON/Markdown files named below. Each step runs under its own time limit.
 #
-# PART 1: correctness across pool sizes (examples/gpu_check.py); jaxpt against Mitsuba 3
+# PART 1: correctness across pool sizes (benchmarks/gpu_check.py); jaxpt against Mitsuba 3
 #         cuda_ad_rgb in one process (samples/s and seconds to relMSE 1e-2); the four pool
 #         variants with NEE on and off; a pool-size sweep; the threefry sampler; a 1024 spp render.
 # PART 2: the mesh series, the focus-derivative cost, and the medium scene against SCATTER 0.
 # PART 3: the convergence study of the seed scene: jaxpt's variants, NEE off, and Mitsuba.
 # PART 4: the pool variants with NEE off, and the mesh series at 80, 20 480 and 1.31 M triangles.
-# PART 5: the BVH traversal's options against mesh size (examples/bench_traversal.py), with and
+# PART 5: the BVH traversal's options against mesh size (benchmarks/bench_traversal.py), with and
 #         without XLA's device-side while loops (command buffers), and the seed scene's bench
 #         with both.
 # PART 6: the convergence study of the other bundled scenes at 400x400
-#         (examples/convergence_bundled.py).
+#         (benchmarks/convergence_bundled.py).
 # PART 7: parts 5 and 6 cut down to fit a short device budget.
 # PART 8: the mesh series' render cost with the 4-wide layout and command buffers, against the
 #         binary layout and the plain loop.
@@ -29,18 +29,19 @@
 # PART 11: fusion fences (off by default on a GPU) off and on, seed scene 800x800: samples/s and
 #         seconds to relMSE 1e-2. ~1.5 min.
 # PART 12: the medium scene's convergence beside Mitsuba's volpath integrator
-#         (examples/convergence_bundled.py --scenes medium, 400x400). ~2 min.
+#         (benchmarks/convergence_bundled.py --scenes medium, 400x400). ~2 min.
 # PART 13: the Pallas nearest hit inside the pass (RenderSession(intersect="pallas")) against
 #         XLA's, and the packed (float16) lane state against float32, seed scene 800x800:
 #         samples/s and seconds to relMSE 1e-2. ~3 min.
 # PART 14: the cost of the reference-free error estimate (RenderSession(noise=True)): the seed
-#         scene at 800x800, 256 and 1024 spp, with and without it (examples/bench_noise.py). ~1 min.
+#         scene at 800x800, 256 and 1024 spp, with and without it (benchmarks/bench_noise.py). ~1 min.
 #
 # Expects the reference at .refs/sampleScene.ref.npy and, for Mitsuba, the trimmed wheels under
-# .whl (examples/pack_mitsuba_wheels.sh; see docs/PERF.md, "Reproducing the GPU figures").
+# .whl (benchmarks/pack_mitsuba_wheels.sh; see docs/PERF.md, "Reproducing the GPU figures").
 set -u
 part=$1
 out=$2
+mkdir -p "$out"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p /tmp/site
 if [ -d .whl ]; then
@@ -59,7 +60,7 @@ python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >>"$log" 2
 # PART all: everything, in priority order, each step under its own time limit (one call).
 want() { [ "$part" = all ] || [[ ",$part," == *",$1,"* ]]; }
 if want 1; then
-    run timeout 90 python3 examples/gpu_check.py $ref >>"$log"
+    run timeout 90 python3 benchmarks/gpu_check.py $ref >>"$log"
     run timeout 120 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on,off --reference $ref --max-seconds 20 --mitsuba auto --json >"$out/bench_vs_mitsuba.json"
     run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
@@ -73,28 +74,28 @@ if want 1; then
         --out /tmp/seed1024.exr >>"$log"
 fi
 if want 2; then
-    run timeout 100 python3 examples/bench_mesh.py --resolution 200 --spp 16 --max-subdiv 8 >>"$log"
-    run timeout 50 python3 examples/bench_grad.py --resolution 256 --spp 64 >>"$log"
+    run timeout 100 python3 benchmarks/bench_mesh.py --resolution 200 --spp 16 --max-subdiv 8 >>"$log"
+    run timeout 50 python3 benchmarks/bench_focus_grad.py --resolution 256 --spp 64 >>"$log"
     sed -e 's/^SCATTER[[:space:]]*1/SCATTER     0/' scenes/medium.txt >/tmp/medium_noscatter.txt
     run timeout 50 python3 -m jaxpt.bench --scenes scenes/medium.txt /tmp/medium_noscatter.txt \
         --resolution 400x400 --spp 64 --variants regen --nee on --mitsuba off --json >"$out/bench_medium.json"
 fi
 if want 3; then
-    run timeout 150 python3 examples/convergence_study.py scenes/cornell.txt --reference $ref \
+    run timeout 150 python3 benchmarks/convergence_study.py scenes/cornell.txt --reference $ref \
         --resolution 800x800 --spp 1,2,4,8,16,32,64,128,256,512 --json "$out/convergence_gpu.json" >>"$log"
 fi
 if want 4; then
     run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
         --variants regen,mask,compact,sort --nee off --json >"$out/bench_variants_neeoff.json"
-    run timeout 200 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,5,8 \
+    run timeout 200 python3 benchmarks/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,5,8 \
         >>"$log"
 fi
 if want 5; then
-    run timeout 200 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,stack64,u8,w4,w4u8,sortu4 \
+    run timeout 200 python3 benchmarks/bench_traversal.py --subdivs 1,8 --configs base,stack64,u8,w4,w4u8,sortu4 \
         --hlo "$out/trav_hlo.txt" --render 400x64 --render-subdivs 1,8 --render-configs base,u8,w4u8 >>"$log"
     cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
     echo "### XLA_FLAGS=$cb" >>"$log"
-    XLA_FLAGS=$cb run timeout 100 python3 examples/bench_traversal.py --subdivs 1,8 --configs base \
+    XLA_FLAGS=$cb run timeout 100 python3 benchmarks/bench_traversal.py --subdivs 1,8 --configs base \
         --render 400x64 --render-subdivs 1,8 --render-configs base >>"$log"
     XLA_FLAGS=$cb run timeout 50 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
@@ -102,21 +103,21 @@ if want 5; then
         --nee on --mitsuba off >>"$log"
 fi
 if want 7; then  # a short budget: the traversal's main knobs, then as much of part 6 as fits
-    run timeout 170 python3 examples/bench_traversal.py --subdivs 1,8 --configs base,u8,w4,w4u8 \
+    run timeout 170 python3 benchmarks/bench_traversal.py --subdivs 1,8 --configs base,u8,w4,w4u8 \
         --render 400x64 --render-subdivs 1,8 --render-configs base,u8,w4u8 >>"$log"
     XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL run timeout 80 python3 \
-        examples/bench_traversal.py --subdivs 8 --configs base --render 400x64 --render-subdivs 1,8 \
+        benchmarks/bench_traversal.py --subdivs 8 --configs base --render 400x64 --render-subdivs 1,8 \
         --render-configs base >>"$log"
-    run timeout 400 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
+    run timeout 400 python3 benchmarks/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
         >"$out/convergence_bundled.md"
 fi
 if want 6; then
-    run timeout 480 python3 examples/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
+    run timeout 480 python3 benchmarks/convergence_bundled.py --resolution 400x400 --out "$out/conv" \
         >"$out/convergence_bundled.md"
 fi
 if want 8; then
     cb=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
-    bt="python3 examples/bench_traversal.py --rays 65536 --subdivs 1 --configs base --render 200x16"
+    bt="python3 benchmarks/bench_traversal.py --rays 65536 --subdivs 1 --configs base --render 200x16"
     echo "### XLA_FLAGS=$cb" >>"$log"
     XLA_FLAGS=$cb run timeout 150 $bt --render-subdivs 1,3,5,7,8 --render-configs w4 >>"$log"
     XLA_FLAGS=$cb run timeout 70 $bt --render-subdivs 1,8 --render-configs w2 >>"$log"
@@ -124,10 +125,10 @@ if want 8; then
     run timeout 110 $bt --render-subdivs 1,8 --render-configs w4,w2 >>"$log"
 fi
 if want 9; then
-    run timeout 150 python3 examples/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,3,5,7,8 >>"$log"
-    run timeout 70 python3 examples/bench_traversal.py --rays 65536 --subdivs 1 --configs w2 \
+    run timeout 150 python3 benchmarks/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,3,5,7,8 >>"$log"
+    run timeout 70 python3 benchmarks/bench_traversal.py --rays 65536 --subdivs 1 --configs w2 \
         --render 200x16 --render-subdivs 1,8 --render-configs w2 >>"$log"
-    run timeout 200 python3 examples/convergence_bundled.py --resolution 400x400 --scenes mesh,medium \
+    run timeout 200 python3 benchmarks/convergence_bundled.py --resolution 400x400 --scenes mesh,medium \
         --out "$out/conv" >"$out/convergence_mesh_medium.md"
 fi
 if want 10; then
@@ -140,7 +141,7 @@ if want 11; then
         --fences off,on --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_fences.json"
 fi
 if want 12; then
-    run timeout 240 python3 examples/convergence_bundled.py --resolution 400x400 --scenes medium \
+    run timeout 240 python3 benchmarks/convergence_bundled.py --resolution 400x400 --scenes medium \
         --out "$out/conv_medium" >"$out/convergence_medium.md"
 fi
 if want 13; then
@@ -150,7 +151,7 @@ if want 13; then
         --state f32,packed --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_packed.json"
 fi
 if want 14; then
-    run timeout 120 python3 examples/bench_noise.py --resolution 800 --spp 256 --rounds 2 >>"$log"
-    run timeout 120 python3 examples/bench_noise.py --resolution 800 --spp 1024 --rounds 1 >>"$log"
+    run timeout 120 python3 benchmarks/bench_noise.py --resolution 800 --spp 256 --rounds 2 >>"$log"
+    run timeout 120 python3 benchmarks/bench_noise.py --resolution 800 --spp 1024 --rounds 1 >>"$log"
 fi
 exit 0

@@ -7,11 +7,11 @@ and the time spent in the image reduction (one all-reduce of the (H, W, 3) image
 timed on its own on the same devices, times the number of passes). Every count uses the same
 ``spp_per_pass`` per device, so a device's pass is the same work whatever the count.
 
-    python examples/scaling.py                      # GPUs: 800x800, depth 8, 4096 spp, 1,2,4,8
-    python examples/scaling.py --json > scaling.json
+    python benchmarks/scaling.py                      # GPUs: 800x800, depth 8, 4096 spp, 1,2,4,8
+    python benchmarks/scaling.py --json > scaling.json
     # CPU smoke test (forced host devices share the cores: expect no speedup):
     XLA_FLAGS=--xla_force_host_platform_device_count=4 \\
-        python examples/scaling.py --resolution 16x16 --spp 16 --depth 3 --devices 1,2,4
+        python benchmarks/scaling.py --resolution 16x16 --spp 16 --depth 3 --devices 1,2,4
 
 See docs/DISTRIBUTED.md for the scaling model.
 """

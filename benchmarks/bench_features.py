@@ -1,7 +1,7 @@
 """Compile size, compile time and run time of the specialised programs: a diffuse-only
 scene against the same scene with glass, mirror, glossy spheres and a thin lens.
 
-    PYTHONPATH=. python examples/bench_features.py [--resolution 200] [--spp 8]
+    PYTHONPATH=. python benchmarks/bench_features.py [--resolution 200] [--spp 8]
 """
 
 from __future__ import annotations

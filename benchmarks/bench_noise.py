@@ -2,7 +2,7 @@
 ``jaxpt render --target-relmse``) on whatever device JAX finds: the seed scene rendered with
 and without it, alternating, wall seconds of the passes (compile excluded).
 
-    python examples/bench_noise.py [--resolution 800] [--spp 256] [--rounds 2]
+    python benchmarks/bench_noise.py [--resolution 800] [--spp 256] [--rounds 2]
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ primitives, XLA's fused version (``shapes.nearest_hit_lanes``, as the renderer r
 scene's arrays passed in; and with the scene closed over, its values folded as constants)
 against one Pallas kernel (``jaxpt.pallas_hit``) at several block sizes.
 
-    python examples/bench_pallas.py [--rays 1048576] [--blocks 128,256,512,1024] [--json]
+    python benchmarks/bench_pallas.py [--rays 1048576] [--blocks 128,256,512,1024] [--json]
 
 Prints milliseconds per call (median of ``--repeats`` after a warm-up), rays/s, compile
 seconds and the agreement with XLA's hits. On a CPU, Pallas has no compiler of its own: its

@@ -1,6 +1,6 @@
 """Error at equal samples: jaxpt's samplers (``hash``, ``sobol``) against Mitsuba 3's.
 
-    PYTHONPATH=. python examples/sampler_study.py --reference REF.npy [--resolution 100]
+    PYTHONPATH=. python benchmarks/sampler_study.py --reference REF.npy [--resolution 100]
         [--spp 256,1024] [--seeds 3] [--mitsuba independent,ldsampler,multijitter] [--nee on]
 
 Each point is one render of N spp from scratch (not progressive), so a sampler that stratifies

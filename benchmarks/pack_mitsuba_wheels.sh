@@ -2,12 +2,12 @@
 # Pack Mitsuba 3 (and the other packages the benchmarks import) for the GPU machine, which has
 # Python 3.12 and no network, into .whl/ (ignored by git), under the device tool's 64 MiB limit.
 #
-#   bash examples/pack_mitsuba_wheels.sh        # then carry ".whl" (and ".refs") in the device call
+#   bash benchmarks/pack_mitsuba_wheels.sh        # then carry ".whl" (and ".refs") in the device call
 #
 # The mitsuba wheel (62 MB) holds every variant; only cuda_ad_rgb, llvm_ad_rgb and scalar_rgb (with
 # the mitsuba_alias and mitsuba_ext modules every variant imports) and
 # the plugins the translated scenes use are kept, re-packed as one .tar.xz (29 MB) that
-# examples/gpu_session.sh unpacks into /tmp/site.
+# benchmarks/gpu_session.sh unpacks into /tmp/site.
 set -eu
 dl() {
     python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \

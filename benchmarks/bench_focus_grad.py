@@ -1,6 +1,6 @@
 """Cost of a forward-mode camera derivative against a primal render of the same spp (CPU).
 
-    PYTHONPATH=. python examples/bench_grad.py [--resolution 48] [--spp 64] [--repeats 3]
+    PYTHONPATH=. python benchmarks/bench_focus_grad.py [--resolution 48] [--spp 64] [--repeats 3]
 
 Renders scenes/dof.txt at a small resolution with the tent filter, after compiling each
 program once: the primal (``jaxpt.render``), the exact focus derivative (``jax.jvp`` through

@@ -4,7 +4,7 @@ several settings of the traversal's knobs (``jaxpt.bvh``: stages, shrink factor,
 iteration in the small stages). Then, optionally, the mesh scene of ``bench_mesh.py`` rendered
 with each setting.
 
-    PYTHONPATH=. python examples/bench_traversal.py [--rays 1048576] [--subdivs 1,5,8]
+    PYTHONPATH=. python benchmarks/bench_traversal.py [--rays 1048576] [--subdivs 1,5,8]
         [--configs base,u2,u4,u8] [--render 400x64]
 
 Rays are a mix of the kinds a render traces at the mesh (an icosphere of radius 2.5): camera
@@ -26,7 +26,7 @@ from jax import lax
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "examples"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from jaxpt import bvh  # noqa: E402
 from jaxpt.bvh_build import build_bvh  # noqa: E402

@@ -1,6 +1,6 @@
 """Print BVH build times for icospheres and traversal rays/s (not a test).
 
-    python examples/bench_bvh.py [--rays 65536] [--max-subdiv 8]
+    python benchmarks/bench_bvh.py [--rays 65536] [--max-subdiv 8]
 """
 
 from __future__ import annotations

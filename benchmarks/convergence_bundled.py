@@ -1,13 +1,14 @@
 """The convergence study of every bundled scene (docs/CONVERGENCE.md, "The bundled scenes").
 
-    PYTHONPATH=. python examples/convergence_bundled.py [--resolution 100x100] [--spp 1,2,...,128]
+    PYTHONPATH=. python benchmarks/convergence_bundled.py [--resolution 100x100] [--spp 1,2,...,128]
         [--scenes glass,glossy,...] [--out DIR]
 
 Per scene: a reference rendered by jaxpt at 16x the largest spp, with the independent sampler and
 a seed of its own (so its noise is independent of the measured runs), then
-``examples/convergence_study.py`` against it: the four pool variants with NEE, the independent
-sampler, no NEE, and Mitsuba 3 when importable (media through its volpath integrator). Against a jaxpt reference Mitsuba's curve is the bias check: a Mitsuba relMSE that stops
-falling would mean the two renderers disagree. Prints one summary line per run and scene.
+``benchmarks/convergence_study.py`` against it: the four pool variants with NEE, the independent
+sampler, no NEE, and Mitsuba 3 when importable (media through its volpath integrator). Against
+a jaxpt reference Mitsuba's curve is the bias check: a Mitsuba relMSE that stops falling would
+mean the two renderers disagree. Prints one summary line per run and scene.
 
 Writes three files to ``--out``, each rewritten after every scene (so a run stopped by a time
 limit keeps the scenes it finished, and the device tool's limit of 8 files back is kept):
@@ -28,7 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "examples"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import convergence_study  # noqa: E402
 

@@ -2,7 +2,7 @@
 media translation (docs/CONVERGENCE.md, "Media against Mitsuba").
 
     pip install mitsuba          # optional, for this check only (not a jaxpt dependency)
-    PYTHONPATH=. python examples/media_crosscheck.py scenes/medium.txt [more scenes] \\
+    PYTHONPATH=. python benchmarks/media_crosscheck.py scenes/medium.txt [more scenes] \\
         [--resolution 64x64] [--spp 1024] [--depth D] [--runs 4] [--without K] [--integrator path]
 
 Each renderer renders ``--runs`` independent images of ``spp / runs`` samples (jaxpt with its
@@ -15,7 +15,7 @@ runs, 1.08 for 8); a bias shows as a larger rms z or as a ratio of image means w
 from 1 is many of its standard errors. Prints one line per scene.
 
 ``--without K`` also checks the scene without object ``K`` (e.g. the index-matched box of
-``examples/scenes/null_box.txt``, whose near-vacuum fog should change the image by well under 1%):
+``benchmarks/scenes/null_box.txt``, whose near-vacuum fog should change the image by well under 1%):
 the control shows which renderer moves when the object is added. ``--integrator path`` gives
 Mitsuba its ``path`` integrator when the scene (with the object removed) has no media.
 """

@@ -2,7 +2,7 @@
 80 ... 1.3 M triangles (subdivisions 1..6 of the 20-face icosahedron), BVH build seconds and
 samples/s of the render for each, on the present device.
 
-    PYTHONPATH=. python examples/bench_mesh.py [--resolution 64] [--spp 4] [--max-subdiv 6]
+    PYTHONPATH=. python benchmarks/bench_mesh.py [--resolution 64] [--spp 4] [--max-subdiv 6]
 """
 
 from __future__ import annotations
