@@ -23,7 +23,7 @@ from .camera import generate_ray
 from .film import FilmLayout, film_point
 from .lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
 from .materials import eval_bsdf, has_continuous, sample_bsdf
-from .shapes import kind_counts, nearest_hit_lanes, offset_origin, surface_point
+from .shapes import Hit, SurfacePoint, kind_counts, nearest_hit_lanes, offset_origin, surface_point
 from .vecmath import dot
 
 VARIANTS = ("regen", "mask", "compact", "sort")
@@ -225,6 +225,40 @@ def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     return o, d, key, jnp.asarray(s).astype(jnp.uint32)
 
 
+class Vertex(NamedTuple):
+    """Stage outputs of ``intersect`` (one iteration): where every lane's ray ends."""
+
+    active: jax.Array  # (P,) the lane holds a path
+    hit: Hit  # nearest hit of the ray
+    sp: SurfacePoint  # its surface point
+    miss: jax.Array  # (P,) the ray leaves the scene
+    wo: jax.Array  # (P,3) unit direction back along the ray
+    mid: jax.Array  # (P,) material id at the hit
+    front: jax.Array  # (P,) the ray hits the front of the surface
+
+
+class Flight(NamedTuple):
+    """Stage outputs of the media free flight (scenes with media only)."""
+
+    scat: jax.Array  # (P,) the lane scatters in its medium before it reaches the surface
+    x_s: jax.Array  # (P,3) the scattering point (where scat)
+
+
+class Scattered(NamedTuple):
+    """Stage outputs of ``scatter``: the next segment's direction and MIS state."""
+
+    wi: jax.Array  # (P,3) unit direction of the next segment
+    pdf: jax.Array  # (P,) its solid-angle density (MIS; the last vertex's at a matched boundary)
+    delta: jax.Array  # (P,) a delta lobe was chosen (likewise)
+    matched: jax.Array | None  # (P,) straight on through a matched boundary (media only)
+
+
+def _at_scatter(fl: Flight | None, x):
+    """``x`` (per-lane points), the scattering point instead where a lane scattered in a
+    medium; ``x`` itself without media."""
+    return x if fl is None else jnp.where(fl.scat[:, None], fl.x_s, x)
+
+
 def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     """Trace one pass: ``k_valid * n_cells`` samples (traced count), buffer of ``k`` slots.
 
@@ -270,15 +304,17 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         return lane_hash(seed, cell, s, bounce, cfg.rng)
 
     packed = cfg.state == "packed"
+    permute = cfg.variant in ("compact", "sort") and not scan
+    regen = cfg.variant in ("regen", "sort") and not scan
 
-    def body(st: PoolState) -> PoolState:
-        if packed:
-            st = _unpack(st, dt)
-        if cfg.variant in ("compact", "sort") and not scan:
-            st = _permute_lanes(st, cfg.variant)
-        # Generate camera rays for free lanes (regeneration), or refill all at once (masking).
+    # The stages of one iteration, in order. Each takes the pool state (and the stage outputs
+    # it reads) and returns the state it updates. Media code is traced only where the scene
+    # has media (``med``): the free flight stage and the ``media_*`` hooks of the others.
+
+    def regenerate(st: PoolState):
+        """Camera rays for free lanes (regeneration), or for all lanes once every lane is free
+        (masking). Returns the state and the lanes that hold a path."""
         free = st.sid < 0
-        regen = cfg.variant in ("regen", "sort") and not scan
         want = free if regen else free & jnp.all(free)
         rank = jnp.cumsum(want, dtype=jnp.int32) - 1
         new_id = st.next_id + rank
@@ -288,36 +324,36 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             co, cd, ckey, cs = cam_fn(jnp.where(give, new_id, 0))
             co, cd = fence((co, cd))
         g3 = give[:, None]
-        sid = jnp.where(give, new_id, st.sid)
-        key = jnp.where(give, ckey, st.key)
-        s_index = jnp.where(give, cs, st.s_index) if cfg.rng == "sobol" else None
-        o = jnp.where(g3, co, st.o)
-        d = jnp.where(g3, cd, st.d)
-        beta = jnp.where(g3, 1.0, st.beta)
-        L = jnp.where(g3, 0.0, st.L)
-        bounce = jnp.where(give, 0, st.bounce)
-        pdf_prev = jnp.where(give, 0.0, st.pdf_prev)
-        delta_prev = jnp.where(give, True, st.delta_prev)
-        eta2 = jnp.where(give, 1.0, st.eta2)
-        active = sid >= 0
-        if med:
-            medium = jnp.where(give, media.camera, st.medium)
-            v_prev = jnp.where(g3, co, st.v_prev)
+        st = st._replace(
+            next_id=next_id, sid=jnp.where(give, new_id, st.sid), key=jnp.where(give, ckey, st.key),
+            s_index=jnp.where(give, cs, st.s_index) if cfg.rng == "sobol" else None,
+            o=jnp.where(g3, co, st.o), d=jnp.where(g3, cd, st.d), beta=jnp.where(g3, 1.0, st.beta),
+            L=jnp.where(g3, 0.0, st.L), bounce=jnp.where(give, 0, st.bounce),
+            pdf_prev=jnp.where(give, 0.0, st.pdf_prev), delta_prev=jnp.where(give, True, st.delta_prev),
+            eta2=jnp.where(give, 1.0, st.eta2))
+        active = st.sid >= 0
+        if med:  # a new path starts in the camera's medium, its last scattering vertex on the lens
+            st = st._replace(medium=jnp.where(give, media.camera, st.medium),
+                             v_prev=jnp.where(g3, co, st.v_prev))
+        return st, active
 
-        # Intersect.
+    def intersect(st: PoolState, active):
+        """Nearest hit and surface point of every lane's ray; the paths' bounce counts advance."""
         with jax.named_scope("intersect"):
-            hit = fence(hit_fn(o, d, active))
+            hit = fence(hit_fn(st.o, st.d, active))
         with jax.named_scope("surface"):
-            sp = fence(surf_fn(hit, o, d))
-        bounce = bounce + active.astype(jnp.int32)
+            sp = fence(surf_fn(hit, st.o, st.d))
+        st = st._replace(bounce=st.bounce + active.astype(jnp.int32))
         miss = hit.kind < 0
-        wo = -d
-        mid = sp.material
-        front = dot(wo, sp.n) > 0
+        wo = -st.d
+        return st, Vertex(active, hit, sp, miss, wo, sp.material, dot(wo, sp.n) > 0)
+
+    def vertex_rand(st: PoolState):
+        """``rand(purpose, n)``: the (P, n) uniforms of one purpose at this vertex, keyed by
+        (cell, sample index, bounce, purpose)."""
         with jax.named_scope("rng"):
             if cfg.rng != "sobol":
-                base = lane_keys(sid, key, bounce)
-
+                base = lane_keys(st.sid, st.key, st.bounce)
         pairs = {}  # rng "sobol": a vertex's Sobol pairs, each drawn once (its two purposes)
 
         def rand(purpose, n):
@@ -325,157 +361,207 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
                 if cfg.rng == "sobol":
                     pair, axis = _sobol_slot(purpose, n)
                     if axis is None:
-                        return fence(sobol_draw(key, s_index, bounce, purpose, n).astype(dt))
+                        return fence(sobol_draw(st.key, st.s_index, st.bounce, purpose, n).astype(dt))
                     if pair not in pairs:
-                        pairs[pair] = fence(sobol_draw(key, s_index, bounce, pair, 2).astype(dt))
+                        pairs[pair] = fence(sobol_draw(st.key, st.s_index, st.bounce, pair, 2).astype(dt))
                     return pairs[pair][:, axis:axis + 1]
                 return fence(draw(base, purpose, n, cfg.rng).astype(dt))
+        return rand
 
-        if med:
-            # Free flight through the lane's medium up to the surface (or a scattering event).
-            with jax.named_scope("medium"):
-                scat, t_s, w_ff = jax.vmap(
-                    lambda m_, b_, t_, a, b: medium_k.free_flight(media, m_, b_, t_, a, b))(
-                    medium, beta, hit.t, rand(P_MCHAN, 1)[:, 0], rand(P_MDIST, 1)[:, 0])
-                scat = scat & active
-                beta = jnp.where(active[:, None], beta * w_ff, beta)
-                x_s = o + t_s[:, None] * d
+    def free_flight(st: PoolState, v: Vertex, rand):
+        """Media: free flight through each lane's medium up to the surface, or to a scattering
+        event (``Flight``); the throughput takes the flight's weight."""
+        with jax.named_scope("medium"):
+            scat, t_s, w_ff = jax.vmap(
+                lambda m_, b_, t_, a, b: medium_k.free_flight(media, m_, b_, t_, a, b))(
+                st.medium, st.beta, v.hit.t, rand(P_MCHAN, 1)[:, 0], rand(P_MDIST, 1)[:, 0])
+            scat = scat & v.active
+            beta = jnp.where(v.active[:, None], st.beta * w_ff, st.beta)
+            x_s = st.o + t_s[:, None] * st.d
+        return st._replace(beta=beta), Flight(scat, x_s)
 
-        # Emission, MIS-weighted against light sampling when NEE could have found it.
-        le = jnp.where((front & ~miss)[:, None], mats.emission(mid), 0.0)
+    def emission(st: PoolState, v: Vertex, fl: Flight | None):
+        """Emission at the hit, MIS-weighted against light sampling where NEE could have found
+        it (none where the lane scattered in a medium). Returns the state and the paths that
+        end here (a miss, or their last segment)."""
+        le = jnp.where((v.front & ~v.miss)[:, None], mats.emission(v.mid), 0.0)
         if do_nee:
-            if med:  # densities from the last scattering vertex (matched boundaries are skipped)
-                with jax.named_scope("medium"):
-                    o_l = v_prev
-                    t_l = jnp.where(miss, 1.0, jnp.sqrt(jnp.sum((sp.p - v_prev) ** 2, axis=-1)))
-            else:
-                o_l, t_l = o, jnp.where(miss, 1.0, hit.t)
+            o_l, t_l = media_light_segment(st, v) if med else (st.o, jnp.where(v.miss, 1.0, v.hit.t))
             p_light = _scoped("light_pdf", jax.vmap(
                 lambda k_, p_, o_, d_, t_, n_: light_pdf(scene, k_, p_, o_, d_, t_, n_, by_angle)))(
-                hit.kind, hit.prim, o_l, d, t_l, sp.n)
+                v.hit.kind, v.hit.prim, o_l, st.d, t_l, v.sp.n)
             p_light = fence(p_light)
-            w_e = jnp.where(delta_prev, 1.0, power_heuristic(pdf_prev, p_light))
+            w_e = jnp.where(st.delta_prev, 1.0, power_heuristic(st.pdf_prev, p_light))
             le = le * w_e[:, None]
         if med:
-            le = jnp.where(scat[:, None], 0.0, le)
-        L = L + jnp.where(active[:, None], beta * le, 0.0)
-        end = (miss & ~scat) if med else miss
-        end = end | (bounce >= cfg.depth)
-        going = active & ~end
+            le = jnp.where(fl.scat[:, None], 0.0, le)
+        L = st.L + jnp.where(v.active[:, None], st.beta * le, 0.0)
+        end = (v.miss & ~fl.scat) if med else v.miss
+        return st._replace(L=L), end | (st.bounce >= cfg.depth)
 
-        # Next-event estimation.
-        if do_nee and (nee_lobes or med):
-            u_pick = rand(P_PICK, 1)[:, 0]
-            u_face = rand(P_FACE, 1)[:, 0]
-            u_l = rand(P_LIGHT, 2)
-            p_v = jnp.where(scat[:, None], x_s, sp.p) if med else sp.p
-            ls = _scoped("sample_light", jax.vmap(
-                lambda p_, a, b, c: sample_light(scene, p_, a, b, c, by_angle)))(
-                p_v, u_pick, u_face, u_l)
-            ls = fence(ls)
-            if nee_lobes:
-                f_cos, p_b = _scoped("eval_bsdf", jax.vmap(
-                    lambda m_, wo_, wi_, n_, ns_: eval_bsdf(feats, mats, m_, wo_, wi_, n_, ns_)))(
-                    mid, wo, ls.wi, sp.n, sp.ns)
-                f_cos, p_b = fence((f_cos, p_b))
-                cont = jax.vmap(lambda m_: has_continuous(feats, mats, m_))(mid)
-            else:
-                f_cos, p_b = jnp.zeros((P, 3), dt), jnp.zeros((P,), dt)
-                cont = jnp.zeros((P,), bool)
-            so = fence(jax.vmap(offset_origin)(sp.p, sp.n, sp.err, ls.wi))
-            if med:
-                with jax.named_scope("medium"):
-                    # Phase function at scattering points; transmittance along the shadow ray.
-                    f_cos = jnp.where(scat[:, None], medium_k.INV_4PI, f_cos)
-                    p_b = jnp.where(scat, medium_k.INV_4PI, p_b)
-                    cont = cont | scat
-                    so = jnp.where(scat[:, None], x_s, so)
-                    tr = jax.vmap(lambda o_, w_, d_, k_, p_, m_: medium_k.shadow_transmittance(
-                        scene, o_, w_, d_, k_, p_, m_))(so, ls.wi, ls.dist, ls.kind, ls.prim, medium)
-                    visible = jnp.any(tr > 0, axis=-1)
-            else:
-                far = ls.dist * (1 - 1e-4)  # a hit this far or farther counts as the light
-                # (mesh_tmax: the BVH need not look beyond it, and any triangle before it
-                # blocks the light, so the first one found will do; lanes whose shadow ray
-                # does not count skip the BVH with tmax 0; unused without meshes)
-                need = going & ls.valid & cont
-                sh = _scoped("shadow", lambda o_, d_, f_: nearest(
-                    o_, d_, mesh_tmax=f_, mesh_any_hit=True))(so, ls.wi, jnp.where(need, far, 0.0))
-                sh = fence(sh)
-                visible = ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
-                tr = 1.0
-            ok = going & ls.valid & visible & cont
-            w_l = power_heuristic_inv(ls.inv_pdf, p_b)
-            ok, w_nee = fence((ok, w_l * ls.inv_pdf))
-            L = L + jnp.where(ok[:, None], beta * f_cos * tr * ls.le * w_nee[:, None], 0.0)
+    def next_event(st: PoolState, v: Vertex, fl: Flight | None, going, rand):
+        """Next-event estimation: a light sample, the BSDF (in media: the phase function)
+        towards it, and its visibility (a shadow ray; in media: the transmittance)."""
+        u_pick = rand(P_PICK, 1)[:, 0]
+        u_face = rand(P_FACE, 1)[:, 0]
+        u_l = rand(P_LIGHT, 2)
+        p_v = _at_scatter(fl, v.sp.p)
+        ls = _scoped("sample_light", jax.vmap(
+            lambda p_, a, b, c: sample_light(scene, p_, a, b, c, by_angle)))(
+            p_v, u_pick, u_face, u_l)
+        ls = fence(ls)
+        if nee_lobes:
+            f_cos, p_b = _scoped("eval_bsdf", jax.vmap(
+                lambda m_, wo_, wi_, n_, ns_: eval_bsdf(feats, mats, m_, wo_, wi_, n_, ns_)))(
+                v.mid, v.wo, ls.wi, v.sp.n, v.sp.ns)
+            f_cos, p_b = fence((f_cos, p_b))
+            cont = jax.vmap(lambda m_: has_continuous(feats, mats, m_))(v.mid)
+        else:
+            f_cos, p_b = jnp.zeros((P, 3), dt), jnp.zeros((P,), dt)
+            cont = jnp.zeros((P,), bool)
+        so = fence(jax.vmap(offset_origin)(v.sp.p, v.sp.n, v.sp.err, ls.wi))
+        if med:
+            f_cos, p_b, cont, tr, visible = media_shadow(st, fl, ls, f_cos, p_b, cont, so)
+        else:
+            tr, visible = 1.0, shadow_ray(so, ls, going, cont)
+        ok = going & ls.valid & visible & cont
+        w_l = power_heuristic_inv(ls.inv_pdf, p_b)
+        ok, w_nee = fence((ok, w_l * ls.inv_pdf))
+        L = st.L + jnp.where(ok[:, None], st.beta * f_cos * tr * ls.le * w_nee[:, None], 0.0)
+        return st._replace(L=L)
 
-        # Sample the BSDF for the next segment.
+    def shadow_ray(so, ls, going, cont):
+        """Visibility of the light samples along shadow rays from ``so`` (scenes without media)."""
+        far = ls.dist * (1 - 1e-4)  # a hit this far or farther counts as the light
+        # (mesh_tmax: the BVH need not look beyond it, and any triangle before it
+        # blocks the light, so the first one found will do; lanes whose shadow ray
+        # does not count skip the BVH with tmax 0; unused without meshes)
+        need = going & ls.valid & cont
+        sh = _scoped("shadow", lambda o_, d_, f_: nearest(
+            o_, d_, mesh_tmax=f_, mesh_any_hit=True))(so, ls.wi, jnp.where(need, far, 0.0))
+        sh = fence(sh)
+        return ((sh.kind == ls.kind) & (sh.prim == ls.prim)) | (sh.t >= far)
+
+    def scatter(st: PoolState, v: Vertex, fl: Flight | None, going, end, rand):
+        """Sample the BSDF for the next segment (in media: the phase function at scattering
+        points, straight on through matched boundaries). Returns the state (throughput and eta2
+        take the sample's weight), the sample (``Scattered``) and the paths that end."""
         u_lobe = rand(P_LOBE, 1)[:, 0]
         u_dir = rand(P_DIR, 2)
         u_fr = rand(P_FRESNEL, 1)[:, 0]
         bs = _scoped("sample_bsdf", jax.vmap(
             lambda m_, wo_, n_, a, b, c, ns_: sample_bsdf(feats, mats, m_, wo_, n_, a, b, c, ns_)))(
-            mid, wo, sp.n, u_lobe, u_dir, u_fr, sp.ns)
+            v.mid, v.wo, v.sp.n, u_lobe, u_dir, u_fr, v.sp.ns)
         bs = fence(bs)
-        wi, weight, valid, b_eta2 = bs.wi, bs.weight, bs.valid, bs.eta2
-        pdf_new, delta_new = bs.pdf, bs.delta
+        matched = None
         if med:
-            with jax.named_scope("medium"):
-                # Isotropic phase at scattering points; straight on through matched boundaries
-                # (not a scattering vertex: the MIS state of the last vertex is kept).
-                wi_iso = jax.vmap(sampling.uniform_sphere)(rand(P_PHASE, 2)).astype(dt)
-                matched = media.matched[mid] & ~scat
-                skip = scat | matched
-                wi = jnp.where(scat[:, None], wi_iso, jnp.where(matched[:, None], d, wi))
-                weight = jnp.where(skip[:, None], 1.0, weight)
-                valid = skip | valid
-                b_eta2 = jnp.where(skip, 1.0, b_eta2)
-                pdf_new = jnp.where(scat, medium_k.INV_4PI, jnp.where(matched, pdf_prev, pdf_new))
-                delta_new = jnp.where(scat, False, jnp.where(matched, delta_prev, delta_new))
-                trans = ~scat & (dot(wi, sp.n) * dot(wo, sp.n) < 0)
-                m_cross = jax.vmap(lambda k_, p_, mt, n_, w_, m_: medium_k.crossed(
-                    media, k_, p_, mt, n_, w_, m_))(hit.kind, hit.prim, mid, sp.n, wi, medium)
-                medium = jnp.where(going & trans, m_cross, medium)
-                v_next = jnp.where(scat[:, None], x_s, jnp.where(matched[:, None], v_prev, sp.p))
-                v_prev = jnp.where(going[:, None], v_next, v_prev)
-        beta = beta * weight
-        eta2 = eta2 * b_eta2
-        end = end | ~valid | jnp.all(beta <= 0, axis=-1)
+            st, bs, matched = media_scatter(st, v, fl, going, bs, rand)
+        st = st._replace(beta=st.beta * bs.weight, eta2=st.eta2 * bs.eta2)
+        end = end | ~bs.valid | jnp.all(st.beta <= 0, axis=-1)
+        return st, Scattered(bs.wi, bs.pdf, bs.delta, matched), end
 
-        # Russian roulette, unbiased: survivors are reweighted by 1/p (p detached, so that the
-        # derivative gathered before a survival is kept: jaxpt.ad).
-        p_cont = jax.lax.stop_gradient(jnp.clip(jnp.max(beta, axis=-1) * eta2, 0.0, 1.0))
+    def roulette(st: PoolState, sc: Scattered, end, rand):
+        """Russian roulette, unbiased: survivors are reweighted by 1/p (p detached, so that the
+        derivative gathered before a survival is kept: jaxpt.ad). Returns the state and the
+        paths that end."""
+        p_cont = jax.lax.stop_gradient(jnp.clip(jnp.max(st.beta, axis=-1) * st.eta2, 0.0, 1.0))
         u_rr = rand(P_RR, 1)[:, 0]
-        roulette = bounce >= cfg.rr_start
+        roulette = st.bounce >= cfg.rr_start
         if med:  # not at a matched boundary: no scattering vertex (optional, stays unbiased)
-            roulette = roulette & ~matched
+            roulette = roulette & ~sc.matched
         kill = roulette & (u_rr >= p_cont)
         survive = (roulette & ~kill)[:, None]
-        beta = jnp.where(survive, beta / jnp.where(p_cont > 0, p_cont, 1.0)[:, None], beta)
-        end = end | kill
+        beta = jnp.where(survive, st.beta / jnp.where(p_cont > 0, p_cont, 1.0)[:, None], st.beta)
+        return st._replace(beta=beta), end | kill
 
-        o_next = jax.vmap(offset_origin)(sp.p, sp.n, sp.err, wi)
-        if med:
-            o_next = jnp.where(scat[:, None], x_s, o_next)
-        o = jnp.where(going[:, None], o_next, o)
-        d = jnp.where(going[:, None], wi, d)
-        pdf_prev = jnp.where(going, pdf_new, pdf_prev)
-        delta_prev = jnp.where(going, delta_new, delta_prev)
+    def advance(st: PoolState, v: Vertex, fl: Flight | None, sc: Scattered, going):
+        """The next segment's ray and MIS state of the paths that go on."""
+        o_next = _at_scatter(fl, jax.vmap(offset_origin)(v.sp.p, v.sp.n, v.sp.err, sc.wi))
+        return st._replace(o=jnp.where(going[:, None], o_next, st.o),
+                           d=jnp.where(going[:, None], sc.wi, st.d),
+                           pdf_prev=jnp.where(going, sc.pdf, st.pdf_prev),
+                           delta_prev=jnp.where(going, sc.delta, st.delta_prev))
 
-        # Film guard and write-out of finished paths.
+    def write(st: PoolState, active, end):
+        """Film guard and write-out of the finished paths; their lanes are freed."""
         term = active & end
-        finite = jnp.all(jnp.isfinite(L), axis=-1)
+        finite = jnp.all(jnp.isfinite(st.L), axis=-1)
         nonfinite = st.nonfinite + jnp.sum(term & ~finite, dtype=jnp.int32)
         if scan:  # lane i holds sample i for the whole pass: no write-out needed
             buffer = st.buffer
         else:
-            idx = jnp.where(term, sid, n_buf)
-            buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], L, 0.0), mode="drop")
-        sid = jnp.where(term, -1, sid)
-        segments = st.segments + jnp.sum(active, dtype=jnp.int32)
-        out = PoolState(next_id, sid, key, o, d, beta, L, bounce, pdf_prev, delta_prev, eta2, buffer,
-                        nonfinite, segments, medium if med else None, v_prev if med else None, s_index)
-        return _pack(out) if packed else out
+            idx = jnp.where(term, st.sid, n_buf)
+            buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], st.L, 0.0), mode="drop")
+        return st._replace(sid=jnp.where(term, -1, st.sid), buffer=buffer, nonfinite=nonfinite,
+                           segments=st.segments + jnp.sum(active, dtype=jnp.int32))
+
+    # Media hooks of the stages above (traced only where ``med``).
+
+    def media_light_segment(st: PoolState, v: Vertex):
+        """Origin and length of the segment that emission's light pdf is measured along: from
+        the last scattering vertex (matched boundaries are skipped)."""
+        with jax.named_scope("medium"):
+            return st.v_prev, jnp.where(v.miss, 1.0, jnp.sqrt(jnp.sum((v.sp.p - st.v_prev) ** 2, axis=-1)))
+
+    def media_shadow(st: PoolState, fl: Flight, ls, f_cos, p_b, cont, so):
+        """NEE with media: the phase function at scattering points; the transmittance along the
+        shadow ray (through media and matched boundaries) as its visibility. Returns (f_cos,
+        p_b, cont, transmittance, visible)."""
+        with jax.named_scope("medium"):
+            f_cos = jnp.where(fl.scat[:, None], medium_k.INV_4PI, f_cos)
+            p_b = jnp.where(fl.scat, medium_k.INV_4PI, p_b)
+            cont = cont | fl.scat
+            so = _at_scatter(fl, so)
+            tr = jax.vmap(lambda o_, w_, d_, k_, p_, m_: medium_k.shadow_transmittance(
+                scene, o_, w_, d_, k_, p_, m_))(so, ls.wi, ls.dist, ls.kind, ls.prim, st.medium)
+            return f_cos, p_b, cont, tr, jnp.any(tr > 0, axis=-1)
+
+    def media_scatter(st: PoolState, v: Vertex, fl: Flight, going, bs, rand):
+        """Isotropic phase sample at scattering points; straight on through matched boundaries
+        (not a scattering vertex: the MIS state of the last vertex is kept); the medium a
+        transmitted ray enters and the last scattering vertex. Returns the state, the sample
+        and the lanes at a matched boundary."""
+        scat = fl.scat
+        with jax.named_scope("medium"):
+            wi_iso = jax.vmap(sampling.uniform_sphere)(rand(P_PHASE, 2)).astype(dt)
+            matched = media.matched[v.mid] & ~scat
+            skip = scat | matched
+            wi = jnp.where(scat[:, None], wi_iso, jnp.where(matched[:, None], st.d, bs.wi))
+            weight = jnp.where(skip[:, None], 1.0, bs.weight)
+            valid = skip | bs.valid
+            b_eta2 = jnp.where(skip, 1.0, bs.eta2)
+            pdf = jnp.where(scat, medium_k.INV_4PI, jnp.where(matched, st.pdf_prev, bs.pdf))
+            delta = jnp.where(scat, False, jnp.where(matched, st.delta_prev, bs.delta))
+            trans = ~scat & (dot(wi, v.sp.n) * dot(v.wo, v.sp.n) < 0)
+            m_cross = jax.vmap(lambda k_, p_, mt, n_, w_, m_: medium_k.crossed(
+                media, k_, p_, mt, n_, w_, m_))(v.hit.kind, v.hit.prim, v.mid, v.sp.n, wi, st.medium)
+            medium = jnp.where(going & trans, m_cross, st.medium)
+            v_next = jnp.where(scat[:, None], fl.x_s, jnp.where(matched[:, None], st.v_prev, v.sp.p))
+            v_prev = jnp.where(going[:, None], v_next, st.v_prev)
+        bs = bs._replace(wi=wi, weight=weight, pdf=pdf, delta=delta, valid=valid, eta2=b_eta2)
+        return st._replace(medium=medium, v_prev=v_prev), bs, matched
+
+    def body(st: PoolState) -> PoolState:
+        """One iteration of the loop: the wavefront stages over every lane of the pool."""
+        if packed:
+            st = _unpack(st, dt)
+        if permute:
+            st = _permute_lanes(st, cfg.variant)
+        st, active = regenerate(st)
+        st, v = intersect(st, active)
+        rand = vertex_rand(st)
+        fl = None
+        if med:
+            st, fl = free_flight(st, v, rand)
+        st, end = emission(st, v, fl)
+        going = active & ~end
+        if do_nee and (nee_lobes or med):
+            st = next_event(st, v, fl, going, rand)
+        st, sc, end = scatter(st, v, fl, going, end, rand)
+        st, end = roulette(st, sc, end, rand)
+        st = advance(st, v, fl, sc, going)
+        st = write(st, active, end)
+        return _pack(st) if packed else st
 
     def cond(st: PoolState):
         return (st.next_id < n_total) | jnp.any(st.sid >= 0)
