@@ -111,7 +111,8 @@ def plot(history, truth, path):
     fig, ax = plt.subplots(1, 4, figsize=(14, 3))
     ax[0].semilogy([h[0] for h in history])
     ax[0].set_title("loss (MSE)")
-    for i, (k, label) in enumerate(((WALL, "red wall RGB"), (LIGHT, "light EMITTANCE"), (GLASS, "glass REFRIOR"))):
+    labels = ((WALL, "red wall RGB"), (LIGHT, "light EMITTANCE"), (GLASS, "glass REFRIOR"))
+    for i, (k, label) in enumerate(labels):
         v = np.array([h[1][k] for h in history])
         ax[i + 1].plot(v)
         for t in np.atleast_1d(np.asarray(truth[k])):
