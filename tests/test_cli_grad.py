@@ -105,5 +105,5 @@ def test_grad_box_filter_is_rejected_and_writes_nothing(tmp_path):
     r = _run(["grad", "dof.txt", "--wrt", "focal", "--spp", "2", "--resolution", "12x12",
               "--filter", "box", "--out", "d.exr"], tmp_path)
     assert r.returncode == 2, r.stderr
-    assert "filter='tent'" in r.stderr
+    assert "--filter tent" in r.stderr  # the CLI's own spelling, not the library's
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dof.txt"]
