@@ -351,24 +351,21 @@ def _spp_points(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, found {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, found {text!r}")
-    return v
+def _positive(what: str):
+    """An argparse type: a finite positive float, errors saying it is ``what``."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = None
+        if v is None or not v > 0 or v == float("inf"):
+            raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
+        return v
+    return parse
 
 
-def _positive_relmse(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive relMSE (e.g. 0.01), found {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive relMSE (e.g. 0.01), found {text!r}")
-    return v
+_positive_float = _positive("a positive number of seconds")
+_positive_relmse = _positive("a positive relMSE (e.g. 0.01)")
 
 
 def _scene_path(arg: str | None) -> Path:
