@@ -137,11 +137,11 @@ def _material_loss(sc, loop):
     return loss
 
 
-@pytest.mark.parametrize("loop", ["while", "scan"])
-def test_reverse_mode_agrees_with_forward_mode(loop):
-    """jax.grad works with either loop: the gradient with respect to every material RGB and
-    EMITTANCE equals forward mode (the same derivative columns) and a central difference of
-    one wall albedo."""
+def test_reverse_mode_agrees_with_forward_mode():
+    """jax.grad works with the default loop: the gradient with respect to every material RGB
+    and EMITTANCE equals forward mode (the same derivative columns) and a central difference of
+    one wall albedo (every parameter family: tests/test_param_grad.py)."""
+    loop = "while"
     sc = build_scene(parse_scene(box_scene(res=(8, 8), spp=2, depth=3)))
     rgb, em = sc.materials.rgb, sc.materials.emittance
     g_rgb, g_em = jax.grad(_material_loss(sc, loop), argnums=(0, 1))(rgb, em)

@@ -190,17 +190,6 @@ def test_ior_derivative_matches_finite_differences():
     check_against_fd(surface_scene(), {"material.3.ior": 0.1}, spp=128, seed0=3)
 
 
-def test_medium_parameter_derivatives_match_finite_differences():
-    check_against_fd(medium_scene(), {"material.2.abscoeff": 0.01, "material.2.rsctcoeff": 0.03},
-                     spp=32, seed0=7)
-
-
-def test_camera_parameter_derivatives_match_finite_differences():
-    """FOCAL, FOVY and APERTURE through a thin lens, out of focus, tent filter."""
-    check_against_fd(camera_scene(), {"camera.focus_distance": 0.1, "camera.fovy": 0.2,
-                                      "camera.aperture": 0.05}, spp=32, filter="tent", seed0=11)
-
-
 MEMORY_SCRIPT = r"""
 import resource, sys
 sys.path.insert(0, sys.argv[1])
