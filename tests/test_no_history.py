@@ -1,5 +1,5 @@
 """The repository's text describes the product, not its development log: no tracked file refers
-to a numbered work session or issue ("session 9", "issue 4"). Those references point nowhere a
+to a numbered work session or issue (the word followed by a number). Those references point nowhere a
 user can follow; a comment or a doc states the fact itself, or names the doc page that does.
 
 Skipped outside a git checkout (an sdist or an installed copy has no history to search).
