@@ -84,8 +84,11 @@ def _sphere_area(lin: np.ndarray) -> float:
     return float(np.sum(j * np.sin(th)) * (math.pi / n_th) * (2 * math.pi / n_ph) * 0.25)
 
 
-def _luminance(rgb) -> float:
-    return 0.2126 * rgb[0] + 0.7152 * rgb[1] + 0.0722 * rgb[2]
+def luminance(rgb):
+    """Rec. 709 luminance of RGB: a tuple of three, or a numpy or JAX array of shape (..., 3).
+    Emitters are picked for light sampling by EMITTANCE x luminance(RGB) x area."""
+    r, g, b = (rgb[..., i] for i in range(3)) if hasattr(rgb, "shape") else rgb
+    return 0.2126 * r + 0.7152 * g + 0.0722 * b
 
 
 def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
@@ -149,7 +152,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
                 raise SceneError(f"OBJECT {i}: an emissive sphere must be scaled uniformly "
                                  "(light sampling of ellipsoids is not implemented)",
                                  desc.source, o.frame(frame).line)
-        power = mat.emittance * _luminance(mat.rgb) * area if mat.is_emitter else 0.0
+        power = mat.emittance * luminance(mat.rgb) * area if mat.is_emitter else 0.0
         # World-space test in every frame (so every frame compiles to the same program): a cube
         # rotated by multiples of 90 degrees, a sphere scaled uniformly.
         test = _axis_aligned if o.kind == "cube" else _uniform
@@ -382,7 +385,7 @@ def _mesh_part(desc: SceneDesc, index: int, o, frame: int) -> dict:
             normals = normals[:, [0, 2, 1]]
     area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=-1)
     mat = desc.materials[o.material]
-    lum = mat.emittance * _luminance(mat.rgb) if mat.is_emitter else 0.0
+    lum = mat.emittance * luminance(mat.rgb) if mat.is_emitter else 0.0
     return dict(tris=tris, normals=normals, material=o.material, area=area, power=lum * area)
 
 

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .build import luminance
 from .scene import Scene
 
 # family -> (shape, Materials field or None for the medium's, what it is)
@@ -205,10 +206,6 @@ def _emitting_materials(scene: Scene) -> set[int]:
     return out
 
 
-def _luminance(rgb):
-    return 0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]
-
-
 def _light_selection(scene: Scene) -> Scene:
     """Recompute the emitters' pick probabilities (by power: EMITTANCE x luminance(RGB) x
     area) after a change of emission. Detached: they are sampling probabilities. The set of
@@ -217,7 +214,7 @@ def _light_selection(scene: Scene) -> Scene:
     if scene.emitters is None:
         return scene
     mats = jax.lax.stop_gradient(scene.materials)
-    radiant = mats.emittance * _luminance(mats.rgb)
+    radiant = mats.emittance * luminance(mats.rgb)
     parts = {}
     for name in ("cubes", "spheres", "meshes"):
         sh = getattr(scene, name)
