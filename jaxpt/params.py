@@ -109,9 +109,7 @@ def _check_value(scene: Scene, name: str, kind, i, fam, v):
         return
     if not np.all(np.isfinite(c)):
         raise ValueError(f"parameter {name!r}: value {c} is not finite")
-    lo = {"rgb": 0.0, "specrgb": 0.0, "specx": 0.0, "refl": 0.0, "refr": 0.0, "emittance": 0.0,
-          "abscoeff": 0.0, "rsctcoeff": 0.0, "fovy": 0.0, "aperture": 0.0, "focus_distance": 0.0}
-    if fam in lo and np.any(c < lo[fam]):
+    if fam != "ior" and np.any(c < 0):  # every other family is non-negative
         raise ValueError(f"parameter {name!r}: value {c} is negative")
     if fam in ("refl", "refr") and np.any(c > 1):
         raise ValueError(f"parameter {name!r}: value {c} is outside [0, 1]")
