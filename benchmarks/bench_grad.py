@@ -1,5 +1,5 @@
 """The cost of derivatives relative to the primal render: forward mode (jax.jvp) and reverse
-mode (jax.grad), with one and with five scalar parameters, on the bundled glass scene.
+mode (jax.grad) with respect to 1, 5 and 16 scalar parameters, on the bundled glass scene.
 
     python benchmarks/bench_grad.py [--res 64] [--spp 64] [--out benchmarks/results/grad_cpu.json]
 
@@ -25,8 +25,16 @@ import jax.numpy as jnp
 import jaxpt
 from jaxpt.bundled import bundled_scene
 
-ONE = {"material.3.emittance": None}
-FIVE = {"material.1.rgb": None, "material.3.emittance": None, "material.4.ior": None}
+# (label, parameter names, forward mode timed too). Colours and emission are path replay's in
+# reverse mode; the IOR bends rays and takes a forward-mode column in both modes.
+SETS = (
+    ("1 scalar", ("material.3.emittance",), True),
+    ("4 scalars", ("material.1.rgb", "material.3.emittance"), True),
+    ("5 scalars with an IOR", ("material.1.rgb", "material.3.emittance", "material.4.ior"), True),
+    ("16 scalars", ("material.0.rgb", "material.1.rgb", "material.2.rgb", "material.5.rgb",
+                    "material.3.emittance", "material.0.refl", "material.1.refl", "material.2.refl"),
+     False),
+)
 
 
 def main(argv=None):
@@ -52,11 +60,12 @@ def main(argv=None):
         "primal": lambda key: jaxpt.render(scene, spp=args.spp, key=key),
         "primal, jax.jit": jax.jit(lambda key: render_with({}, key)),
     }
-    for label, names in (("1 scalar", ONE), ("5 scalars", FIVE)):
+    for label, names, forward in SETS:
         v = values_of(names)
         t = jax.tree_util.tree_map(jnp.ones_like, v)
-        cases[f"forward (jax.jvp), {label}"] = jax.jit(
-            lambda key, v=v, t=t: jax.jvp(lambda x: render_with(x, key).mean(), (v,), (t,)))
+        if forward:
+            cases[f"forward (jax.jvp), {label}"] = jax.jit(
+                lambda key, v=v, t=t: jax.jvp(lambda x: render_with(x, key).mean(), (v,), (t,)))
         cases[f"reverse (jax.grad), {label}"] = jax.jit(
             lambda key, v=v: jax.grad(lambda x: render_with(x, key).mean())(v))
 

@@ -28,3 +28,46 @@ def score(p):
     p0 = jax.lax.stop_gradient(p)
     ok = (p0 != 0) & jnp.isfinite(p0)
     return 1.0 + jnp.where(ok, (p - p0) / jnp.where(ok, p0, 1.0), 0.0)
+
+
+def linear_map(forward, transpose, residuals, linear):
+    """``forward(residuals, linear)``, a function linear in ``linear``, whose transpose (in
+    reverse mode) is ``transpose(residuals, cotangent)`` instead of JAX's: path replay is the
+    transpose of forward-mode columns. ``jax.custom_derivatives.linear_call``, with a batching
+    rule for it where JAX has none (``jax.vmap``, ``jax.jacfwd``, ``jax.jacrev``): the batched
+    call is the map traced under ``vmap``."""
+    from jax.custom_derivatives import linear_call
+
+    _register_linear_call_batching()
+    return linear_call(forward, transpose, residuals, linear)
+
+
+_BATCHING_REGISTERED = False
+
+
+def _register_linear_call_batching():
+    global _BATCHING_REGISTERED
+    if _BATCHING_REGISTERED:
+        return
+    _BATCHING_REGISTERED = True
+    try:  # JAX internals: present from 0.4.36 on; without them vmap of a linear_map fails
+        from jax._src import core
+        from jax._src.custom_derivatives import linear_call_p
+        from jax._src.interpreters import batching
+    except ImportError:
+        return
+    table = getattr(batching, "fancy_primitive_batchers", None)
+    if table is None or linear_call_p in table:
+        return
+
+    def rule(axis_data, vals, dims, *, callee, transpose_thunk, num_callee_consts, num_res):
+        del transpose_thunk, num_callee_consts, num_res
+
+        def call(*args):
+            return core.eval_jaxpr(callee.jaxpr, callee.consts, *args)
+
+        in_axes = [d if isinstance(d, int) else None for d in dims]
+        out = jax.vmap(call, in_axes=in_axes, axis_size=axis_data.size)(*vals)
+        return out, [0] * len(out)
+
+    table[linear_call_p] = rule

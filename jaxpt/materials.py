@@ -175,7 +175,10 @@ def _sample_continuous(features, mats, mid, wo, n, ns, nf, u_dir, use_glossy):
     f_cos, p = fence(eval_bsdf(features, mats, mid, wo, wi, n, ns))
     ok = p > 0
     p0 = jax.lax.stop_gradient(p)
-    return wi, jnp.where(ok, f_cos / jnp.where(ok, p0, 1.0), 0.0), p, ok
+    # (The density goes on as the next vertex's MIS density detached too: MIS weights that do
+    # not move with the parameters still sum to one, so the derivative stays unbiased, and a
+    # path's derivative is then a sum of per-vertex terms, as path replay needs.)
+    return wi, jnp.where(ok, f_cos / jnp.where(ok, p0, 1.0), 0.0), p0, ok
 
 
 @jax.named_scope("lobe_mirror")

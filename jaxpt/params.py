@@ -167,9 +167,12 @@ def replace_parameters(scene: Scene, values: dict) -> Scene:
             if emitting is None:
                 emitting = _emitting_materials(scene)
             power_changed = power_changed or i in emitting
+    features = scene.features
     if lobes_changed:
         mats = _lobe_weights(scene, mats, sorted(lobes_changed))
-    out = dataclasses.replace(scene, materials=mats, media=media)
+        features = dataclasses.replace(features, lobes=tuple(sorted(
+            set(features.lobes) | _lobes_of(scene, mats, sorted(lobes_changed)))))
+    out = dataclasses.replace(scene, materials=mats, media=media, features=features)
     if cam_vals:
         out = dataclasses.replace(out, camera=dataclasses.replace(scene.camera, **cam_vals))
     if power_changed:
@@ -189,6 +192,27 @@ def _lobe_weights(scene: Scene, mats, ids):
         w_m = w_m.at[i].set(on * (1.0 - refr) * refl)
         w_d = w_d.at[i].set(on * (1.0 - refr) * (1.0 - refl))
     return dataclasses.replace(mats, w_diffuse=w_d, w_mirror=w_m, w_glass=w_g)
+
+
+def _lobes_of(scene: Scene, mats, ids) -> set[str]:
+    """The lobes materials ``ids`` may pick with their new weights: the compiled program must
+    hold them (a lobe the built scene lacked is added; a traced weight may be any)."""
+    out = set()
+    matched = None if scene.media is None else _concrete(scene.media.matched)
+    for i in ids:
+        if matched is not None and matched[i]:
+            continue
+        ws = [_concrete(w[i]) for w in (mats.w_diffuse, mats.w_mirror, mats.w_glass)]
+        spec = _concrete(mats.specex[i])
+        on = [w is None or float(w) > 0 for w in ws]
+        if on[0]:
+            out.add("diffuse")
+        if on[1]:
+            kind = None if spec is None else ("mirror" if float(spec) == 0 else "glossy")
+            out.update(("mirror", "glossy") if kind is None else (kind,))
+        if on[2]:
+            out.add("glass")
+    return out
 
 
 def _emitting_materials(scene: Scene) -> set[int]:

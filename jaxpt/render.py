@@ -212,8 +212,16 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
         moved = [m for m in moved if m[0] != ".camera.aperture"]
         if scene.features.thin_lens:  # (a pinhole's image is even in a: its derivative is 0)
             rim = _render_passes(scene, dataclasses.replace(cfg, lens="rim"), seed, spp)
+    # Values that weight paths without moving them: forward mode by columns, reverse mode by
+    # path replay (jaxpt.replay), whatever their number. The rest (IOR, camera): columns.
+    from .replay import LOCAL_LEAVES
+
+    local = [m for m in moved if m[0] in LOCAL_LEAVES]
+    moved = [m for m in moved if m[0] not in LOCAL_LEAVES]
     out, t_out = (_render_passes(scene, cfg, seed, spp), 0.0) if not moved else _columns(
         scene, moved, cfg_d, seed, spp)
+    if local:
+        t_out = t_out + _local_tangent(scene, local, dataclasses.replace(cfg, gradient="none"), seed, spp)
     if rim is not None:
         t_out = t_out + (2.0 / scene.camera.aperture) * (rim - out) * jnp.asarray(t_a, dt)
     return out, jnp.zeros_like(out) + t_out
@@ -253,6 +261,51 @@ def _columns(scene: Scene, moved, cfg: PassConfig, seed: int, spp: int):
         out = prim if out is None else out
         t_out = part if t_out is None else t_out + part
     return out, t_out
+
+
+def _local_tangent(scene: Scene, local, cfg: PassConfig, seed, spp: int):
+    """The image's derivative along the tangents of ``local`` (values path replay covers), as
+    one linear map: applied by forward-mode columns, transposed (jax.grad) by path replay."""
+    from .ad import linear_map
+    from .replay import with_leaves_values
+
+    names = tuple(n for n, _, _ in local)
+
+    def forward(res, tangents):
+        seed_, scene_ = res
+        moved = list(zip(names, with_leaves_values(scene_, names), tangents, strict=True))
+        return _columns(scene_, moved, cfg, seed_, spp)[1]
+
+    def backward(res, ct):
+        seed_, scene_ = res
+        return _replay(scene_, names, cfg, seed_, spp, ct)
+
+    return linear_map(forward, backward, (seed, scene), tuple(t for _, _, t in local))
+
+
+def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct):
+    """Cotangents of the leaves ``names`` for the image cotangent ``ct``, pass by pass."""
+    from .replay import replay_config
+
+    rcfg = replay_config(cfg)
+    ct = ct / spp
+    grads = None
+    for pi in range(math.ceil(spp / cfg.k)):
+        kv = min(cfg.k, spp - pi * cfg.k)
+        g = _replay_step(scene, names, rcfg, seed, np.int32(pi), np.int32(kv), ct)
+        grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
+    return tuple(grads)
+
+
+@functools.lru_cache(maxsize=None)
+def _replay_jit():
+    from .replay import replay_pass
+
+    return jax.jit(replay_pass, static_argnames=("names", "cfg"))
+
+
+def _replay_step(scene, names, cfg, seed, pass_index, k_valid, ct):
+    return _replay_jit()(scene, names, cfg, seed, pass_index, k_valid, ct)
 
 
 _render_ad.defjvp(_render_ad_jvp, symbolic_zeros=True)

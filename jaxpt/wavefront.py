@@ -62,6 +62,8 @@ class PassConfig:
     pallas: tuple | None = None  # the scene's cubes and spheres baked for the Pallas nearest hit
     # (jaxpt.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
     pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
+    dropped: str = "zero"  # what a sample the film guard drops (non-finite) writes: "zero"
+    # (images) or "nan" (path replay: the sample is then left out of the derivative)
     lens: str = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
     # lens's edge: the boundary term of the aperture derivative)
     state: str = "f32"  # the loop's lane state: "f32" (working precision) or "packed"
@@ -259,10 +261,19 @@ def _at_scatter(fl: Flight | None, x):
     return x if fl is None else jnp.where(fl.scat[:, None], fl.x_s, x)
 
 
-def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
-    """Trace one pass: ``k_valid * n_cells`` samples (traced count), buffer of ``k`` slots.
+class Program(NamedTuple):
+    """The loop of one pass, as functions of the pool state (``pass_program``)."""
 
-    Returns (buffer (k, cells_h, cells_w, 3), nonfinite count, segments traced)."""
+    init: PoolState  # every lane free, nothing written
+    cond: object  # (st) -> the pass has samples left to hand out or paths in flight
+    body: object  # (st) -> st: one iteration (regenerate, then ``vertex``)
+    regenerate: object  # (st) -> (st, active): camera rays for free lanes
+    vertex: object  # (st, active) -> st: the stages after regenerate, through the write
+
+
+def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
+    """The stages of one pass of ``k_valid * n_cells`` samples (traced count) over ``scene``
+    (``run_pass`` runs them; path replay re-runs ``vertex`` on a scene of other values)."""
     feats = scene.features
     lay = cfg.layout
     n_buf = cfg.k * lay.n_cells
@@ -491,7 +502,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             buffer = st.buffer
         else:
             idx = jnp.where(term, st.sid, n_buf)
-            buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], st.L, 0.0), mode="drop")
+            mark = jnp.nan if cfg.dropped == "nan" else 0.0
+            buffer = st.buffer.at[idx].set(jnp.where(finite[:, None], st.L, mark), mode="drop")
         return st._replace(sid=jnp.where(term, -1, st.sid), buffer=buffer, nonfinite=nonfinite,
                            segments=st.segments + jnp.sum(active, dtype=jnp.int32))
 
@@ -548,6 +560,11 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         if permute:
             st = _permute_lanes(st, cfg.variant)
         st, active = regenerate(st)
+        st = vertex(st, active)
+        return _pack(st) if packed else st
+
+    def vertex(st: PoolState, active) -> PoolState:
+        """The stages after regenerate: one path vertex of every lane that holds a path."""
         st, v = intersect(st, active)
         rand = vertex_rand(st)
         fl = None
@@ -560,8 +577,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         st, sc, end = scatter(st, v, fl, going, end, rand)
         st, end = roulette(st, sc, end, rand)
         st = advance(st, v, fl, sc, going)
-        st = write(st, active, end)
-        return _pack(st) if packed else st
+        return write(st, active, end)
 
     def cond(st: PoolState):
         return (st.next_id < n_total) | jnp.any(st.sid >= 0)
@@ -578,14 +594,28 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         s_index=jnp.zeros((P,), jnp.uint32) if cfg.rng == "sobol" else None)
     if packed:
         init = _pack(init)
+    return Program(init, cond, body, regenerate, vertex)
+
+
+def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
+    """Trace one pass: ``k_valid * n_cells`` samples (traced count), buffer of ``k`` slots.
+
+    Returns (buffer (k, cells_h, cells_w, 3), nonfinite count, segments traced)."""
+    lay = cfg.layout
+    scan = cfg.loop == "scan"
+    P = cfg.k * lay.n_cells if scan else cfg.pool
+    n_total = k_valid * lay.n_cells
+    dt = scene.camera.eye.dtype
+    packed = cfg.state == "packed"
+    prog = pass_program(scene, cfg, seed, pass_index, k_valid)
     with fences(traced_one(k_valid, dt) if cfg.fences else None):
         if cfg.depth <= 0:
-            final = init
+            final = prog.init
         elif scan:
             # Bounded: every path ends within DEPTH segments, so DEPTH iterations finish the pass.
-            final, _ = jax.lax.scan(lambda st, _: (body(st), None), init, None, length=cfg.depth)
+            final, _ = jax.lax.scan(lambda st, _: (prog.body(st), None), prog.init, None, length=cfg.depth)
         else:
-            final = jax.lax.while_loop(cond, body, init)
+            final = jax.lax.while_loop(prog.cond, prog.body, prog.init)
     if packed:
         final = _unpack(final, dt)
     if scan:

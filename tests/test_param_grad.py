@@ -158,7 +158,8 @@ def check_against_fd(scene, steps, *, spp, filter="box", seed0=0):
             grad = jax.grad(lambda v, w=weights, kk=key: jnp.dot(w, f(v, kk)))(values)
             for n in steps:
                 fwd = jnp.tensordot(weights, jac[n], axes=1)
-                np.testing.assert_allclose(np.asarray(grad[n]), np.asarray(fwd), rtol=1e-5, atol=1e-7,
+                # (path replay's L - L_so_far differences round to about 1e-5 relative)
+                np.testing.assert_allclose(np.asarray(grad[n]), np.asarray(fwd), rtol=1e-4, atol=1e-7,
                                            err_msg=n)
     q = stats.t.ppf(1 - LEVEL / 2, K - 1)
     out = {}
