@@ -416,9 +416,14 @@ def _build_meshes(parts, total_power, arr):
         geo = [np.repeat(_unit_normals(p["tris"])[:, None, :], 3, axis=1) for p in parts]
         normals = np.concatenate([p["normals"] if p["normals"] is not None else g
                                   for p, g in zip(parts, geo, strict=True)])
-    bvh = build_bvh(tris.astype(np.float32))
-    nodes, dtris = device_bvh(bvh, tris)
-    order = np.asarray(bvh.prim_order)
+    from . import embree
+
+    if embree.use_embree():  # Embree's scene; the triangles keep their order
+        nodes, dtris, order = embree.device_meshes(tris)
+    else:
+        bvh = build_bvh(tris.astype(np.float32))
+        nodes, dtris = device_bvh(bvh, tris)
+        order = np.asarray(bvh.prim_order)
     pmf = power[order] / total_power if total_power > 0 else np.zeros(len(order))
     meshes = Meshes(nodes=nodes, tris=dtris,
                     normals=arr(normals[order]) if has_normals else None,

@@ -356,6 +356,10 @@ class RenderSession:
         depth = scene.depth if depth is None else int(depth)
         if depth < 0:
             raise ValueError(f"depth must be >= 0, got {depth}")
+        if scene.meshes is not None:  # an Embree mesh scene made in another process: built here
+            from .embree import prepare
+
+            prepare(scene)
         self.scene = scene
         self._spp = int(spp)
         self.seed = seed_from_key(key)

@@ -171,11 +171,11 @@ def _candidates(scene, o, d, tmin, mesh_tmax, mesh_any_hit):
     mesh = ()
     if scene.meshes is not None:
         with jax.named_scope("shape_mesh"):
-            from .bvh import intersect_triangles_bvh
+            from .embree import intersect_triangles  # the XLA BVH or Embree, as m.nodes is
 
             m = scene.meshes
             tmax = jnp.inf if mesh_tmax is None else jnp.asarray(mesh_tmax, jnp.float32)
-            mesh = intersect_triangles_bvh(m.nodes, m.tris, o.astype(jnp.float32), d.astype(jnp.float32),
+            mesh = intersect_triangles(m.nodes, m.tris, o.astype(jnp.float32), d.astype(jnp.float32),
                                            tmax=tmax, tmin=tmin, any_hit=mesh_any_hit)
     return per_kind, mesh
 

@@ -15,7 +15,7 @@ import pytest
 from scipy import stats
 
 from conftest import box_scene
-from jaxpt import bvh
+from jaxpt import bvh, embree
 from jaxpt.build import build_scene
 from jaxpt.errors import SceneError
 from jaxpt.metrics import block_means
@@ -131,7 +131,9 @@ def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path, monkeypatch
     same, bit for bit, as with a pool smaller than the pass, and with the mask variant. The
     small pool runs the compacted traversal (the CPU default from 8192 lanes, here from 64
     with two shrinks, which compiles in less time; test_bvh.py checks every stage ray by
-    ray), so the compacted and the plain traversal render the same image too."""
+    ray), so the compacted and the plain traversal render the same image too. (The XLA BVH's
+    traversal: Embree's, the CPU default where it is installed, is tests/test_embree.py's.)"""
+    monkeypatch.setattr(embree, "MODE", "off")
     write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
     sc = _scene(tmp_path, "mesh ball.obj", res=(12, 10),
                 xform="TRANS 0 2.5 0\nROTAT 0 0 0\nSCALE 1.5 1.5 1.5\n")
@@ -152,6 +154,7 @@ def test_four_wide_layout_renders_the_same_image(tmp_path, monkeypatch):
     """The 4-wide BVH layout (the default on a GPU) renders what the binary one does: the same
     nearest hits, so the same paths, up to float rounding in t."""
     write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
+    monkeypatch.setattr(embree, "MODE", "off")  # the XLA BVH's layouts
     imgs = []
     for width in (2, 4):
         monkeypatch.setattr(bvh, "WIDTH", width)
