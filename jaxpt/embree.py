@@ -66,7 +66,7 @@ import numpy as np
 from .scene import pytree_dataclass
 
 MODE = os.environ.get("JAXPT_EMBREE", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
-PACKET = 16  # rays per Embree packet (rtcIntersect16)
+PACKET = 16  # rays per Embree packet: 4, 8 or 16 (rtcIntersect16)
 THREADS: int | None = None  # host threads per query (None: the CPUs this process may use)
 _MIN_PACKETS_PER_THREAD = 64  # smaller queries run on one thread
 
@@ -130,9 +130,9 @@ def _declare(lib) -> None:
         "rtcReleaseGeometry": (None, [vp]),
         "rtcCommitScene": (None, [vp]),
         "rtcReleaseScene": (None, [vp]),
-        "rtcIntersect16": (None, [vp, vp, vp, vp]),
-        "rtcOccluded16": (None, [vp, vp, vp, vp]),
     }
+    for w in (4, 8, 16):
+        sig[f"rtcIntersect{w}"] = sig[f"rtcOccluded{w}"] = (None, [vp, vp, vp, vp])
     for name, (res, args) in sig.items():
         f = getattr(lib, name)
         f.restype, f.argtypes = res, args
@@ -385,7 +385,7 @@ def query(handle: int, o, d, tmin, tmax, any_hit: bool = False):
     for row in (_MASK, _GEOM, _PRIM):
         bi[:, row, :] = _INVALID_ID
     lib = sc._lib
-    fn = lib.rtcOccluded16 if any_hit else lib.rtcIntersect16
+    fn = getattr(lib, f"rtcOccluded{W}" if any_hit else f"rtcIntersect{W}")
     base, step = buf.ctypes.data, _ROWS * W * 4
     vbase, vstep = valid.ctypes.data, W * 4
     scene_ptr = sc.ptr
