@@ -7,12 +7,14 @@ whole batch and makes one callback for it, which packs the rays that can hit any
 a few threads (ctypes releases the GIL during each call).
 
 Binding: the C API of the ``libembree4`` that the ``embreex`` wheel ships (``embreex>=4``, the
-binding trimesh uses), called through ``ctypes``. embreex's own batch query
-(``EmbreeScene.run``, one ``rtcIntersect1`` per ray) traced as fast on the 2-core test machine
-(1.1-1.3 M rays/s on 262 k rays into a 1.31 M-triangle icosphere, nearest hit, the machine
-busy), but it has no ``tnear`` and builds the scene in 2.5-3.1 s where the C API does in
-0.75-0.95 s (one vertex buffer, robust mode, as below); ctypes packets also run on several
-threads where cores are free. ``benchmarks/bench_embree.py`` measures both.
+binding trimesh uses), called through ``ctypes``, because embreex's own batch query
+(``EmbreeScene.run``: one ``rtcIntersect1`` per ray in a Cython loop, holding the GIL) has no
+``tnear`` (it counts t >= 0, so a ray would hit the surface it starts on) and builds a
+1.31 M-triangle scene in 5.5 s, against 1.6 s here (``benchmarks/bench_embree.py``, the 2-core
+test machine under a load of 6-8). Its single-ray loop traces faster, though: 2.3x the rays/s of
+these packets at 1 280 triangles (3.0 M against 1.3 M rays/s on one thread), 1.3x at 1.31 M
+(0.57 M against 0.43 M); packets of 4 or 8 rays were slower than 16. A compiled loop of
+``rtcIntersect1`` (an XLA FFI handler) is what would close that gap.
 
 What Embree returns is the hit triangle; the distance and barycentrics are then recomputed
 in JAX by the watertight test of ``jaxpt.bvh`` on that one triangle (the test the XLA BVH
