@@ -255,13 +255,18 @@ def test_bad_parameters_are_rejected_by_name(values, match):
 
 def test_replaced_values_render_as_the_edited_file():
     """REFL, REFR and EMITTANCE replaced in a built scene render (same key) as the scene built
-    from the edited text: the lobe weights and light-selection probabilities follow."""
+    from the edited text: the lobe weights and light-selection probabilities follow, and a lobe
+    the built scene lacked (the mirror of material 4, REFL 0 in the file) is compiled in."""
     text = box_scene(res=(8, 8), depth=6, extra_materials=SPHERES, extra_objects=SPHERE_OBJECTS)
-    edited = text.replace("REFL 0.5", "REFL 0.25").replace("REFR 0.7", "REFR 0.6").replace(
+    edited = text.replace("REFL 0.5", "REFL 0.25").replace("REFR 0.7", "REFR 0.6\nREFL 0.5").replace(
         "EMITTANCE 15", "EMITTANCE 40")
-    sc = replace_parameters(build_scene(parse_scene(text)), {
-        "material.2.refl": 0.25, "material.4.refr": 0.6, "material.1.emittance": 40.0})
+    built = build_scene(parse_scene(text))
+    assert "mirror" not in built.features.lobes
+    sc = replace_parameters(built, {
+        "material.2.refl": 0.25, "material.4.refr": 0.6, "material.4.refl": 0.5,
+        "material.1.emittance": 40.0})
     ref = build_scene(parse_scene(edited))
+    assert sc.features == ref.features
     np.testing.assert_allclose(sc.materials.w_diffuse, ref.materials.w_diffuse, rtol=1e-6)
     np.testing.assert_allclose(sc.emitters.cdf, ref.emitters.cdf, rtol=1e-6)
     np.testing.assert_allclose(render(sc, spp=4, key=2), render(ref, spp=4, key=2), rtol=1e-4, atol=1e-5)
