@@ -12,9 +12,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxpt.bvh import device_bvh, intersect_triangles_bvh
-from jaxpt.bvh_build import build_bvh
-from jaxpt.obj import icosphere
+from jaxpt.kernels.bvh import device_bvh, intersect_triangles_bvh
+from jaxpt.io.bvh_build import build_bvh
+from jaxpt.io.obj import icosphere
 
 
 def main() -> None:

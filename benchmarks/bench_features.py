@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxpt.build import build_scene
 from jaxpt.render import RenderSession, _pass_step
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 
 BOX = """
 MATERIAL 0

@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 from jaxpt.build import build_scene
-from jaxpt.bvh_build import build_bvh
-from jaxpt.obj import icosphere, write_obj
+from jaxpt.io.bvh_build import build_bvh
+from jaxpt.io.obj import icosphere, write_obj
 from jaxpt.render import RenderSession, device_kind
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 
 SCENE = """
 MATERIAL 0

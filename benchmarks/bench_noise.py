@@ -13,7 +13,7 @@ from pathlib import Path
 
 from jaxpt.build import build_scene
 from jaxpt.render import RenderSession
-from jaxpt.scene_file import load_scene
+from jaxpt.io.scene_file import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,7 +1,7 @@
 """The Pallas nearest-hit kernel: the nearest hit of a batch of rays against the seed scene's
 primitives, XLA's fused version (``shapes.nearest_hit_lanes``, as the renderer runs it: the
 scene's arrays passed in; and with the scene closed over, its values folded as constants)
-against one Pallas kernel (``jaxpt.pallas_hit``) at several block sizes.
+against one Pallas kernel (``jaxpt.kernels.pallas_hit``) at several block sizes.
 
     python benchmarks/bench_pallas.py [--rays 1048576] [--blocks 128,256,512,1024] [--json]
 
@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxpt import shapes
+from jaxpt.kernels import shapes
 from jaxpt.build import build_scene
 from jaxpt.bundled import bundled_scene
-from jaxpt.pallas_hit import nearest_hit_pallas
-from jaxpt.scene_file import load_scene
+from jaxpt.kernels.pallas_hit import nearest_hit_pallas
+from jaxpt.io.scene_file import load_scene
 
 
 def rays(n, seed=0):

@@ -1,6 +1,6 @@
 """Where the BVH traversal's time goes: steps per ray, loop iterations and lane-steps
 of the staged traversal, and its time for a batch of rays, for icospheres of several sizes and
-several settings of the traversal's knobs (``jaxpt.bvh``: stages, shrink factor, steps per loop
+several settings of the traversal's knobs (``jaxpt.kernels.bvh``: stages, shrink factor, steps per loop
 iteration in the small stages). Then, optionally, the mesh scene of ``bench_mesh.py`` rendered
 with each setting.
 
@@ -28,9 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from jaxpt import bvh  # noqa: E402
-from jaxpt.bvh_build import build_bvh  # noqa: E402
-from jaxpt.obj import icosphere  # noqa: E402
+from jaxpt.kernels import bvh  # noqa: E402
+from jaxpt.io.bvh_build import build_bvh  # noqa: E402
+from jaxpt.io.obj import icosphere  # noqa: E402
 
 CONFIGS = {  # name: (stages, shrink, tail unroll, unroll lanes)
     "base": dict(_MAX_STAGES=4, _SHRINK=4, _TAIL_UNROLL=1, _UNROLL_LANES=65536, _SORT_NODES=1 << 62),
@@ -137,7 +137,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--rays", type=int, default=1 << 20)
     ap.add_argument("--width", type=int, default=None,
-                    help="BVH width, 2 or 4 (default: jaxpt.bvh.default_width())")
+                    help="BVH width, 2 or 4 (default: jaxpt.kernels.bvh.default_width())")
     ap.add_argument("--subdivs", default="1,5,8")
     ap.add_argument("--configs", default="base,u2,u4,u8")
     ap.add_argument("--render", default=None, help="RESxSPP, e.g. 400x64: also render the mesh scene")

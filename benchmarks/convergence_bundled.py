@@ -36,7 +36,7 @@ import convergence_study  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
 from jaxpt.converge import parse_spp_points  # noqa: E402
 from jaxpt.render import RenderSession  # noqa: E402
-from jaxpt.scene_file import load_scene  # noqa: E402
+from jaxpt.io.scene_file import load_scene  # noqa: E402
 
 SCENES = ("glass", "glossy", "mirror", "dof", "frames", "mesh", "medium")
 

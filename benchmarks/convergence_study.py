@@ -23,8 +23,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxpt import converge as cv  # noqa: E402
-from jaxpt import distributed  # noqa: E402
-from jaxpt import peer_mitsuba  # noqa: E402
+from jaxpt.parallel import distributed  # noqa: E402
+from jaxpt.tools import peer_mitsuba  # noqa: E402
 from jaxpt.render import device_kind  # noqa: E402
 
 

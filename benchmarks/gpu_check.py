@@ -9,7 +9,7 @@ from jaxpt.bundled import bundled_scene
 from jaxpt.converge import load_reference
 from jaxpt.metrics import relmse
 from jaxpt.render import RenderSession, device_kind
-from jaxpt.scene_file import load_scene
+from jaxpt.io.scene_file import load_scene
 
 ref, _ = load_reference(sys.argv[1], 200, 200)
 desc = load_scene(bundled_scene())

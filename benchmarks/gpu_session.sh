@@ -61,23 +61,23 @@ python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >>"$log" 2
 want() { [ "$part" = all ] || [[ ",$part," == *",$1,"* ]]; }
 if want 1; then
     run timeout 90 python3 benchmarks/gpu_check.py $ref >>"$log"
-    run timeout 120 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    run timeout 120 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on,off --reference $ref --max-seconds 20 --mitsuba auto --json >"$out/bench_vs_mitsuba.json"
-    run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
+    run timeout 100 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --mitsuba off \
         --variants mask,compact,sort --nee on,off --json >"$out/bench_variants.json"
-    run timeout 60 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    run timeout 60 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --pool-sizes 131072,262144,524288,4194304 --mitsuba off \
         --json >"$out/bench_pools.json"
-    run timeout 40 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    run timeout 40 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --rng threefry --mitsuba off >>"$log"
-    run timeout 40 python3 -m jaxpt.cli render --spp 1024 --resolution 800x800 --quiet --json \
+    run timeout 40 python3 -m jaxpt.cli.main render --spp 1024 --resolution 800x800 --quiet --json \
         --out /tmp/seed1024.exr >>"$log"
 fi
 if want 2; then
     run timeout 100 python3 benchmarks/bench_mesh.py --resolution 200 --spp 16 --max-subdiv 8 >>"$log"
     run timeout 50 python3 benchmarks/bench_focus_grad.py --resolution 256 --spp 64 >>"$log"
     sed -e 's/^SCATTER[[:space:]]*1/SCATTER     0/' scenes/medium.txt >/tmp/medium_noscatter.txt
-    run timeout 50 python3 -m jaxpt.bench --scenes scenes/medium.txt /tmp/medium_noscatter.txt \
+    run timeout 50 python3 -m jaxpt.tools.bench --scenes scenes/medium.txt /tmp/medium_noscatter.txt \
         --resolution 400x400 --spp 64 --variants regen --nee on --mitsuba off --json >"$out/bench_medium.json"
 fi
 if want 3; then
@@ -85,7 +85,7 @@ if want 3; then
         --resolution 800x800 --spp 1,2,4,8,16,32,64,128,256,512 --json "$out/convergence_gpu.json" >>"$log"
 fi
 if want 4; then
-    run timeout 100 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --mitsuba off \
+    run timeout 100 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --mitsuba off \
         --variants regen,mask,compact,sort --nee off --json >"$out/bench_variants_neeoff.json"
     run timeout 200 python3 benchmarks/bench_mesh.py --resolution 200 --spp 16 --subdivs 1,5,8 \
         >>"$log"
@@ -97,9 +97,9 @@ if want 5; then
     echo "### XLA_FLAGS=$cb" >>"$log"
     XLA_FLAGS=$cb run timeout 100 python3 benchmarks/bench_traversal.py --subdivs 1,8 --configs base \
         --render 400x64 --render-subdivs 1,8 --render-configs base >>"$log"
-    XLA_FLAGS=$cb run timeout 50 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    XLA_FLAGS=$cb run timeout 50 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
-    run timeout 50 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen \
+    run timeout 50 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --mitsuba off >>"$log"
 fi
 if want 7; then  # a short budget: the traversal's main knobs, then as much of part 6 as fits
@@ -132,12 +132,12 @@ if want 9; then
         --out "$out/conv" >"$out/convergence_mesh_medium.md"
 fi
 if want 10; then
-    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
+    run timeout 200 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen --nee on \
         --light-sampling area,solid_angle --reference $ref --max-seconds 20 --mitsuba auto \
         --json >"$out/bench_light_sampling.json"
 fi
 if want 11; then
-    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
+    run timeout 200 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen --nee on \
         --fences off,on --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_fences.json"
 fi
 if want 12; then
@@ -145,9 +145,9 @@ if want 12; then
         --out "$out/conv_medium" >"$out/convergence_medium.md"
 fi
 if want 13; then
-    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
+    run timeout 200 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen --nee on \
         --intersect xla,pallas --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_pallas_pass.json"
-    run timeout 200 python3 -m jaxpt.bench --resolution 800x800 --spp 256 --variants regen --nee on \
+    run timeout 200 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen --nee on \
         --state f32,packed --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_packed.json"
 fi
 if want 14; then

@@ -32,10 +32,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxpt import metrics, peer_mitsuba  # noqa: E402
+from jaxpt import metrics  # noqa: E402
+from jaxpt.tools import peer_mitsuba  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
 from jaxpt.render import RenderSession  # noqa: E402
-from jaxpt.scene_file import load_scene  # noqa: E402
+from jaxpt.io.scene_file import load_scene  # noqa: E402
 
 BLOCKS = 8
 

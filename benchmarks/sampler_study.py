@@ -21,7 +21,7 @@ from jaxpt.build import build_scene
 from jaxpt.converge import load_reference
 from jaxpt.metrics import relmse
 from jaxpt.render import RenderSession
-from jaxpt.scene_file import load_scene
+from jaxpt.io.scene_file import load_scene
 
 
 def main(argv=None) -> int:
@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     rows = []
     nee = a.nee == "on"
     scene = build_scene(desc)
-    from jaxpt import distributed
+    from jaxpt.parallel import distributed
     devices = distributed.default_devices()  # as jaxpt render and jaxpt bench: a device per core
     for rng in a.rng.split(","):
         for spp in spps:
@@ -62,7 +62,7 @@ def main(argv=None) -> int:
                          "samples_per_second": n * n * spp / float(np.median(secs))})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     if a.mitsuba:
-        from jaxpt.peer_mitsuba import load_peer_scene, render_mitsuba
+        from jaxpt.tools.peer_mitsuba import load_peer_scene, render_mitsuba
         for sampler in a.mitsuba.split(","):
             mi_scene, _ = load_peer_scene(desc, a.mi_variant, sampler=sampler)
             for spp in spps:

@@ -29,11 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 
 import jax  # noqa: E402
 
-from jaxpt import distributed as dist  # noqa: E402
+from jaxpt.parallel import distributed as dist  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
 from jaxpt.bundled import bundled_scene  # noqa: E402
 from jaxpt.render import RenderSession, device_kind  # noqa: E402
-from jaxpt.scene_file import load_scene  # noqa: E402
+from jaxpt.io.scene_file import load_scene  # noqa: E402
 
 
 def run_one(scene, *, spp: int, k: int, n: int, seed: int, reduction: str, reduction_repeats: int):

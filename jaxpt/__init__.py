@@ -24,40 +24,40 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from . import bundled, metrics
     from .bundled import bundled_scene
     from .build import build_scene
-    from .description import CameraDesc, CameraFrame, MaterialDesc, ObjectDesc, SceneDesc, TransformDesc
+    from .io.description import CameraDesc, CameraFrame, MaterialDesc, ObjectDesc, SceneDesc, TransformDesc
     from .errors import SceneError
     from .grad import camera_gradient, focus_gradient, fovy_gradient
-    from .image import read_image, write_image
+    from .io.image import read_image, write_image
     from .params import parameters, replace_parameters
     from .render import RenderSession, render
     from .scene import Features, Scene
-    from .scene_file import load_scene, parse_scene
+    from .io.scene_file import load_scene, parse_scene
 
     __version__: str
 
 # Public name -> the submodule that defines it ("" for a submodule exported by its own name).
 _LAZY = {
-    "CameraDesc": ".description",
-    "CameraFrame": ".description",
-    "MaterialDesc": ".description",
-    "ObjectDesc": ".description",
-    "SceneDesc": ".description",
-    "TransformDesc": ".description",
+    "CameraDesc": ".io.description",
+    "CameraFrame": ".io.description",
+    "MaterialDesc": ".io.description",
+    "ObjectDesc": ".io.description",
+    "SceneDesc": ".io.description",
+    "TransformDesc": ".io.description",
     "SceneError": ".errors",
     "build_scene": ".build",
     "camera_gradient": ".grad",
     "focus_gradient": ".grad",
     "fovy_gradient": ".grad",
-    "read_image": ".image",
-    "write_image": ".image",
+    "read_image": ".io.image",
+    "write_image": ".io.image",
     "parameters": ".params",
     "replace_parameters": ".params",
     "RenderSession": ".render",
     "render": ".render",
     "Features": ".scene",
     "Scene": ".scene",
-    "load_scene": ".scene_file",
-    "parse_scene": ".scene_file",
+    "load_scene": ".io.scene_file",
+    "parse_scene": ".io.scene_file",
     "metrics": "",  # jaxpt.metrics: relmse, rmse, mean_delta_e, block_mean_error
     "bundled": "",  # jaxpt.bundled: the scenes shipped with jaxpt
     "bundled_scene": ".bundled",

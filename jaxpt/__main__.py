@@ -1,8 +1,8 @@
-"""``python -m jaxpt``: the command line (see :mod:`jaxpt.cli`)."""
+"""``python -m jaxpt``: the command line (see :mod:`jaxpt.cli.main`)."""
 
 import sys
 
-from .cli import main
+from .cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from .description import SceneDesc, TransformDesc
+from .io.description import SceneDesc, TransformDesc
 from .errors import SceneError
 from .scene import Camera, Emitters, Features, Materials, Media, Meshes, Scene, Shapes
 
@@ -320,7 +320,7 @@ def _prim_solid(index: int, o, m) -> dict:
 def medium_layout(desc: SceneDesc, frame: int = 0) -> tuple[dict, int]:
     """Where the media are, as the renderer sees them: (object index -> material id of the medium
     outside the object (-1: none), material id of the medium the camera starts in (-1: none)).
-    Used by translations to other renderers (``jaxpt.peer_mitsuba``); ``build_scene`` computes
+    Used by translations to other renderers (``jaxpt.tools.peer_mitsuba``); ``build_scene`` computes
     the same from the same solids."""
     solids = []
     for i, o in enumerate(desc.objects):
@@ -351,7 +351,7 @@ def _load_mesh(desc: SceneDesc, index: int, o):
     scene's FILE:LINE and the .obj."""
     import os
 
-    from .obj import MeshError, load_obj
+    from .io.obj import MeshError, load_obj
 
     path = o.mesh
     try:
@@ -394,8 +394,8 @@ def _build_meshes(parts, total_power, arr):
     (triangle index in BVH order, power) | None, outer medium per triangle in BVH order)."""
     if not parts:
         return None, None, None
-    from .bvh import device_bvh
-    from .bvh_build import build_bvh
+    from .kernels.bvh import device_bvh
+    from .io.bvh_build import build_bvh
 
     keep = np.concatenate([p["area"] for p in parts]) > 0
     if not keep.all():  # triangles that collapse in world space can never be hit

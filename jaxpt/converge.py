@@ -128,7 +128,7 @@ def box_downsample(img: np.ndarray, height: int, width: int) -> np.ndarray:
 
 def load_reference(path: str | os.PathLike, width: int, height: int) -> tuple[np.ndarray, str]:
     """Read a reference image and box-downsample it to (height, width); returns (image, note)."""
-    from .image import read_image
+    from .io.image import read_image
 
     ref = read_image(path)
     h, w = ref.shape[:2]
@@ -150,8 +150,8 @@ def point_metrics(img: np.ndarray, ref: np.ndarray) -> dict:
 def desc_for(scene, resolution=None, depth=None):
     """(SceneDesc, name) of a scene file or description, with RES ``(w, h)`` and DEPTH
     replaced where given (validated)."""
-    from .description import SceneDesc
-    from .scene_file import load_scene
+    from .io.description import SceneDesc
+    from .io.scene_file import load_scene
 
     if isinstance(scene, SceneDesc):
         desc, name = scene, scene.source or "<SceneDesc>"

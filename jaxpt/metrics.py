@@ -36,7 +36,7 @@ def rmse(img, ref) -> float:
 
 
 def _linear_to_lab(rgb):
-    from .image import import_colour
+    from .io.image import import_colour
 
     colour = import_colour()
 
@@ -58,7 +58,7 @@ def mean_delta_e(img, ref) -> float:
     a, b = _pair(img, ref)
     if a.shape[-1] != 3:
         raise ValueError(f"mean_delta_e needs (..., 3) RGB images, got {a.shape}")
-    from .image import import_colour
+    from .io.image import import_colour
 
     de = import_colour().delta_E(_linear_to_lab(a), _linear_to_lab(b), method="CIE 2000")
     return float(np.mean(de))

@@ -19,14 +19,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import sampling
-from .film import FilmLayout, check_filter, resolve
+from .kernels import sampling
+from .kernels.film import FilmLayout, check_filter, resolve
 from .metrics import PassNoise
 from .scene import Scene
-from .camera import exact_film_positions
-from .vecmath import round_up
-from .wavefront import (DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, STATES, VARIANTS, PassConfig, _keys,
-                        camera_uniforms, run_pass)
+from .kernels.camera import exact_film_positions
+from .kernels.vecmath import round_up
+from .integrator.wavefront import (DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, STATES, VARIANTS,
+                                   PassConfig, _keys, camera_uniforms, run_pass)
 
 
 def device_kind() -> str:
@@ -285,7 +285,7 @@ class RenderSession:
       devices: ``None`` (one device, the default path), ``"all"``, a count (the first N of
         ``jax.devices()``) or a sequence of devices: each pass runs one sub-pass of
         ``spp_per_pass`` samples per cell on every device and sums the images once (the same
-        samples and random numbers as one device; see ``jaxpt.distributed``).
+        samples and random numbers as one device; see ``jaxpt.parallel.distributed``).
       rng: the sampler: ``"sobol"`` (default: Owen-scrambled Sobol points, a pixel's samples
         stratified in every pair of dimensions of a vertex; Burley 2020), ``"hash"``
         (independent uniforms from a counter hash) or ``"threefry"`` (JAX's generator, for
@@ -296,13 +296,13 @@ class RenderSession:
         (default: uniform on the faces the shading point can see) or ``"solid_angle"`` (faces
         near the point uniform in solid angle, Urena et al. 2013: about 25% fewer samples to an
         error on the seed scene, but 1.5-1.7x the time per sample on the CPU; docs/PERF.md).
-      fences: fusion fences (:mod:`jaxpt.fusion`): each stage's outputs computed once and
+      fences: fusion fences (:mod:`jaxpt.kernels.fusion`): each stage's outputs computed once and
         stored instead of recomputed inside every consumer. ``None`` (default): on when the
         pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md),
         off on an accelerator. The image is the same up to float rounding (bit
         for bit in most configurations measured).
       intersect: the nearest-hit kernel of camera and shadow rays: ``"xla"`` (default) or
-        ``"pallas"`` (:mod:`jaxpt.pallas_hit`: one Pallas kernel with the scene's cubes and
+        ``"pallas"`` (:mod:`jaxpt.kernels.pallas_hit`: one Pallas kernel with the scene's cubes and
         spheres baked in as constants, so every change of a scene value compiles a new pass; no
         meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
         is slow). The hits are the same; on an H200 the seed scene's pass
@@ -341,7 +341,7 @@ class RenderSession:
         layout = FilmLayout(cam.width, cam.height, check_filter(filter))
         device_list = None
         if devices is not None:
-            from . import distributed
+            from .parallel import distributed
 
             if reduction not in distributed.REDUCTIONS:
                 raise ValueError(f"unknown reduction {reduction!r}; expected one of {distributed.REDUCTIONS}")
@@ -363,7 +363,7 @@ class RenderSession:
         fences = self._platform == "cpu" if fences is None else bool(fences)
         baked = None
         if intersect == "pallas":
-            from .pallas_hit import baked_primitives
+            from .kernels.pallas_hit import baked_primitives
 
             if np.dtype(cam.eye.dtype) != np.float32:
                 raise ValueError("intersect='pallas' renders in float32 only")
@@ -386,7 +386,7 @@ class RenderSession:
         if device_list is None:
             self._total = jnp.zeros((cam.height, cam.width, 3), scene.camera.eye.dtype)
         else:
-            from . import distributed
+            from .parallel import distributed
 
             self._sharded = distributed.sharded_state(scene, self.cfg, self.seed, self._spp, device_list,
                                                       reduction)
@@ -468,7 +468,7 @@ class RenderSession:
     def run_sub_pass(self, q: int, k_valid: int) -> PassInfo:
         """Single-device sessions: run pass ``q`` (sample indices ``q*k ...``) with ``k_valid``
         samples per cell into the running sum, outside the order 0, 1, 2, ... that ``step``
-        follows; for another split of the passes (:mod:`jaxpt.workers`)."""
+        follows; for another split of the passes (:mod:`jaxpt.parallel.workers`)."""
         if self._sharded is not None:
             raise ValueError("run_sub_pass: single-device sessions only (devices=None)")
         return self._run(q, k_valid)
@@ -482,7 +482,7 @@ class RenderSession:
         self._total = total
         self.spp_done += k_valid
         if self._sharded is not None:
-            from .distributed import host_value
+            from .parallel.distributed import host_value
 
             for d, (_, kv) in enumerate(self._sharded.plan[index]):
                 self._sharded.device_spp[d] += kv

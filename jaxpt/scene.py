@@ -32,7 +32,7 @@ class Features:
     kinds: primitive kinds present ("cube", "sphere", "mesh"). lobes: material lobes present
     ("diffuse", "mirror", "glossy", "glass"). emitters: emitter kinds ("cube", "sphere", "mesh").
     thin_lens: APERTURE > 0 and FOCAL > 0. media: some object has a ``SCATTER 1`` material
-    (only then is the medium code of ``jaxpt.media`` traced).
+    (only then is the medium code of ``jaxpt.kernels.media`` traced).
     """
 
     kinds: tuple[str, ...] = ()
@@ -96,7 +96,7 @@ class Shapes:
 class Meshes:
     """All mesh triangles of a frame, in world space, in one BVH (F triangles, BVH order).
 
-    nodes: BVH arrays (jaxpt.bvh.BVHNodes); tris: corners v0, v1, v2 (F,3) each;
+    nodes: BVH arrays (jaxpt.kernels.bvh.BVHNodes); tris: corners v0, v1, v2 (F,3) each;
     normals (F,3,3) per-corner unit shading normals or None; material (F,) int32;
     emit_pmf (F,) light-sampling pick probability per triangle; inv_area (F,).
     """

@@ -13,11 +13,11 @@ import jax
 import numpy as np
 import pytest
 
-from jaxpt import bench, peer_mitsuba
+from jaxpt.tools import bench, peer_mitsuba
 from jaxpt.build import build_scene
 from jaxpt.bundled import bundled_scene
 from jaxpt.render import RenderSession, _pass_body
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 SCENES = bundled_scene().parent
 
@@ -120,7 +120,7 @@ def test_bench_on_workers(capsys, monkeypatch):
     ref = Path(__file__).resolve().parent / "data" / "sampleScene.ref.100x100.npy"
     args = ["--resolution", "20x20", "--spp", "4", "--variants", "regen", "--nee", "on", "--mitsuba", "off",
             "--json"]
-    from jaxpt import workers
+    from jaxpt.parallel import workers
 
     started, start = [], workers.WorkerPool.start
     monkeypatch.setattr(workers.WorkerPool, "start",

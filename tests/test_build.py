@@ -14,8 +14,8 @@ import pytest
 from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.render import RenderSession
-from jaxpt.scene_file import parse_scene
-from jaxpt.shapes import nearest_hit, surface_point
+from jaxpt.io.scene_file import parse_scene
+from jaxpt.kernels.shapes import nearest_hit, surface_point
 
 
 def _rot(axis, deg):
@@ -101,7 +101,7 @@ def test_many_primitives_take_the_vmapped_path_with_the_same_hits(monkeypatch):
     """Past ``shapes._UNROLL`` primitives of a kind the tests run under a vmap over primitives
     instead of unrolled: the same nearest hits (t, kind, prim) either way, and every sphere hit
     lies on the sphere it names."""
-    import jaxpt.shapes as shapes
+    import jaxpt.kernels.shapes as shapes
 
     rng = np.random.default_rng(3)
     centres = rng.uniform(-3, 3, size=(70, 3)) + [0, 5, 0]
@@ -227,8 +227,8 @@ def test_batched_nearest_hit_matches_the_per_lane_one_bit_for_bit(case, monkeypa
     vmapped primitive tests, meshes with per-ray ``mesh_tmax`` (0 for some rays) and any-hit
     queries, rays from inside the box in every direction (some miss through zero-size gaps,
     none here: the box is closed) and rays with a zero or NaN direction."""
-    import jaxpt.shapes as shapes
-    from jaxpt.shapes import nearest_hit_lanes
+    import jaxpt.kernels.shapes as shapes
+    from jaxpt.kernels.shapes import nearest_hit_lanes
 
     rng = np.random.default_rng(11)
     n = 700
@@ -243,7 +243,7 @@ def test_batched_nearest_hit_matches_the_per_lane_one_bit_for_bit(case, monkeypa
         sc = build_scene(parse_scene(box_scene(res=(4, 4), extra_objects=objs)))
         monkeypatch.setattr(shapes, "_UNROLL", 8)
     else:
-        from jaxpt.scene_file import load_scene
+        from jaxpt.io.scene_file import load_scene
 
         sc = build_scene(load_scene(Path(__file__).resolve().parents[1] / "scenes" / "mesh.txt"))
     o = jnp.asarray(rng.uniform([-4, 0.5, -4], [4, 9.5, 4], (n, 3)), jnp.float32)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpt.bvh import (
+from jaxpt.kernels.bvh import (
     MAX_LEAF,
     Triangles,
     device_bvh,
@@ -17,15 +17,15 @@ from jaxpt.bvh import (
     intersect_triangles_bvh,
     triangles_from_array,
 )
-from jaxpt.bvh_build import build_bvh, check_bvh
-from jaxpt.obj import MeshData, MeshError, box_mesh, icosphere, load_obj, write_obj
+from jaxpt.io.bvh_build import build_bvh, check_bvh
+from jaxpt.io.obj import MeshData, MeshError, box_mesh, icosphere, load_obj, write_obj
 
 @pytest.fixture(params=[2, 4], ids=["bvh2", "bvh4"])
 def width(request, monkeypatch):
     """The traversal tests run on both device layouts (2 and 4 children per node), and so do
     the replayed derivatives; the machinery around the step (compaction, any-hit) is shared,
     and ``test_traversal_knobs_keep_the_hits`` runs it on both."""
-    from jaxpt import bvh as B
+    from jaxpt.kernels import bvh as B
 
     monkeypatch.setattr(B, "WIDTH", request.param)
     return request.param
@@ -267,7 +267,7 @@ def test_single_triangle_and_two_triangle_meshes(width):
 def test_bvh4_layout_references_every_triangle_once():
     """The 4-wide layout: every triangle row is some node's child exactly once, every node
     but the root is a child exactly once, and each child's box contains what it stands for."""
-    from jaxpt import bvh as B
+    from jaxpt.kernels import bvh as B
 
     tv = icosphere(3).triangles.astype(np.float32)
     b = build_bvh(tv)
@@ -377,7 +377,7 @@ def _sphere_rays(n, seed=0):
 def test_compacted_batch_equals_per_ray_loop(monkeypatch):
     """The vmap rule (lane compaction) gives bit-identical results to the plain per-ray
     loop, for batched and unbatched tmax, and falls back to a plain vmap over BVHs."""
-    from jaxpt import bvh as B
+    from jaxpt.kernels import bvh as B
 
     monkeypatch.setattr(B, "_COMPACT_FROM", 2)  # compact these 3000-ray batches too
     tv, o, d = _sphere_rays(3000)
@@ -404,7 +404,7 @@ def test_traversal_knobs_keep_the_hits(monkeypatch, width):
     two experiment knobs, both off by default, in one program: each alone cost a program per
     layout), find the same triangles as the per-ray loop, and the same t (to float32 rounding:
     the unrolled program may fuse the division differently)."""
-    from jaxpt import bvh as B
+    from jaxpt.kernels import bvh as B
 
     monkeypatch.setattr(B, "_COMPACT_FROM", 2)
     monkeypatch.setattr(B, "_MAX_STAGES", 2)  # two shrinks: compaction tested, less to compile
@@ -462,7 +462,7 @@ def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypat
     """Occlusion queries (``any_hit``, shadow rays): a hit is reported for exactly the rays
     whose nearest hit lies before tmax, never nearer than the nearest, and on a triangle the
     ray really crosses there (the brute-force test on that one triangle agrees)."""
-    from jaxpt import bvh as B
+    from jaxpt.kernels import bvh as B
 
     if compact:
         monkeypatch.setattr(B, "_COMPACT_FROM", 2)
@@ -490,7 +490,7 @@ def test_rays_that_cannot_hit_start_done(width):
     direction every slab test reads inf <= inf, and such a ray used to walk a large part of the
     tree (thousands of steps on the bundled mesh scene's 7 679 nodes, on every idle lane of a
     pool larger than its pass)."""
-    from jaxpt.bvh import _start
+    from jaxpt.kernels.bvh import _start
 
     tv = icosphere(2, radius=1.0).triangles.astype(np.float32)
     nodes, tris = device_bvh(build_bvh(tv), tv)
@@ -514,7 +514,7 @@ def test_rays_that_cannot_hit_start_done(width):
 def test_layout_width_default_and_bad_width():
     """The default layout is per platform (2 on this CPU backend, 4 on a GPU); other widths
     are refused."""
-    from jaxpt import bvh as B
+    from jaxpt.kernels import bvh as B
 
     tv = box_mesh().triangles.astype(np.float32)
     b = build_bvh(tv)

@@ -1,4 +1,4 @@
-"""The stability battery's statistics (jaxpt.check): every case draws its own seeds, the block T
+"""The stability battery's statistics (jaxpt.tools.check): every case draws its own seeds, the block T
 test holds its stated false-alarm rate over independent seed sets of a correct case, and it still
 fails a case that is actually broken. Renders are the seed scene at the scene checks' 32x32 and
 8 spp (one compiled program, about 75 ms a render on 2 cores)."""
@@ -9,7 +9,7 @@ import dataclasses
 
 import pytest
 
-from jaxpt import check
+from jaxpt.tools import check
 from jaxpt.bundled import bundled_scene
 
 SCENE_RUN_ALPHA = check.RUN_ALPHA / 4  # `jaxpt check SCENE` runs 4 cases
@@ -80,7 +80,7 @@ def test_a_broken_case_fails():
 
 
 def _small_cornell():
-    from jaxpt.scene_file import load_scene
+    from jaxpt.io.scene_file import load_scene
 
     src = load_scene(bundled_scene())
     return check.with_camera(src, width=32, height=32)

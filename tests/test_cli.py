@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 import jaxpt
-from jaxpt import cli, read_image
+from jaxpt import read_image
+from jaxpt.cli import main as cli
 
 _MATERIALS = """\
 MATERIAL 0 // white diffuse

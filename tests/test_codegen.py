@@ -23,7 +23,7 @@ from conftest import FAST_CODEGEN_FLAG
 from jaxpt.build import build_scene
 from jaxpt.metrics import block_means
 from jaxpt.render import render
-from jaxpt.scene_file import load_scene
+from jaxpt.io.scene_file import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 REF_100 = ROOT / "tests" / "data" / "sampleScene.ref.100x100.npy"
@@ -35,7 +35,7 @@ import json, sys
 import numpy as np
 from jaxpt.build import build_scene
 from jaxpt.render import render
-from jaxpt.scene_file import load_scene
+from jaxpt.io.scene_file import load_scene
 jobs, out = json.loads(sys.argv[1]), sys.argv[2]
 imgs = {}
 for name, res, spp, seed in jobs:

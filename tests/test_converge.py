@@ -225,7 +225,7 @@ def test_cli_converge_json_and_table(tmp_path):
 
 
 def test_cli_converge_bad_arguments(tmp_path):
-    from jaxpt import cli
+    from jaxpt.cli import main as cli
 
     scene = tmp_path / "box.txt"
     scene.write_text(box_scene(res=(8, 8), depth=3, spp=2))
@@ -236,7 +236,7 @@ def test_cli_converge_bad_arguments(tmp_path):
 def test_cli_delegates_bench_and_check(monkeypatch, capsys):
     import types
 
-    from jaxpt import cli
+    from jaxpt.cli import main as cli
 
     seen = {}
 
@@ -244,12 +244,12 @@ def test_cli_delegates_bench_and_check(monkeypatch, capsys):
         seen["argv"] = argv
         return 0
 
-    fake = types.ModuleType("jaxpt.check")
+    fake = types.ModuleType("jaxpt.tools.check")
     fake.main = fake_main
-    monkeypatch.setitem(sys.modules, "jaxpt.check", fake)
+    monkeypatch.setitem(sys.modules, "jaxpt.tools.check", fake)
     assert cli.main(["check", "--fast", "x", "--json"]) == 0
     assert seen["argv"] == ["--fast", "x", "--json"]
 
-    monkeypatch.setitem(sys.modules, "jaxpt.bench", None)  # import fails as if it were missing
+    monkeypatch.setitem(sys.modules, "jaxpt.tools.bench", None)  # import fails as if it were missing
     assert cli.main(["bench", "--help"]) == cli.EXIT_FAILURE
-    assert "the module jaxpt.bench is missing" in capsys.readouterr().err
+    assert "the module jaxpt.tools.bench is missing" in capsys.readouterr().err

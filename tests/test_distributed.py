@@ -1,4 +1,4 @@
-"""Rendering on several devices (jaxpt.distributed), on CPU: a child process with
+"""Rendering on several devices (jaxpt.parallel.distributed), on CPU: a child process with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` renders tiny scenes on 1 and 4 devices
 and hands the images back; the checks run here. See docs/DISTRIBUTED.md for what is
 bit-identical."""
@@ -17,7 +17,7 @@ import pytest
 from scipy import stats
 
 import jaxpt
-from jaxpt import distributed as dist
+from jaxpt.parallel import distributed as dist
 from jaxpt import read_image
 from jaxpt.metrics import block_means
 
@@ -30,9 +30,9 @@ import jax
 sys.path.insert(0, sys.argv[2])
 from conftest import box_scene
 from jaxpt.build import build_scene
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 from jaxpt.render import RenderSession, render
-from jaxpt import distributed as dist
+from jaxpt.parallel import distributed as dist
 
 assert len(jax.devices()) == 4, jax.devices()
 out = {}

@@ -22,8 +22,9 @@ import numpy as np
 import pytest
 
 import jaxpt
-from jaxpt import cli, read_image
-from jaxpt import wavefront
+from jaxpt import read_image
+from jaxpt.cli import main as cli
+from jaxpt.integrator import wavefront
 from test_cli import _FakeSession, box_scene
 
 ROOT = Path(jaxpt.__file__).resolve().parent.parent
@@ -44,7 +45,7 @@ def _run(*args: str, cwd: Path, timeout: float = 300, **env) -> subprocess.Compl
 
 # The command-line module on its own, in a fresh interpreter: the package's __init__ is not run
 # (it imports nothing heavy either: test_bare_jaxpt_as_users_run_it runs it), so that this
-# measures what jaxpt/cli.py itself imports.
+# measures what jaxpt/cli/main.py itself imports.
 _CLI_ALONE = textwrap.dedent("""
     import importlib.util, io, json, sys, time, types, contextlib
     t0 = time.perf_counter()
@@ -52,7 +53,7 @@ _CLI_ALONE = textwrap.dedent("""
     pkg = types.ModuleType("jaxpt")
     pkg.__path__ = list(spec.submodule_search_locations)
     sys.modules["jaxpt"] = pkg
-    from jaxpt import cli
+    from jaxpt.cli import main as cli
     out = {}
     for args in json.loads(sys.argv[1]):
         err = io.StringIO()
@@ -101,7 +102,7 @@ def test_cli_constants_match_the_renderer():
 def test_bare_jaxpt_as_users_run_it(tmp_path):
     """The real entry (``python -m jaxpt``): a bare call exits 2 with the usage and writes no file.
     The package's ``__init__`` loads its names on first use, so ``import jaxpt`` and
-    ``import jaxpt.cli`` import no JAX and no numpy, ``jaxpt --help`` imports neither and answers
+    ``import jaxpt.cli.main`` import no JAX and no numpy, ``jaxpt --help`` imports neither and answers
     in under half a second (the fastest of three runs, interpreter start included: 0.1-0.2 s on
     the 2-core test machine), and the public names still load when asked for."""
     t0 = time.perf_counter()
@@ -109,7 +110,7 @@ def test_bare_jaxpt_as_users_run_it(tmp_path):
     wall = time.perf_counter() - t0
     assert r.returncode == 2 and "usage: jaxpt" in r.stderr and r.stdout == ""
     assert list(tmp_path.iterdir()) == [] and wall < 30
-    probe = ("import sys, jaxpt, jaxpt.cli; heavy = sorted(m for m in sys.modules if m.split('.')[0] in "
+    probe = ("import sys, jaxpt, jaxpt.cli.main; heavy = sorted(m for m in sys.modules if m.split('.')[0] in "
              "('jax', 'jaxlib', 'numpy')); print(heavy); assert not heavy")
     r = subprocess.run([sys.executable, "-c", probe], env=_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -139,7 +140,7 @@ def test_public_names_load_on_first_use():
 
     assert set(jaxpt.__all__) <= set(dir(jaxpt))
     assert callable(jaxpt.render) and render is jaxpt.render is sys.modules["jaxpt.render"].render
-    assert metrics is sys.modules["jaxpt.metrics"] and load_scene.__module__ == "jaxpt.scene_file"
+    assert metrics is sys.modules["jaxpt.metrics"] and load_scene.__module__ == "jaxpt.io.scene_file"
     assert parameters.__module__ == replace_parameters.__module__ == "jaxpt.params"
     for name in jaxpt.__all__:
         where = jaxpt._LAZY.get(name)
@@ -394,7 +395,7 @@ def test_grad_errors_speak_in_flags(tmp_path, monkeypatch, capsys):
 def test_check_without_a_scene_says_what_it_runs(capsys):
     """``jaxpt check`` without SCENE runs the stability battery, not the bundled scene: its help
     says so, and so does its first line (here with no case selected, so nothing renders)."""
-    from jaxpt import check
+    from jaxpt.tools import check
 
     with pytest.raises(SystemExit):
         check.main(["--help"])
@@ -407,11 +408,11 @@ def test_check_without_a_scene_says_what_it_runs(capsys):
 
 def test_worker_plans_do_not_grow_with_spp():
     """``--workers``: each worker's share of the passes is made as it is iterated, the same
-    sub-passes as jaxpt.distributed.plan, and costs nothing to build or send for 5e9 spp."""
+    sub-passes as jaxpt.parallel.distributed.plan, and costs nothing to build or send for 5e9 spp."""
     import pickle
 
-    from jaxpt import distributed
-    from jaxpt.workers import _SubPasses
+    from jaxpt.parallel import distributed
+    from jaxpt.parallel.workers import _SubPasses
 
     for spp, k, n in ((1, 1, 2), (7, 2, 2), (16, 4, 3), (100, 7, 4)):
         full = distributed.plan(spp, k, n)

@@ -1,4 +1,4 @@
-"""Fusion fences (jaxpt.fusion) and the CPU compile options: exact values, the same images with
+"""Fusion fences (jaxpt.kernels.fusion) and the CPU compile options: exact values, the same images with
 fences on and off, and the defaults."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import pytest
 from conftest import box_scene
 
 from jaxpt.build import build_scene
-from jaxpt.fusion import fence, fences, traced_one
+from jaxpt.kernels.fusion import fence, fences, traced_one
 from jaxpt.render import RenderSession, compiler_options, render
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 
 render_mod = importlib.import_module("jaxpt.render")
 ROOT = Path(__file__).resolve().parent.parent

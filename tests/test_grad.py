@@ -16,7 +16,7 @@ from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.grad import camera_gradient, focus_gradient, with_camera
 from jaxpt.render import render
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 
 RES = 24
 BLOCK = 4
@@ -161,7 +161,7 @@ def test_naive_derivative_is_finite_with_grazing_light_samples():
     grazing angles on the emitter (pdf ~ 1/cos) once produced NaN tangents; 1/pdf is now
     formed without dividing by the cosine (regression test on the bundled DoF scene)."""
     from jaxpt.bundled import bundled_scene
-    from jaxpt.scene_file import load_scene
+    from jaxpt.io.scene_file import load_scene
 
     desc = load_scene(bundled_scene("dof.txt"))
     desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=96, height=96))

@@ -10,8 +10,8 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from jaxpt import image
-from jaxpt.image import output_path, read_image, write_image
+from jaxpt.io import image
+from jaxpt.io.image import output_path, read_image, write_image
 
 REF_EXR = Path("/work/shared/refs/sampleScene.ref.exr")
 if not REF_EXR.exists():
@@ -188,7 +188,7 @@ def test_colour_imports_without_the_matplotlib_warning():
     import sys
 
     r = subprocess.run([sys.executable, "-W", "error", "-c",
-                        "from jaxpt.image import import_colour; import_colour().cctf_encoding(0.5)"],
+                        "from jaxpt.io.image import import_colour; import_colour().cctf_encoding(0.5)"],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "Matplotlib" not in r.stderr

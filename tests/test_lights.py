@@ -14,10 +14,10 @@ from scipy import stats
 
 from conftest import box_scene
 from jaxpt.build import build_scene
-from jaxpt.lights import light_pdf, sample_light
-from jaxpt.materials import eval_bsdf, sample_bsdf
-from jaxpt.scene_file import parse_scene
-from jaxpt.shapes import KIND_CUBE, nearest_hit, surface_point
+from jaxpt.kernels.lights import light_pdf, sample_light
+from jaxpt.kernels.materials import eval_bsdf, sample_bsdf
+from jaxpt.io.scene_file import parse_scene
+from jaxpt.kernels.shapes import KIND_CUBE, nearest_hit, surface_point
 
 N = 200_000
 ALPHA = 1e-3
@@ -178,7 +178,7 @@ def test_spherical_rectangle_sampling_is_uniform_in_solid_angle(where):
     """Solid-angle sampling of a rectangle (near light faces): every point lies on the
     rectangle, the solid angle matches a float64 quadrature, and the points fall into an 8x8
     grid of the rectangle in proportion to each cell's solid angle (chi-square)."""
-    from jaxpt.lights import sample_spherical_rect, spherical_rect
+    from jaxpt.kernels.lights import sample_spherical_rect, spherical_rect
 
     corner = np.array([-1.5, 9.35, -1.5])
     ex, ey = np.array([3.0, 0.0, 0.0]), np.array([0.0, 0.0, 3.0])
@@ -204,7 +204,7 @@ def test_cube_light_pdf_matches_sampling_pdf(near, solid_angle):
     sampled by area or (``solid_angle``, near: above RECT_MIN_SOLID_ANGLE) in solid angle, and
     the mean of 1/pdf, an estimate of the solid angle of the faces the point can see, matches
     a float64 quadrature of it."""
-    from jaxpt import lights
+    from jaxpt.kernels import lights
 
     scale, p = ("2 0.5 2", np.array([0.3, 6.2, 0.5])) if near else ("0.4 0.1 0.4", np.array([0.3, 1.0, 0.5]))
     sc = _light_scene("\nOBJECT 6\ncube\nmaterial 2\nframe 0\nTRANS 0 7 0\nROTAT 10 20 0\n"

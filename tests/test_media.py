@@ -19,7 +19,7 @@ from scipy import stats
 from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.render import RenderSession, render
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 BLACK_MIRROR = "1 1 1\nREFL 1\nSPECRGB 0 0 0"  # injected after the walls' RGB
 EYE = np.array([0.0, 5.0, 7.5])

@@ -15,13 +15,13 @@ import pytest
 from scipy import stats
 
 from conftest import box_scene
-from jaxpt import bvh
+from jaxpt.kernels import bvh
 from jaxpt.build import build_scene
 from jaxpt.errors import SceneError
 from jaxpt.metrics import block_means
-from jaxpt.obj import box_mesh, icosphere, write_obj
+from jaxpt.io.obj import box_mesh, icosphere, write_obj
 from jaxpt.render import render as jaxpt_render
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 
 OBJ_MAT = "\nMATERIAL 2\nRGB 0.8 0.7 0.2\n"
 XFORM = "TRANS 0.5 2.5 -1\nROTAT 20 35 10\nSCALE 3 2 2.5\n"
@@ -127,7 +127,7 @@ def test_bad_mesh_is_scene_error(tmp_path):
 
 def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path, monkeypatch):
     """A pass with fewer samples than the pool has idle lanes (they skip the BVH, see
-    ``jaxpt.bvh._start``), and paths that ended skip their shadow rays: the image is the
+    ``jaxpt.kernels.bvh._start``), and paths that ended skip their shadow rays: the image is the
     same, bit for bit, as with a pool smaller than the pass, and with the mask variant. The
     small pool runs the compacted traversal (the CPU default from 8192 lanes, here from 64
     with two shrinks, which compiles in less time; test_bvh.py checks every stage ray by

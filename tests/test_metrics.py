@@ -13,7 +13,7 @@ try:
 except ImportError:  # running `pytest` without the repository root on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from jaxpt import metrics as M
-from jaxpt.image import import_colour  # noqa: E402  (colour-science without its matplotlib warning)
+from jaxpt.io.image import import_colour  # noqa: E402  (colour-science without its matplotlib warning)
 
 colour = import_colour()
 

@@ -13,7 +13,7 @@ from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.metrics import PassNoise, relmse
 from jaxpt.render import RenderSession, render
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 SEED_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell.txt"
 

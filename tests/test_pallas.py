@@ -1,4 +1,4 @@
-"""The Pallas nearest-hit kernel (jaxpt.pallas_hit, ``intersect="pallas"``) in Pallas's
+"""The Pallas nearest-hit kernel (jaxpt.kernels.pallas_hit, ``intersect="pallas"``) in Pallas's
 interpreter on the CPU: the same nearest hits as ``shapes.nearest_hit_lanes``, on the seed
 scene (axis-aligned cubes, a uniformly scaled sphere: the world-space tests) and on a scene of
 rotated and stretched primitives (the object-space tests), for rays from inside and outside,
@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from conftest import box_scene
-from jaxpt import shapes
+from jaxpt.kernels import shapes
 from jaxpt.build import build_scene
-from jaxpt.pallas_hit import nearest_hit_pallas
+from jaxpt.kernels.pallas_hit import nearest_hit_pallas
 from jaxpt.render import RenderSession
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 TILTED = """
 MATERIAL 2
@@ -69,7 +69,7 @@ def test_pallas_kernel_finds_the_nearest_hits_of_nearest_hit_lanes(seed_scene_pa
 
 
 def test_pallas_kernel_refuses_meshes(tmp_path):
-    from jaxpt.obj import icosphere, write_obj
+    from jaxpt.io.obj import icosphere, write_obj
 
     write_obj(tmp_path / "ball.obj", icosphere(1))
     obj = "\nOBJECT 7\nmesh ball.obj\nmaterial 0\nframe 0\nTRANS 0 3 0\nROTAT 0 0 0\nSCALE 1 1 1\n"

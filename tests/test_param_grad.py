@@ -28,7 +28,7 @@ from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.params import parameters, replace_parameters
 from jaxpt.render import render
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 
 K = 8  # independent keys per check
 LEVEL = 1e-4  # two-sided level of each block's t test

@@ -17,7 +17,7 @@ from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.metrics import block_means, relmse
 from jaxpt.render import RenderSession, render
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 # The independent Mitsuba 3 reference (../shared/refs/sampleScene.ref.exr, 800x800, 4096 spp),
 # box-averaged 8x8 (exact for a box-filtered image) and committed so the tests need no

@@ -1,4 +1,4 @@
-"""Tests for jaxpt.sampling: chi-square goodness of fit (Mitsuba style), domains, pdfs, RNG."""
+"""Tests for jaxpt.kernels.sampling: chi-square goodness of fit (Mitsuba style), domains, pdfs, RNG."""
 
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ import pytest
 from scipy import stats
 
 try:
-    from jaxpt import sampling as S
+    from jaxpt.kernels import sampling as S
 except ImportError:  # running `pytest` without the repository root on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from jaxpt import sampling as S
+    from jaxpt.kernels import sampling as S
 
 # --------------------------------------------------------------------------- chi2 harness
 
@@ -437,7 +437,7 @@ def test_rng_x64_mode_same_values():
         import jax
         jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp, numpy as np
-        from jaxpt import sampling as S
+        from jaxpt.kernels import sampling as S
         u = S.rand(1, 2, 3, 4, 5, 6)
         h = S.hash_u32(np.uint32(0xFFFFFFFF), jnp.arange(3), 7)
         d = jax.vmap(S.phong_lobe, in_axes=(0, None))(jnp.full((2, 2), 0.3, jnp.float32), 20.0)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from jaxpt.errors import SceneError
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"

@@ -12,11 +12,11 @@ import pytest
 from scipy import stats
 
 from conftest import box_scene
-from jaxpt import sampling
+from jaxpt.kernels import sampling
 from jaxpt.build import build_scene
 from jaxpt.render import render
-from jaxpt.scene_file import parse_scene
-from jaxpt.wavefront import sobol_draw
+from jaxpt.io.scene_file import parse_scene
+from jaxpt.integrator.wavefront import sobol_draw
 
 
 def _sobol_dim1_reference(i: int) -> int:
@@ -87,7 +87,7 @@ def test_each_point_is_uniform_over_scrambles():
 
 def test_paired_one_dimensional_purposes_share_a_point():
     """Light pick and face (and lobe and Fresnel) are the two axes of one stratified point."""
-    from jaxpt.wavefront import P_FACE, P_PICK
+    from jaxpt.integrator.wavefront import P_FACE, P_PICK
 
     s = jnp.arange(256, dtype=jnp.uint32)
     pick = np.asarray(sobol_draw(jnp.uint32(9), s, 2, P_PICK, 1))[:, 0]

@@ -1,17 +1,17 @@
-"""The stability battery (jaxpt.check): one test per case. Each case states its expectation
+"""The stability battery (jaxpt.tools.check): one test per case. Each case states its expectation
 (see ``jaxpt check`` or docs/STABILITY.md); every image of every case must be finite and no
 sample may be dropped by the film guard (``nonfinite_samples == 0``).
 
 Statistical cases compare block means against a two-seed noise estimate: the ratio T must lie
 below the quantile of F(nu, 2 nu) at the case's share of the battery's 1% false-alarm rate
-(jaxpt.check.block_t; each case draws its own seeds); mean checks allow 4 standard errors
+(jaxpt.tools.check.block_t; each case draws its own seeds); mean checks allow 4 standard errors
 estimated from the pixels; zero-variance furnaces allow a relative 1e-5."""
 
 from __future__ import annotations
 
 import pytest
 
-from jaxpt.check import battery, run_case
+from jaxpt.tools.check import battery, run_case
 
 CASES = {c.name: c for c in battery()}
 

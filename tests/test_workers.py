@@ -1,4 +1,4 @@
-"""CPU worker processes (jaxpt.workers): the single-device estimator, its sub-passes split over
+"""CPU worker processes (jaxpt.parallel.workers): the single-device estimator, its sub-passes split over
 processes pinned to their own cores, the sums added once at the end."""
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ import pytest
 
 from conftest import box_scene
 from jaxpt.build import build_scene
-from jaxpt.image import read_image
+from jaxpt.io.image import read_image
 from jaxpt.render import RenderSession, render
-from jaxpt.scene_file import parse_scene
-from jaxpt.workers import WorkerPool, WorkerSession, _cpu_sets, render_workers
+from jaxpt.io.scene_file import parse_scene
+from jaxpt.parallel.workers import WorkerPool, WorkerSession, _cpu_sets, render_workers
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,7 +62,7 @@ def test_stopping_keeps_the_samples_done():
 def test_a_worker_that_dies_fails_the_render_and_ends_the_others():
     """A worker killed mid-render (as the OOM killer would): iterating the passes raises with
     its exit status, and no worker is left running."""
-    from jaxpt.workers import WorkerSession
+    from jaxpt.parallel.workers import WorkerSession
 
     s = WorkerSession(_scene(), spp=4000, workers=2, key=1, spp_per_pass=2)
     s.compile()
@@ -78,7 +78,7 @@ def test_snapshot_is_the_image_of_the_sub_passes_done():
     that of exactly the sub-passes the workers had done by then (a prefix of each worker's
     share of the plan), to the order of the additions; the workers go on after it, and the image
     after stopping holds the samples of both snapshots and more."""
-    from jaxpt.workers import WorkerSession
+    from jaxpt.parallel.workers import WorkerSession
 
     sc = _scene()
     spp = 4000
@@ -161,7 +161,7 @@ def test_cli_workers_render_and_report(tmp_path):
 
 
 def test_cli_workers_refuses_devices(tmp_path, monkeypatch, capsys):
-    from jaxpt.cli import main
+    from jaxpt.cli.main import main
 
     (tmp_path / "box.txt").write_text(box_scene(res=(4, 4), spp=1))
     monkeypatch.chdir(tmp_path)

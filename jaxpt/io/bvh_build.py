@@ -10,7 +10,7 @@ Split rule (as pbrt-v4's ``BVHAggregate::buildRecursive`` with SAH): bin the pri
 bounding-box centroids into ``n_bins`` bins along the axis of largest centroid extent,
 take the cheapest of the ``n_bins - 1`` bin boundaries by
 ``count_below * area_below + count_above * area_above``.  Nodes with at most ``max_leaf``
-triangles become leaves (the default, 1, is what the device layout of ``jaxpt.bvh`` takes);
+triangles become leaves (the default, 1, is what the device layout of ``jaxpt.kernels.bvh`` takes);
 nodes of two triangles are split one each side without binning.  Nodes whose centroids all
 coincide (duplicated triangles) are split in the middle of their (arbitrary) order.  If SAH
 splits would make the tree deeper than ``max_depth`` (the traversal stack size), the subtree

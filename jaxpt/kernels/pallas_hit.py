@@ -3,7 +3,7 @@ for scenes where XLA's fused nearest hit falls short.
 
 An option of the renderer, off by default (``RenderSession(intersect="pallas")``, ``jaxpt bench
 --intersect xla,pallas``): ``nearest_hit_pallas`` returns what
-:func:`jaxpt.shapes.nearest_hit_lanes` returns for a scene without meshes, computed by the
+:func:`jaxpt.kernels.shapes.nearest_hit_lanes` returns for a scene without meshes, computed by the
 same per-primitive functions (``shapes.ray_box``, ``shapes.ray_world_sphere``,
 ``shapes._ray_prim``) inside one kernel, each ray's lane walking every primitive with its
 running minimum in registers: no (N, P) table of distances in memory, which is what XLA's

@@ -36,7 +36,7 @@ from typing import Callable
 
 import numpy as np
 
-from .metrics import block_means
+from ..metrics import block_means
 
 __all__ = ["Case", "Probe", "battery", "scene_battery", "run_case", "scale_desc", "main"]
 
@@ -83,7 +83,7 @@ def furnace(a=0.5, k=1.0, extra_mats=(), extra_objs=(), **cam) -> str:
 
 
 def parse(text):
-    from .scene_file import parse_scene
+    from ..io.scene_file import parse_scene
 
     return parse_scene(text)
 
@@ -169,8 +169,8 @@ class Probe:
 def _render(desc, *, spp, key, depth, nee, dtype, filter, state="f32"):
     import jax
 
-    from .build import build_scene
-    from .render import RenderSession
+    from ..build import build_scene
+    from ..render import RenderSession
 
     def go():
         sc = build_scene(desc, dtype=dtype)
@@ -384,8 +384,8 @@ def _grazing_kernel(probe):
     import jax
     import jax.numpy as jnp
 
-    from .build import build_scene
-    from .shapes import nearest_hit, offset_origin, surface_point
+    from ..build import build_scene
+    from ..kernels.shapes import nearest_hit, offset_origin, surface_point
 
     desc = parse(scene_text(["RGB 0.5 0.5 0.5"], [("cube", 0, (0, 0, 0), (1, 1, 1)),
                                                     ("sphere", 0, (3, 3, 0), (1, 1, 1))], res=(1, 1)))
@@ -564,7 +564,7 @@ def _ior_case(ior, kernel=False):
         if kernel:
             import jax.numpy as jnp
 
-            from .materials import fresnel_dielectric
+            from ..kernels.materials import fresnel_dielectric
 
             cos = np.linspace(0.0, 1.0, 1001)[1:].astype(np.float32)  # cos_i = 0 (parallel) left out
             f, cos_t = fresnel_dielectric(jnp.asarray(cos), jnp.asarray(np.float32(1.0)))
@@ -622,8 +622,8 @@ def tir_expected(sub=32):
 
 
 def _tir(probe):
-    from .build import build_scene
-    from .render import RenderSession
+    from ..build import build_scene
+    from ..render import RenderSession
 
     n2 = TIR["ior"] ** 2
     spp = 4
@@ -659,8 +659,8 @@ def _lobe_kernel(specx, n=4096, dtype=np.float32):
     import jax
     import jax.numpy as jnp
 
-    from .build import build_scene
-    from .materials import eval_bsdf, sample_bsdf
+    from ..build import build_scene
+    from ..kernels.materials import eval_bsdf, sample_bsdf
 
     f = dtype
     ctx = jax.enable_x64(True) if np.dtype(f) == np.float64 else _null()
@@ -729,7 +729,7 @@ def _ks_uniform(x):
 def _glossy_overflow(probe):
     import jax.numpy as jnp
 
-    from .materials import _phong_cos_pow
+    from ..kernels.materials import _phong_cos_pow
 
     bad = 0
     worst = []
@@ -871,8 +871,8 @@ def _session_render(probe, desc, *, spp, key, depth=None, nee=True, dtype=np.flo
     """Render through a RenderSession (for its segment count), recorded by ``probe``."""
     import jax
 
-    from .build import build_scene
-    from .render import RenderSession
+    from ..build import build_scene
+    from ..render import RenderSession
 
     ctx = jax.enable_x64(True) if np.dtype(dtype) == np.float64 else _null()
     t0 = time.perf_counter()
@@ -1188,7 +1188,7 @@ def _mesh_scene(builder, objs_text: dict, **kw):
     import tempfile
     from pathlib import Path
 
-    from .scene_file import parse_scene
+    from ..io.scene_file import parse_scene
 
     if not _MESH_DIR:
         _MESH_DIR.append(Path(tempfile.mkdtemp(prefix="jaxpt-check-")))
@@ -1291,7 +1291,7 @@ def battery(quick: bool = False) -> list[Case]:
 def scene_battery(path, *, max_res: int = 32, spp: int = 8) -> list[Case]:
     """The checks that apply to one scene file: scale, finite output, float32 vs float64, at
     low resolution (longest side ``max_res``)."""
-    from .scene_file import load_scene
+    from ..io.scene_file import load_scene
 
     src = load_scene(path)
     c = src.camera
@@ -1367,7 +1367,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 < args.alpha < 1:
         ap.error(f"--alpha {args.alpha}: expected a rate between 0 and 1")
     if args.scene:
-        from .errors import SceneError
+        from ..errors import SceneError
 
         try:
             cases = scene_battery(args.scene)

@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .scene import pytree_dataclass, static_field
+from ..scene import pytree_dataclass, static_field
 from .vecmath import round_up
 
 STACK_SIZE = 64
@@ -69,7 +69,7 @@ _BOX_PAD = float(np.float32(1 + 2 * _GAMMA3))
 
 @pytree_dataclass
 class BVHNodes:
-    """Device BVH: pbrt-v4's depth-first ``LinearBVHNode`` order (see ``jaxpt.bvh_build``),
+    """Device BVH: pbrt-v4's depth-first ``LinearBVHNode`` order (see ``jaxpt.io.bvh_build``),
     with one triangle per leaf and the leaf's triangle stored in the node itself, so that one
     traversal step reads one 64-byte row (one cache line), whatever the node.
 

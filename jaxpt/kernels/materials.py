@@ -107,7 +107,7 @@ def has_continuous(features, mats, mid):
 def sample_bsdf(features, mats, mid, wo, n, u_lobe, u_dir, u_fresnel, ns=None) -> BSDFSample:
     """Pick a lobe by its weight, then sample it.
 
-    Derivatives (see :mod:`jaxpt.ad`): the lobe and Fresnel choices and the continuous lobes'
+    Derivatives (see :mod:`jaxpt.kernels.ad`): the lobe and Fresnel choices and the continuous lobes'
     directions and densities are detached, so the weight's derivative is ``df / p``; a delta
     lobe's direction stays attached (a refraction moves with the IOR).
 

@@ -76,7 +76,7 @@ def free_flight(media, m, beta, t_hit, u_ch, u_t):
     tmax = jnp.where(jnp.isfinite(t_hit), jnp.minimum(t_hit, _BIG), _BIG).astype(dt)
     bsum = jnp.sum(jnp.maximum(beta, 0.0))
     q = jnp.where(bsum > 0, jnp.maximum(beta, 0.0) / jnp.where(bsum > 0, bsum, 1.0), 1.0 / 3.0)
-    # Detached sampling (jaxpt.ad): the channel pick, the free path and their densities are
+    # Detached sampling (jaxpt.kernels.ad): the channel pick, the free path and their densities are
     # those of the primal coefficients; the weights' numerators carry the derivatives.
     q = jax.lax.stop_gradient(0.5 * q + 1.0 / 6.0)
     s_c = jnp.where(u_ch < q[0], st[0], jnp.where(u_ch < q[0] + q[1], st[1], st[2]))

@@ -4,7 +4,7 @@ Renders the seed scene (800x800, depth 8) and optionally other scenes, for each 
 variant and NEE on/off, and prints samples/s, path segments/s, compile seconds, peak device
 memory and the seconds to reach a relMSE target against a reference image. When ``mitsuba``
 is importable, Mitsuba 3 renders the same scenes in the same process (``cuda_ad_rgb`` on a
-GPU, ``llvm_ad_rgb`` on a CPU; :mod:`jaxpt.peer_mitsuba`) and the jaxpt/Mitsuba ratios are
+GPU, ``llvm_ad_rgb`` on a CPU; :mod:`jaxpt.tools.peer_mitsuba`) and the jaxpt/Mitsuba ratios are
 printed: samples/s (above 1 is jaxpt faster) and seconds to the relMSE target (below 1 is
 jaxpt faster).
 
@@ -25,12 +25,12 @@ import sys
 
 import numpy as np
 
-from .build import build_scene
-from .bundled import bundled_scene
-from .metrics import relmse
-from .render import RenderSession, default_pool_size, device_kind
-from .wavefront import DEFAULT_RNG, INTERSECTS, PACKED_FIELDS, STATES
-from .scene_file import load_scene
+from ..build import build_scene
+from ..bundled import bundled_scene
+from ..metrics import relmse
+from ..render import RenderSession, default_pool_size, device_kind
+from ..integrator.wavefront import DEFAULT_RNG, INTERSECTS, PACKED_FIELDS, STATES
+from ..io.scene_file import load_scene
 
 
 def _peak_bytes() -> int | None:
@@ -93,14 +93,14 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
                rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None,
                intersect="xla", state="f32"):
     """One timed render; returns a dict of measurements (compile excluded from rates).
-    ``workers``: on CPU worker processes (:mod:`jaxpt.workers`) instead of ``devices``; their
+    ``workers``: on CPU worker processes (:mod:`jaxpt.parallel.workers`) instead of ``devices``; their
     rate is that of the whole render (the workers report no warm-up pass apart).
-    ``worker_pool``: a :class:`jaxpt.workers.WorkerPool` of ``workers`` processes to render on
+    ``worker_pool``: a :class:`jaxpt.parallel.workers.WorkerPool` of ``workers`` processes to render on
     (default: processes of the run's own)."""
     kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
               light_sampling=light_sampling, fences=fences, **_experiments(intersect, state))
     if workers:
-        from .workers import WorkerSession
+        from ..parallel.workers import WorkerSession
 
         s = WorkerSession(scene, spp=spp, workers=workers, pool=worker_pool, **kw)
     else:
@@ -152,7 +152,7 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
     kw = dict(key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
               light_sampling=light_sampling, fences=fences, **_experiments(intersect, state))
     if workers:
-        from .workers import WorkerSession
+        from ..parallel.workers import WorkerSession
 
         s = WorkerSession(scene, spp=1 << 16, workers=workers, pool=worker_pool, **kw)
         try:
@@ -230,15 +230,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--light-sampling", default="area", help="comma list: area (the default), "
                    "solid_angle (near cube-light faces by solid angle)")
     p.add_argument("--fences", default="auto", help="comma list: auto (the default: on on a CPU), "
-                   "on, off (fusion fences, jaxpt.fusion)")
+                   "on, off (fusion fences, jaxpt.kernels.fusion)")
     p.add_argument("--intersect", default="xla", help="comma list: xla (the default), pallas (one "
-                   "Pallas kernel for the nearest hit, scene values baked in: jaxpt.pallas_hit)")
+                   "Pallas kernel for the nearest hit, scene values baked in: jaxpt.kernels.pallas_hit)")
     p.add_argument("--state", default="f32", help="comma list: f32 (the default), packed (the "
                    "pool's throughput and eta2 in float16 between segments)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="render on N CPU worker processes (jaxpt.workers) instead of the devices; "
+                   help="render on N CPU worker processes (jaxpt.parallel.workers) instead of the devices; "
                         "time-to-error reads the workers' snapshots as they go on")
     p.add_argument("--json", action="store_true",
                    help="print every run's figures as JSON on stdout (the log lines go to stderr)")
@@ -262,8 +262,9 @@ def main(argv=None) -> int:
     if a.workers and (a.intersect != "xla" or a.state != "f32"):
         p.error("--intersect and --state run in this process only, not with --workers")
 
-    from . import distributed, peer_mitsuba
-    from .converge import load_reference
+    from ..parallel import distributed
+    from . import peer_mitsuba
+    from ..converge import load_reference
 
     distributed.use_cpu_cores()  # as the command line does (a no-op once JAX has started)
     if a.devices is None:
@@ -297,7 +298,7 @@ def main(argv=None) -> int:
     # their JAX and compiled programs from run to run.
     worker_pool = None
     if a.workers:
-        from .workers import WorkerPool
+        from ..parallel.workers import WorkerPool
 
         worker_pool = WorkerPool(a.workers)
     with worker_pool if worker_pool is not None else contextlib.nullcontext():

@@ -13,8 +13,8 @@
                    [--filter box|tent|gaussian] [--devices N|all]
     jaxpt grad [SCENE] --wrt focal|fovy [--spp N] [--seed S] [--method exact|naive]
                [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
-    jaxpt bench ...     (delegates to jaxpt.bench; see ``jaxpt bench --help``)
-    jaxpt check ...     (delegates to jaxpt.check; see ``jaxpt check --help``)
+    jaxpt bench ...     (delegates to jaxpt.tools.bench; see ``jaxpt bench --help``)
+    jaxpt check ...     (delegates to jaxpt.tools.check; see ``jaxpt check --help``)
 
 SCENE may be written ``scene=FILE`` (the seed program's form) and defaults to the bundled
 ``cornell.txt``. Without a command, ``render`` is meant (``jaxpt scene=FILE`` works as the
@@ -62,23 +62,23 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # imported on first use (``_api``): ``--help`` and bad arguments never start JAX
-    from .build import build_scene
-    from .bundled import bundled_scene
-    from .description import SceneDesc
-    from .image import output_path, unwritable_reason, write_image
-    from .render import RenderSession, device_kind
-    from .scene_file import load_scene
+    from ..build import build_scene
+    from ..bundled import bundled_scene
+    from ..io.description import SceneDesc
+    from ..io.image import output_path, unwritable_reason, write_image
+    from ..render import RenderSession, device_kind
+    from ..io.scene_file import load_scene
 
-from .errors import SceneError
+from ..errors import SceneError
 
 __all__ = ["main"]
 
 PROG = "jaxpt"
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_ENVIRONMENT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 _COMMANDS = ("render", "info", "converge", "grad", "bench", "check")
-_DELEGATED = {"bench": "jaxpt.bench", "check": "jaxpt.check"}
+_DELEGATED = {"bench": "jaxpt.tools.bench", "check": "jaxpt.tools.check"}
 # The renderer's choices, spelt out here so that building the parser imports no JAX
-# (tests/test_first_use.py checks that they match jaxpt.wavefront's).
+# (tests/test_first_use.py checks that they match jaxpt.integrator.wavefront's).
 RNGS = ("sobol", "hash", "threefry")
 DEFAULT_RNG = "sobol"
 LIGHT_SAMPLINGS = ("area", "solid_angle")
@@ -92,9 +92,9 @@ EPILOG = ("Exit status: 0 done, 1 unexpected failure, 2 rejected scene or bad ar
 
 # The library, imported on first use by the commands that need it (``_api``). A test may
 # replace one of these names on the module (``monkeypatch.setattr(cli, "RenderSession", ...)``).
-_LAZY = {"build_scene": "build", "bundled_scene": "bundled", "SceneDesc": "description",
-         "output_path": "image", "write_image": "image", "unwritable_reason": "image",
-         "RenderSession": "render", "device_kind": "render", "load_scene": "scene_file"}
+_LAZY = {"build_scene": "build", "bundled_scene": "bundled", "SceneDesc": "io.description",
+         "output_path": "io.image", "write_image": "io.image", "unwritable_reason": "io.image",
+         "RenderSession": "render", "device_kind": "render", "load_scene": "io.scene_file"}
 
 
 def _api() -> None:
@@ -104,7 +104,7 @@ def _api() -> None:
     g = globals()
     for name, module in _LAZY.items():
         if name not in g:
-            g[name] = getattr(importlib.import_module(f".{module}", __package__), name)
+            g[name] = getattr(importlib.import_module(f"..{module}", __package__), name)
 
 
 def __getattr__(name: str):  # ``cli.RenderSession`` and friends, imported when first asked for
@@ -323,8 +323,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="do not use the persistent compilation cache (see JAXPT_CACHE_DIR below)")
     g.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
 
-    for name, what in (("bench", "throughput and compile-time benchmarks (jaxpt.bench)"),
-                       ("check", "correctness checks (jaxpt.check)")):
+    for name, what in (("bench", "throughput and compile-time benchmarks (jaxpt.tools.bench)"),
+                       ("check", "correctness checks (jaxpt.tools.check)")):
         d = sub.add_parser(name, help=what, add_help=False)
         d.add_argument("rest", nargs=argparse.REMAINDER)
     return p
@@ -343,7 +343,7 @@ def _devices(text: str):
 
 
 def _spp_points(text: str) -> list[int]:
-    from .converge import parse_spp_points
+    from ..converge import parse_spp_points
 
     try:
         return parse_spp_points(text)
@@ -444,7 +444,7 @@ def _note(msg: str) -> None:
 def _init_devices(args):
     """Start jax.distributed when asked to (flags or environment), then pick the devices:
     ``None`` for the plain single-device path."""
-    from . import distributed
+    from ..parallel import distributed
 
     if args.process_id is not None and args.num_processes is not None and \
             args.process_id >= args.num_processes:
@@ -460,7 +460,7 @@ def _init_devices(args):
 def _pick_devices(args):
     """``--devices``, or without it what a command-line render uses (``default_devices``), as a
     device list (``None``: the plain single-device path); a bad value is a usage error."""
-    from . import distributed
+    from ..parallel import distributed
 
     devices = args.devices if args.devices is not None else distributed.default_devices()
     try:
@@ -471,7 +471,7 @@ def _pick_devices(args):
 
 def _render(args) -> int:
     if args.workers is not None and args.all_frames:  # one set of workers for every frame
-        from .workers import WorkerPool
+        from ..parallel.workers import WorkerPool
 
         with WorkerPool(args.workers) as pool:
             return _render_frames(args, pool)
@@ -537,7 +537,7 @@ def _render_frames(args, worker_pool) -> int:
         if n_dev > 1:
             label += f" ({n_dev} {'workers' if args.workers else 'devices'})"
         if args.workers is not None:
-            from .workers import WorkerSession
+            from ..parallel.workers import WorkerSession
 
             session = WorkerSession(scene, spp=cam.iterations, workers=args.workers, pool=worker_pool,
                                     **options)
@@ -767,7 +767,7 @@ def _info(args) -> int:
 
 
 def _converge(args) -> int:
-    from . import converge as cv
+    from .. import converge as cv
 
     scene_path = _scene_path(args.scene)
     if args.plot is not None:
@@ -996,7 +996,7 @@ def _grad_outputs(args, cam) -> tuple[Path, Path]:
 def _grad(args) -> int:
     import numpy as np
 
-    from .grad import camera_gradient
+    from ..grad import camera_gradient
 
     t_start = time.perf_counter()
     scene_path, desc = _load(args.scene)
@@ -1110,7 +1110,7 @@ def _main(argv: list[str] | None) -> int:
     command = argv[0] if delegated else args.command
     try:
         if command in _NEEDS_JAX:
-            from .distributed import use_cpu_cores
+            from ..parallel.distributed import use_cpu_cores
 
             try:
                 use_cpu_cores()  # one CPU device per core, while JAX has not started (see --devices)

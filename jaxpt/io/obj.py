@@ -226,7 +226,7 @@ def mesh_from_arrays(vertices, faces, normals=None, name: str = "<arrays>") -> M
 
 def write_obj(path: str | Path, mesh: MeshData) -> None:
     """Write ``mesh`` as OBJ (1-based indices; ``v//vn`` corners when it has normals)."""
-    lines = ["# written by jaxpt.obj.write_obj"]
+    lines = ["# written by jaxpt.io.obj.write_obj"]
     lines += [f"v {x!r} {y!r} {z!r}" for x, y, z in mesh.vertices.tolist()]
     faces = mesh.faces + 1
     if mesh.normals is not None:

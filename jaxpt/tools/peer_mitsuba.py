@@ -57,11 +57,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import medium_layout, object_to_world
-from .converge import (REFERENCE_SPP_FACTOR, check_plot_available, desc_for, fit_slope, format_report,
-                       load_reference, parse_spp_points, plot_convergence, point_metrics)
-from .description import MaterialDesc, SceneDesc
-from .scene_file import load_scene
+from ..build import medium_layout, object_to_world
+from ..converge import (REFERENCE_SPP_FACTOR, check_plot_available, desc_for, fit_slope, format_report,
+                        load_reference, parse_spp_points, plot_convergence, point_metrics)
+from ..io.description import MaterialDesc, SceneDesc
+from ..io.scene_file import load_scene
 
 # ---------------------------------------------------------------------------------------------
 # Translation (plain Python dicts; Mitsuba itself is imported only to render)
@@ -321,7 +321,7 @@ def peer_time_to_error(mi_scene, reference, *, increment: int, target=1e-2, max_
     """Seconds of Mitsuba rendering until relMSE <= target, rendering ``increment`` spp at a
     time (each with its own seed, averaged with spp weights, exact for the box filter); the
     increment's kernel is compiled by a warm-up render that is not counted. The points are
-    read as jaxpt's are (``jaxpt.bench``)."""
+    read as jaxpt's are (``jaxpt.tools.bench``)."""
     from .bench import _first_below
 
     render_mitsuba(mi_scene, [increment], seed0=50_000)

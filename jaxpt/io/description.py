@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import SceneError
+from ..errors import SceneError
 
 Vec3 = tuple[float, float, float]
 

@@ -271,7 +271,7 @@ def balanced_spp_per_pass(n_cells: int, spp: int, n_devices: int) -> int:
     """Samples per cell per pass for ``n_devices``: near the single-device default for
     ``ceil(spp / n_devices)`` samples, chosen among [k0/2, 2 k0] to leave the fewest device
     slots idle in the last global pass (ties: the k closest to k0)."""
-    from .render import default_spp_per_pass
+    from ..render import default_spp_per_pass
 
     per = math.ceil(spp / n_devices)
     k0 = default_spp_per_pass(n_cells, per)
@@ -322,7 +322,7 @@ def make_step(cfg, mesh: Mesh, reduction: str = "psum"):
     """The jitted global pass: (scene, total, seed, q[D], k_valid[D]) -> (total', nonfinite,
     segments); ``total`` is donated and, like scene and seed, replicated on the mesh. Cached
     per (cfg, mesh, reduction): a second render of the same configuration compiles nothing."""
-    from .render import _pass_body
+    from ..render import _pass_body
 
     if reduction not in REDUCTIONS:
         raise ValueError(f"unknown reduction {reduction!r}; expected one of {REDUCTIONS}")
@@ -392,7 +392,7 @@ def partitioned_reference(scene, *, spp: int, n_devices: int, spp_per_pass: int,
     """On one device, what an ``n_devices`` render computes: for every global pass, the
     devices' sub-passes one after another, their partial images added in device order, then
     added to the running sum. Returns (image, nonfinite, segments)."""
-    from .render import RenderSession, _pass_step_traced, compiler_options
+    from ..render import RenderSession, _pass_step_traced, compiler_options
 
     s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
                       pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass)

@@ -1,4 +1,4 @@
-"""The scene-file parser: text -> :class:`~jaxpt.description.SceneDesc` (plain Python, no JAX).
+"""The scene-file parser: text -> :class:`~jaxpt.io.description.SceneDesc` (plain Python, no JAX).
 
 The format is described in ``docs/scene-format.md`` (contract: ``shared/SCENE_FORMAT.md``).
 Every malformed input raises :class:`~jaxpt.errors.SceneError` whose message starts with
@@ -21,7 +21,7 @@ from .description import (
     SceneDesc,
     TransformDesc,
 )
-from .errors import SceneError
+from ..errors import SceneError
 
 __all__ = ["load_scene", "parse_scene"]
 

@@ -16,15 +16,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import media as medium_k
-from . import sampling
-from .fusion import fence, fences, traced_one
-from .camera import generate_ray
-from .film import FilmLayout, film_point
-from .lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
-from .materials import eval_bsdf, has_continuous, sample_bsdf
-from .shapes import Hit, SurfacePoint, kind_counts, nearest_hit_lanes, offset_origin, surface_point
-from .vecmath import dot
+from ..kernels import media as medium_k
+from ..kernels import sampling
+from ..kernels.fusion import fence, fences, traced_one
+from ..kernels.camera import generate_ray
+from ..kernels.film import FilmLayout, film_point
+from ..kernels.lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
+from ..kernels.materials import eval_bsdf, has_continuous, sample_bsdf
+from ..kernels.shapes import Hit, SurfacePoint, kind_counts, nearest_hit_lanes, offset_origin, surface_point
+from ..kernels.vecmath import dot
 
 VARIANTS = ("regen", "mask", "compact", "sort")
 # regen: free lanes get fresh samples every iteration (default). mask: the pool is refilled
@@ -57,10 +57,10 @@ class PassConfig:
     # "hash" (independent uniforms from the triple32 counter hash) or "threefry" (JAX's, for comparison)
     light_sampling: str = "area"  # cube lights: "area" or "solid_angle" (spherical rectangles
     # for near faces; fewer samples to an error, dearer per sample on the CPU: docs/PERF.md)
-    fences: bool = False  # fusion fences (jaxpt.fusion): stage outputs computed once and
+    fences: bool = False  # fusion fences (jaxpt.kernels.fusion): stage outputs computed once and
     # stored, not recomputed in each consumer; on by default on a CPU (docs/PERF.md)
     pallas: tuple | None = None  # the scene's cubes and spheres baked for the Pallas nearest hit
-    # (jaxpt.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
+    # (jaxpt.kernels.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
     pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
     lens: str = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
     # lens's edge: the boundary term of the aperture derivative)
@@ -148,7 +148,7 @@ def _keys(cfg: PassConfig, sid, pass_index):
 
 RNGS = ("sobol", "hash", "threefry")
 LIGHT_SAMPLINGS = ("area", "solid_angle")
-INTERSECTS = ("xla", "pallas")  # the nearest hit: XLA's nearest_hit_lanes or jaxpt.pallas_hit
+INTERSECTS = ("xla", "pallas")  # the nearest hit: XLA's nearest_hit_lanes or jaxpt.kernels.pallas_hit
 DEFAULT_RNG = "sobol"  # docs/PERF.md: 16% fewer samples to equal error on the seed scene
 
 
@@ -280,7 +280,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
     cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
     if cfg.pallas is not None:  # one Pallas kernel per batch of rays (intersect="pallas")
-        from .pallas_hit import nearest_hit_baked
+        from ..kernels.pallas_hit import nearest_hit_baked
 
         counts = kind_counts(scene)
 
@@ -462,7 +462,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
     def roulette(st: PoolState, sc: Scattered, end, rand):
         """Russian roulette, unbiased: survivors are reweighted by 1/p (p detached, so that the
-        derivative gathered before a survival is kept: jaxpt.ad). Returns the state and the
+        derivative gathered before a survival is kept: jaxpt.kernels.ad). Returns the state and the
         paths that end."""
         p_cont = jax.lax.stop_gradient(jnp.clip(jnp.max(st.beta, axis=-1) * st.eta2, 0.0, 1.0))
         u_rr = rand(P_RR, 1)[:, 0]

@@ -8,7 +8,7 @@ traced 1.2-1.25x the samples/s of one process with two devices at 800x800 (docs/
 
 :func:`render_workers` starts ``workers`` processes (``spawn``). Each is pinned to its own
 cores before its JAX starts, so its pool has one thread per core it owns. Each runs the
-single-device pass program on its share of the sub-passes of :func:`jaxpt.distributed.plan`.
+single-device pass program on its share of the sub-passes of :func:`jaxpt.parallel.distributed.plan`.
 That is the partition ``devices=`` uses: worker ``w`` takes the sub-passes device ``w`` would.
 Each worker keeps its own running sum. The parent adds the workers' sums once, at the end, in
 worker order. So no collective runs per pass, and the estimator is the single-device one with
@@ -177,7 +177,7 @@ class WorkerSession:
     Args:
       scene: a built :class:`jaxpt.Scene` (sent to the workers as numpy arrays).
       spp, key, spp_per_pass: as for :class:`jaxpt.RenderSession`; ``spp_per_pass`` defaults to
-        the multi-device choice (:func:`jaxpt.distributed.balanced_spp_per_pass`).
+        the multi-device choice (:func:`jaxpt.parallel.distributed.balanced_spp_per_pass`).
       workers: processes (default: one per core this process may run on, or the pool's).
       pool: a :class:`WorkerPool` to render on (its processes stay alive for the next session);
         default: a pool of the session's own, ended when its workers are done.
@@ -195,7 +195,7 @@ class WorkerSession:
         import jax
 
         from . import distributed
-        from .render import RenderSession
+        from ..render import RenderSession
 
         if "devices" in session_kw:
             raise ValueError("CPU workers render on one CPU device each; devices= is not allowed")
@@ -256,7 +256,7 @@ class WorkerSession:
 
     def passes(self):
         """Yield a PassInfo after each worker's pass, until every worker is done."""
-        from .render import PassInfo
+        from ..render import PassInfo
 
         self.compile()
         finished = False
@@ -408,7 +408,7 @@ class WorkerSession:
 
 @dataclass(frozen=True)
 class _SubPasses:
-    """Worker ``w``'s share of :func:`jaxpt.distributed.plan` ``(spp, k, n)``: the ``(q, k_valid)``
+    """Worker ``w``'s share of :func:`jaxpt.parallel.distributed.plan` ``(spp, k, n)``: the ``(q, k_valid)``
     of sub-passes ``q = w, w + n, w + 2n, ...``, made as they are iterated, so that a plan's size
     (and the job sent to the worker) does not grow with spp."""
 
@@ -504,7 +504,7 @@ def _worker(w, cpus, x64, jobs, messages, stop, snap):
             jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp
 
-        from .render import RenderSession
+        from ..render import RenderSession
 
         seen = 0
         while (job := jobs.get()) is not None:

@@ -1,0 +1,1 @@
+"""The ``jaxpt`` command line (``main``), a thin shell over the public API."""
