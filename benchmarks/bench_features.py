@@ -11,7 +11,8 @@ import argparse
 import numpy as np
 
 from jaxpt.build import build_scene
-from jaxpt.render import RenderSession, _pass_step
+from jaxpt.integrator.passes import pass_step
+from jaxpt.render import RenderSession
 from jaxpt.io.scene_file import parse_scene
 
 BOX = """
@@ -61,7 +62,7 @@ def main():
     for full in (False, True):
         sc = build_scene(parse_scene(scene_text(a.resolution, full)))
         s = RenderSession(sc, spp=a.spp, key=1)
-        text = _pass_step.lower(*s._args(1), cfg=s.cfg).as_text()
+        text = pass_step.lower(*s._args(1), cfg=s.cfg).as_text()
         c = s.compile()
         s.step()
         t0 = s.render_seconds

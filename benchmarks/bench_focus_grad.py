@@ -20,7 +20,7 @@ import jax
 
 from jaxpt import build_scene, load_scene, render
 from jaxpt.grad import camera_gradient
-from jaxpt.render import device_kind
+from jaxpt.integrator.passes import device_kind
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,7 +15,8 @@ from pathlib import Path
 from jaxpt.build import build_scene
 from jaxpt.io.bvh_build import build_bvh
 from jaxpt.io.obj import icosphere, write_obj
-from jaxpt.render import RenderSession, device_kind
+from jaxpt.integrator.passes import device_kind
+from jaxpt.render import RenderSession
 from jaxpt.io.scene_file import parse_scene
 
 SCENE = """

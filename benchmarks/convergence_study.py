@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jaxpt import converge as cv  # noqa: E402
 from jaxpt.parallel import distributed  # noqa: E402
 from jaxpt.tools import peer_mitsuba  # noqa: E402
-from jaxpt.render import device_kind  # noqa: E402
+from jaxpt.integrator.passes import device_kind  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -8,7 +8,8 @@ from jaxpt.build import build_scene
 from jaxpt.bundled import bundled_scene
 from jaxpt.converge import load_reference
 from jaxpt.metrics import relmse
-from jaxpt.render import RenderSession, device_kind
+from jaxpt.integrator.passes import device_kind
+from jaxpt.render import RenderSession
 from jaxpt.io.scene_file import load_scene
 
 ref, _ = load_reference(sys.argv[1], 200, 200)

@@ -32,7 +32,8 @@ import jax  # noqa: E402
 from jaxpt.parallel import distributed as dist  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
 from jaxpt.bundled import bundled_scene  # noqa: E402
-from jaxpt.render import RenderSession, device_kind  # noqa: E402
+from jaxpt.integrator.passes import device_kind  # noqa: E402
+from jaxpt.render import RenderSession  # noqa: E402
 from jaxpt.io.scene_file import load_scene  # noqa: E402
 
 

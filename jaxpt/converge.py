@@ -147,6 +147,21 @@ def point_metrics(img: np.ndarray, ref: np.ndarray) -> dict:
     }
 
 
+def first_below(points, reference, target, max_seconds) -> dict:
+    """The first of ``points`` ((spp, seconds, image) in order) whose relMSE is at most
+    ``target``, looking until ``max_seconds``: the time to an error (``jaxpt bench``)."""
+    trace = []
+    for spp, secs, img in points:
+        e = metrics.relmse(img, reference)
+        trace.append((spp, round(secs, 3), e))
+        if e <= target:
+            return {"target": target, "seconds": secs, "spp": spp, "relmse": e, "trace": trace[-5:]}
+        if secs >= max_seconds:
+            break
+    return {"target": target, "seconds": None, "spp": spp, "relmse": e, "trace": trace[-5:],
+            "note": f"not reached in {max_seconds} s"}
+
+
 def desc_for(scene, resolution=None, depth=None):
     """(SceneDesc, name) of a scene file or description, with RES ``(w, h)`` and DEPTH
     replaced where given (validated)."""
@@ -200,7 +215,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
       ``reference_spp`` and ``reference_seconds`` (None for a file), ``stopped_by_time_budget``.
     """
     from .build import build_scene
-    from .render import NOISE_MIN_PASSES, RenderSession, device_kind
+    from .integrator.passes import device_kind
+    from .render import NOISE_MIN_PASSES, RenderSession
 
     pts = [int(p) for p in spp_points]
     if not pts or pts[0] < 1 or any(b <= a for a, b in zip(pts, pts[1:], strict=False)):

@@ -1,16 +1,14 @@
 """The public rendering entry points: ``render`` and the progressive ``RenderSession``.
 
-One jitted function traces a pass (``wavefront.run_pass``) and resolves it into the running
-sum; a pass holds ``spp_per_pass`` samples per film cell. Passes are accumulated in order,
+One jitted function traces a pass (``integrator.passes.pass_step``) and resolves it into the
+running sum; a pass holds ``spp_per_pass`` samples per film cell. Passes are accumulated in order,
 so the image depends on (scene, seed, spp, spp_per_pass) only, never on the pool size.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import os
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -20,37 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import sampling
-from .kernels.film import FilmLayout, check_filter, resolve
+from .kernels.film import FilmLayout, check_filter
 from .metrics import PassNoise
 from .scene import Scene
-from .kernels.camera import exact_film_positions
 from .kernels.vecmath import round_up
-from .integrator.wavefront import (DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, STATES, VARIANTS,
-                                   PassConfig, _keys, camera_uniforms, run_pass)
-
-
-def device_kind() -> str:
-    """'cpu' or the accelerator's name."""
-    d = jax.devices()[0]
-    return "cpu" if d.platform == "cpu" else getattr(d, "device_kind", d.platform)
-
-
-@functools.lru_cache(maxsize=None)
-def _cpu_has_avx512() -> bool:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return any(line.startswith("flags") and " avx512f" in line for line in f)
-    except OSError:
-        return False
-
-
-def compiler_options(platform: str) -> dict | None:
-    """XLA options for the pass program on ``platform``. On a CPU with AVX-512: 512-bit vectors
-    (LLVM's default prefers 256; the pass measured 8-10% more samples/s on the 2-core test
-    machine's Xeon: docs/PERF.md). Nothing when ``XLA_FLAGS`` sets the width."""
-    if platform != "cpu" or "xla_cpu_prefer_vector_width" in os.environ.get("XLA_FLAGS", ""):
-        return None
-    return {"xla_cpu_prefer_vector_width": 512} if _cpu_has_avx512() else None
+from .integrator.passes import (compiler_options, default_pool_size, default_spp_per_pass, pass_step,
+                                pass_step_traced)
+from .integrator.wavefront import DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, STATES, VARIANTS, PassConfig
 
 
 # Pool sizes are rounded up to a multiple of this many lanes. On a CPU every loop over the pool's
@@ -70,22 +44,6 @@ NOISE_PASSES = 32
 NOISE_MAX_SPP_PER_PASS = 16
 
 
-def default_pool_size() -> int:
-    """Lanes in the path pool: 8192 on a CPU (the pool's state stays in cache: 4096-8192 was
-    fastest on the 2-core test machine, 2x faster than 65536; docs/PERF.md), 1M on an
-    accelerator."""
-    return 1 << 13 if device_kind() == "cpu" else 1 << 20
-
-
-def default_spp_per_pass(n_cells: int, spp: int) -> int:
-    """Samples per cell per pass: enough that a pass is many pools long, so the pass's tail
-    (lanes idle while the last paths finish) is short: 32 pools on a CPU (at 200x200, 7 spp
-    per pass instead of 1; 4-16 spp per pass measured 10-20% faster than 1: docs/PERF.md),
-    4 on an accelerator."""
-    target = (32 if device_kind() == "cpu" else 4) * default_pool_size()
-    return int(max(1, min(spp, 256, math.ceil(target / n_cells))))
-
-
 def seed_from_key(key) -> int:
     """A uint32 seed from an int or a JAX PRNG key."""
     if isinstance(key, (int, np.integer)):
@@ -97,37 +55,6 @@ def seed_from_key(key) -> int:
         h = ((h ^ int(w)) * 0x01000193) & 0xFFFFFFFF
     return h
 
-
-def _pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
-    """One pass traced and resolved into the running sum ``total`` (H, W, 3)."""
-    lay = cfg.layout
-    seed = jnp.asarray(seed, jnp.uint32)
-    sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
-    cell, s = _keys(cfg, sid, pass_index)
-    dt = scene.camera.eye.dtype
-    jit, u_lens = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss, cfg.rng))(cell, s)
-    jit, u_lens = jit.astype(dt), u_lens.astype(dt)
-    weight = None
-    ray_scene = scene
-    if cfg.gradient == "exact":
-        # Rays see the camera with focus and field of view detached; the film positions carry
-        # their whole dependence (camera.exact_film_positions).
-        cam = scene.camera
-        ray_cam = dataclasses.replace(cam, focus_distance=jax.lax.stop_gradient(cam.focus_distance),
-                                      fovy=jax.lax.stop_gradient(cam.fovy))
-        ray_scene = dataclasses.replace(scene, camera=ray_cam)
-        jit, weight = jax.vmap(lambda c, j, u: exact_film_positions(
-            cam, lay, c, j, u, scene.features.thin_lens))(cell, jit, u_lens)
-        weight = weight.reshape(cfg.k, lay.cells_h, lay.cells_w)
-    buf, nonfinite, segments = run_pass(ray_scene, cfg, seed, pass_index, k_valid)
-    if weight is not None:
-        buf = buf * weight[..., None]
-    jit = jit.reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
-    return total + resolve(lay, buf, jit, k_valid), nonfinite, segments
-
-
-_pass_step = partial(jax.jit, static_argnames=("cfg",), donate_argnums=(1,))(_pass_body)
-_pass_step_traced = partial(jax.jit, static_argnames=("cfg",))(_pass_body)
 
 GRADIENTS = ("exact", "naive")
 
@@ -153,7 +80,7 @@ def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
     total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
     for pi in range(math.ceil(spp / cfg.k)):
         kv = min(cfg.k, spp - pi * cfg.k)
-        total, _, _ = _pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+        total, _, _ = pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
     return total / spp
 
 
@@ -291,7 +218,7 @@ class RenderSession:
         (independent uniforms from a counter hash) or ``"threefry"`` (JAX's generator, for
         comparison). Each keys its numbers by (seed, pixel, sample index, bounce, purpose).
       reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
-        then add in device order: bit-identical to ``distributed.partitioned_reference``).
+        then add in device order: bit-identical to ``parallel.reference.partitioned_reference``).
       light_sampling: how next-event estimation picks a point on a cube light: ``"area"``
         (default: uniform on the faces the shading point can see) or ``"solid_angle"`` (faces
         near the point uniform in solid angle, Urena et al. 2013: about 25% fewer samples to an
@@ -449,7 +376,7 @@ class RenderSession:
             if self._sharded is not None:
                 self._compiled = self._sharded.step_fn.lower(*self._args(self.cfg.k)).compile(opts)
             else:
-                self._compiled = _pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile(opts)
+                self._compiled = pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile(opts)
             self.compile_seconds = time.perf_counter() - t0
         return self.compile_seconds
 

@@ -16,7 +16,8 @@ import pytest
 from jaxpt.tools import bench, peer_mitsuba
 from jaxpt.build import build_scene
 from jaxpt.bundled import bundled_scene
-from jaxpt.render import RenderSession, _pass_body
+from jaxpt.integrator.passes import pass_body
+from jaxpt.render import RenderSession
 from jaxpt.io.scene_file import load_scene, parse_scene
 
 SCENES = bundled_scene().parent
@@ -43,7 +44,7 @@ def _carried_lane_bytes(scene, pool, rng, state="f32"):
     """Bytes per lane of the while loop's carry, read from the traced program itself."""
     s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng, state=state)
     assert s.cfg.pool == pool
-    jaxpr = jax.make_jaxpr(lambda *a: _pass_body(*a, cfg=s.cfg))(*s._args(4))
+    jaxpr = jax.make_jaxpr(lambda *a: pass_body(*a, cfg=s.cfg))(*s._args(4))
     loops = list(_while_eqns(jaxpr.jaxpr))
     assert len(loops) == 1
     avals = [v.aval for v in loops[0].outvars]

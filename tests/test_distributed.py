@@ -33,6 +33,7 @@ from jaxpt.build import build_scene
 from jaxpt.io.scene_file import parse_scene
 from jaxpt.render import RenderSession, render
 from jaxpt.parallel import distributed as dist
+from jaxpt.parallel.reference import partitioned_reference
 
 assert len(jax.devices()) == 4, jax.devices()
 out = {}
@@ -48,7 +49,7 @@ plain, plain_seen = run(spp=13, spp_per_pass=2)
 one, _ = run(spp=13, spp_per_pass=2, devices=1)
 ps, ps_seen = run(spp=13, spp_per_pass=2, devices=4)
 od, _ = run(spp=13, spp_per_pass=2, devices=4, reduction="ordered")
-ref, ref_nf, ref_seg = dist.partitioned_reference(sc, spp=13, n_devices=4, spp_per_pass=2, key=3)
+ref, ref_nf, ref_seg = partitioned_reference(sc, spp=13, n_devices=4, spp_per_pass=2, key=3)
 # Default k with 4 devices and spp 5 (not divisible by 4).
 uneven, uneven_seen = run(spp=5, devices=4)
 uneven_plain, _ = run(spp=5, spp_per_pass=uneven.cfg.k)

@@ -14,10 +14,11 @@ from conftest import box_scene
 
 from jaxpt.build import build_scene
 from jaxpt.kernels.fusion import fence, fences, traced_one
-from jaxpt.render import RenderSession, compiler_options, render
+from jaxpt.integrator.passes import compiler_options
+from jaxpt.render import RenderSession, render
 from jaxpt.io.scene_file import parse_scene
 
-render_mod = importlib.import_module("jaxpt.render")
+passes_mod = importlib.import_module("jaxpt.integrator.passes")
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -111,11 +112,11 @@ def test_fences_default_on_the_cpu():
 def test_compiler_options(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     assert compiler_options("gpu") is None and compiler_options("tpu") is None
-    monkeypatch.setattr(render_mod, "_cpu_has_avx512", lambda: True)
+    monkeypatch.setattr(passes_mod, "_cpu_has_avx512", lambda: True)
     assert compiler_options("cpu") == {"xla_cpu_prefer_vector_width": 512}
-    monkeypatch.setattr(render_mod, "_cpu_has_avx512", lambda: False)
+    monkeypatch.setattr(passes_mod, "_cpu_has_avx512", lambda: False)
     assert compiler_options("cpu") is None
-    monkeypatch.setattr(render_mod, "_cpu_has_avx512", lambda: True)
+    monkeypatch.setattr(passes_mod, "_cpu_has_avx512", lambda: True)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
     assert compiler_options("cpu") is None  # the user's choice stands
 

@@ -271,10 +271,10 @@ def test_stiff_media_are_finite_and_bounded(kind):
 
 
 def _lowered_text(sc):
-    from jaxpt.render import _pass_step
+    from jaxpt.integrator.passes import pass_step
 
     s = RenderSession(sc, spp=1)
-    return _pass_step.lower(*s._args(1), cfg=s.cfg).as_text(debug_info=True)
+    return pass_step.lower(*s._args(1), cfg=s.cfg).as_text(debug_info=True)
 
 
 def test_medium_code_only_in_medium_scenes():

@@ -265,10 +265,10 @@ def test_filters_preserve_flat_field():
 
 
 def _lowered_text(sc, rng="sobol"):
-    from jaxpt.render import _pass_step
+    from jaxpt.integrator.passes import pass_step
 
     s = RenderSession(sc, spp=1, rng=rng)
-    return _pass_step.lower(*s._args(1), cfg=s.cfg).as_text(debug_info=True)
+    return pass_step.lower(*s._args(1), cfg=s.cfg).as_text(debug_info=True)
 
 
 @pytest.mark.parametrize("rng,ratio", [("sobol", 1.2), ("hash", 1.3)])

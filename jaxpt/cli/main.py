@@ -66,7 +66,8 @@ if TYPE_CHECKING:  # imported on first use (``_api``): ``--help`` and bad argume
     from ..bundled import bundled_scene
     from ..io.description import SceneDesc
     from ..io.image import output_path, unwritable_reason, write_image
-    from ..render import RenderSession, device_kind
+    from ..integrator.passes import device_kind
+    from ..render import RenderSession
     from ..io.scene_file import load_scene
 
 from ..errors import SceneError
@@ -94,7 +95,7 @@ EPILOG = ("Exit status: 0 done, 1 unexpected failure, 2 rejected scene or bad ar
 # replace one of these names on the module (``monkeypatch.setattr(cli, "RenderSession", ...)``).
 _LAZY = {"build_scene": "build", "bundled_scene": "bundled", "SceneDesc": "io.description",
          "output_path": "io.image", "write_image": "io.image", "unwritable_reason": "io.image",
-         "RenderSession": "render", "device_kind": "render", "load_scene": "io.scene_file"}
+         "RenderSession": "render", "device_kind": "integrator.passes", "load_scene": "io.scene_file"}
 
 
 def _api() -> None:

@@ -138,7 +138,7 @@ def _scoped(name: str, fn):
     return run
 
 
-def _keys(cfg: PassConfig, sid, pass_index):
+def cell_sample_index(cfg: PassConfig, sid, pass_index):
     """(cell, global sample index) of a pass sample id."""
     n_cells = cfg.layout.n_cells
     j = sid // n_cells
@@ -210,7 +210,7 @@ def camera_uniforms(seed, cell, s, rng: str = DEFAULT_RNG):
 
 def camera_sample(scene, cfg: PassConfig, seed, pass_index, sid):
     """Camera ray of one pass sample, the sample's key (see ``PoolState.key``) and its index."""
-    cell, s = _keys(cfg, sid, pass_index)
+    cell, s = cell_sample_index(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
     jit, u_lens = fence(camera_uniforms(seed, cell, s, cfg.rng))
     # (the same hash chain as inside camera_uniforms: XLA computes it once)
@@ -300,7 +300,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     def lane_keys(sid, key, bounce):
         if cfg.rng == "hash":
             return bounce_hash(key, bounce)
-        cell, s = _keys(cfg, jnp.maximum(sid, 0), pass_index)
+        cell, s = cell_sample_index(cfg, jnp.maximum(sid, 0), pass_index)
         return lane_hash(seed, cell, s, bounce, cfg.rng)
 
     packed = cfg.state == "packed"

@@ -51,7 +51,7 @@ def fresnel_dielectric(cos_i, eta):
     return jnp.where(tir, 1.0, jnp.clip(f, 0.0, 1.0)), cos_t
 
 
-def _phong_cos_pow(cos_a, e):
+def phong_cos_pow(cos_a, e):
     """cos^e for cos in (0, 1], 0 elsewhere; stable for e in [1e-3, 1e6]."""
     c = jnp.clip(cos_a, 1e-30, 1.0)
     return jnp.where(cos_a > 0, jnp.exp(e * jnp.log(c)), 0.0)
@@ -91,7 +91,7 @@ def eval_bsdf(features, mats, mid, wo, wi, n, ns=None):
         pdf = pdf + w_d * jnp.maximum(cos_i, 0.0) * INV_PI
     if "glossy" in features.lobes:
         e = mats.specex[mid]
-        lobe = _phong_cos_pow(dot(wi, reflect(-wo, nf)), e)
+        lobe = phong_cos_pow(dot(wi, reflect(-wo, nf)), e)
         f = f + w_g * mats.specrgb[mid] * (e + 2.0) * INV_2PI * lobe
         pdf = pdf + w_g * (e + 1.0) * INV_2PI * lobe
     f_cos = jnp.where(above, f * cos_i, 0.0)

@@ -18,7 +18,7 @@ tests/test_distributed.py):
 * with ``reduction="ordered"`` (all-gather, then the parts added to the running image one by one
   in device order), the D-device image to the plain single-device render with the same k
   (``devices=None, spp_per_pass=k``): the additions happen in the same order;
-* with ``reduction="psum"`` (the default), the D-device image to :func:`partitioned_reference`
+* with ``reduction="psum"`` (the default), the D-device image to :func:`reference.partitioned_reference`
   (one device: each global pass's partial images summed in device order, then added to the
   running image) wherever the all-reduce sums in device order, as XLA's CPU all-reduce does;
   NCCL's ring order is fixed for a given machine but not device order. Against the plain
@@ -271,7 +271,7 @@ def balanced_spp_per_pass(n_cells: int, spp: int, n_devices: int) -> int:
     """Samples per cell per pass for ``n_devices``: near the single-device default for
     ``ceil(spp / n_devices)`` samples, chosen among [k0/2, 2 k0] to leave the fewest device
     slots idle in the last global pass (ties: the k closest to k0)."""
-    from ..render import default_spp_per_pass
+    from ..integrator.passes import default_spp_per_pass
 
     per = math.ceil(spp / n_devices)
     k0 = default_spp_per_pass(n_cells, per)
@@ -322,14 +322,14 @@ def make_step(cfg, mesh: Mesh, reduction: str = "psum"):
     """The jitted global pass: (scene, total, seed, q[D], k_valid[D]) -> (total', nonfinite,
     segments); ``total`` is donated and, like scene and seed, replicated on the mesh. Cached
     per (cfg, mesh, reduction): a second render of the same configuration compiles nothing."""
-    from ..render import _pass_body
+    from ..integrator.passes import pass_body
 
     if reduction not in REDUCTIONS:
         raise ValueError(f"unknown reduction {reduction!r}; expected one of {REDUCTIONS}")
     n = mesh.devices.size
 
     def local(scene, total, seed, q, kv):
-        part, nonfinite, segments = _pass_body(scene, jnp.zeros_like(total), seed, q[0], kv[0], cfg)
+        part, nonfinite, segments = pass_body(scene, jnp.zeros_like(total), seed, q[0], kv[0], cfg)
         return (_accumulate(total, part, reduction, n), jax.lax.psum(nonfinite, AXIS),
                 jax.lax.psum(segments, AXIS))
 
@@ -382,34 +382,8 @@ def zeros_replicated(shape, dtype, mesh: Mesh):
 
 
 # ---------------------------------------------------------------------------------------------
-# References and measurements
+# Measurements
 # ---------------------------------------------------------------------------------------------
-
-
-def partitioned_reference(scene, *, spp: int, n_devices: int, spp_per_pass: int, key=0,
-                          depth: int | None = None, filter: str = "box", nee: bool = True,
-                          pool_size: int | None = None, variant: str = "regen"):
-    """On one device, what an ``n_devices`` render computes: for every global pass, the
-    devices' sub-passes one after another, their partial images added in device order, then
-    added to the running sum. Returns (image, nonfinite, segments)."""
-    from ..render import RenderSession, _pass_step_traced, compiler_options
-
-    s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
-                      pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass)
-    total = jnp.zeros_like(s._total)
-    # compiled with the sessions' options, so that the arithmetic is theirs bit for bit
-    step = _pass_step_traced.lower(scene, total, np.uint32(s.seed), np.int32(0), np.int32(0),
-                                   cfg=s.cfg).compile(compiler_options(jax.devices()[0].platform))
-    nonfinite = segments = 0
-    for entries in plan(spp, s.cfg.k, n_devices):
-        acc = None
-        for q, kv in entries:
-            part, nf, seg = step(scene, jnp.zeros_like(total), np.uint32(s.seed), np.int32(q), np.int32(kv))
-            acc = part if acc is None else acc + part
-            nonfinite += int(nf)
-            segments += int(seg)
-        total = total + acc
-    return np.asarray(total / spp, np.float32), nonfinite, segments
 
 
 def time_reduction(devices: list, shape, dtype=np.float32, reduction: str = "psum",

@@ -27,8 +27,9 @@ import numpy as np
 
 from ..build import build_scene
 from ..bundled import bundled_scene
-from ..metrics import relmse
-from ..render import RenderSession, default_pool_size, device_kind
+from ..converge import first_below
+from ..integrator.passes import default_pool_size, device_kind
+from ..render import RenderSession
 from ..integrator.wavefront import DEFAULT_RNG, INTERSECTS, PACKED_FIELDS, STATES
 from ..io.scene_file import load_scene
 
@@ -157,7 +158,7 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
         s = WorkerSession(scene, spp=1 << 16, workers=workers, pool=worker_pool, **kw)
         try:
             s.compile()
-            r = _first_below(_snapshot_points(s), reference, target, max_seconds)
+            r = first_below(_snapshot_points(s), reference, target, max_seconds)
             s.stop()  # after their current passes: a shared pool's workers stay for the next run
         finally:
             s.close()
@@ -165,7 +166,7 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
     else:
         s = RenderSession(scene, spp=1 << 20, devices=devices, **kw)
         s.compile()
-        r = _first_below(_pass_points(s), reference, target, max_seconds)
+        r = first_below(_pass_points(s), reference, target, max_seconds)
     r["fences"] = s.cfg.fences
     r["intersect"] = intersect
     r["state"] = state
@@ -186,20 +187,6 @@ def _snapshot_points(s):
         yield sum(snap.worker_spp), snap.render_seconds, snap.image
         if s.done:
             return
-
-
-def _first_below(points, reference, target, max_seconds) -> dict:
-    """The first point whose relMSE is at most ``target``, looking until ``max_seconds``."""
-    trace = []
-    for spp, secs, img in points:
-        e = relmse(img, reference)
-        trace.append((spp, round(secs, 3), e))
-        if e <= target:
-            return {"target": target, "seconds": secs, "spp": spp, "relmse": e, "trace": trace[-5:]}
-        if secs >= max_seconds:
-            break
-    return {"target": target, "seconds": None, "spp": spp, "relmse": e, "trace": trace[-5:],
-            "note": f"not reached in {max_seconds} s"}
 
 
 def _parser() -> argparse.ArgumentParser:

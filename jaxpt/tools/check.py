@@ -729,13 +729,13 @@ def _ks_uniform(x):
 def _glossy_overflow(probe):
     import jax.numpy as jnp
 
-    from ..kernels.materials import _phong_cos_pow
+    from ..kernels.materials import phong_cos_pow
 
     bad = 0
     worst = []
     for e in (1e-3, 1.0, 1e3, 1e6, 1e7):
         cos = np.array([-1.0, -1e-30, 0.0, 1e-38, 1e-30, 1e-6, 0.5, 1 - 1e-7, 1.0], np.float32)
-        v = np.asarray(_phong_cos_pow(jnp.asarray(cos), jnp.asarray(np.float32(e))))
+        v = np.asarray(phong_cos_pow(jnp.asarray(cos), jnp.asarray(np.float32(e))))
         norm = (np.float32(e) + np.float32(2)) / np.float32(2 * math.pi)
         vals = norm * v
         bad += int(np.sum(~np.isfinite(vals) | (vals < 0) | (v > 1)))

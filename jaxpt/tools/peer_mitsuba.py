@@ -58,8 +58,8 @@ from pathlib import Path
 import numpy as np
 
 from ..build import medium_layout, object_to_world
-from ..converge import (REFERENCE_SPP_FACTOR, check_plot_available, desc_for, fit_slope, format_report,
-                        load_reference, parse_spp_points, plot_convergence, point_metrics)
+from ..converge import (REFERENCE_SPP_FACTOR, check_plot_available, desc_for, first_below, fit_slope,
+                        format_report, load_reference, parse_spp_points, plot_convergence, point_metrics)
 from ..io.description import MaterialDesc, SceneDesc
 from ..io.scene_file import load_scene
 
@@ -321,9 +321,7 @@ def peer_time_to_error(mi_scene, reference, *, increment: int, target=1e-2, max_
     """Seconds of Mitsuba rendering until relMSE <= target, rendering ``increment`` spp at a
     time (each with its own seed, averaged with spp weights, exact for the box filter); the
     increment's kernel is compiled by a warm-up render that is not counted. The points are
-    read as jaxpt's are (``jaxpt.tools.bench``)."""
-    from .bench import _first_below
-
+    read as jaxpt's are (``jaxpt.converge.first_below``)."""
     render_mitsuba(mi_scene, [increment], seed0=50_000)
 
     def points():
@@ -336,7 +334,7 @@ def peer_time_to_error(mi_scene, reference, *, increment: int, target=1e-2, max_
             secs += dt
             yield spp, secs, acc / spp
 
-    return _first_below(points(), reference, target, max_seconds)
+    return first_below(points(), reference, target, max_seconds)
 
 
 def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resolution=None, depth=None,
