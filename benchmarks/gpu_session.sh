@@ -30,9 +30,6 @@
 #         seconds to relMSE 1e-2. ~1.5 min.
 # PART 12: the medium scene's convergence beside Mitsuba's volpath integrator
 #         (benchmarks/convergence_bundled.py --scenes medium, 400x400). ~2 min.
-# PART 13: the Pallas nearest hit inside the pass (RenderSession(intersect="pallas")) against
-#         XLA's, and the packed (float16) lane state against float32, seed scene 800x800:
-#         samples/s and seconds to relMSE 1e-2. ~3 min.
 # PART 14: the cost of the reference-free error estimate (RenderSession(noise=True)): the seed
 #         scene at 800x800, 256 and 1024 spp, with and without it (benchmarks/bench_noise.py). ~1 min.
 #
@@ -143,12 +140,6 @@ fi
 if want 12; then
     run timeout 240 python3 benchmarks/convergence_bundled.py --resolution 400x400 --scenes medium \
         --out "$out/conv_medium" >"$out/convergence_medium.md"
-fi
-if want 13; then
-    run timeout 200 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen --nee on \
-        --intersect xla,pallas --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_pallas_pass.json"
-    run timeout 200 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen --nee on \
-        --state f32,packed --reference $ref --max-seconds 20 --mitsuba off --json >"$out/bench_packed.json"
 fi
 if want 14; then
     run timeout 120 python3 benchmarks/bench_noise.py --resolution 800 --spp 256 --rounds 2 >>"$log"

@@ -50,10 +50,6 @@ BENCHMARKS = {
         "cost of RenderSession(noise=True), the reference-free error estimate",
         "--resolution 800 --spp 256 --rounds 2",
         "text"),
-    "bench_pallas": (
-        "Pallas nearest-hit kernel against XLA's, ms per call and rays/s per block size",
-        "--json > benchmarks/results/pallas.json",
-        "JSON on stdout (--json; after the text rows)"),
     "scaling": (
         "multi-device scaling of one render: speedup, efficiency, reduction time",
         "--json > benchmarks/results/scaling.json",
@@ -81,7 +77,7 @@ BENCHMARKS = {
         "text"),
     "gpu_session": (
         "the GPU figures of docs/PERF.md and docs/CONVERGENCE.md, in numbered parts",
-        "10,13 benchmarks/results/gpu",
+        "10 benchmarks/results/gpu",
         "JSON files and log*.txt in OUTDIR"),
     "pack_mitsuba_wheels": (
         "(setup, not a measurement) packs Mitsuba 3 wheels into .whl/ for an offline GPU machine",

@@ -24,7 +24,7 @@ from .scene import Scene
 from .kernels.vecmath import round_up
 from .integrator.passes import (compiler_options, default_pool_size, default_spp_per_pass, pass_step,
                                 pass_step_traced)
-from .integrator.wavefront import DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, STATES, VARIANTS, PassConfig
+from .integrator.wavefront import DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig
 
 
 # Pool sizes are rounded up to a multiple of this many lanes. On a CPU every loop over the pool's
@@ -228,17 +228,6 @@ class RenderSession:
         pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md),
         off on an accelerator. The image is the same up to float rounding (bit
         for bit in most configurations measured).
-      intersect: the nearest-hit kernel of camera and shadow rays: ``"xla"`` (default) or
-        ``"pallas"`` (:mod:`jaxpt.kernels.pallas_hit`: one Pallas kernel with the scene's cubes and
-        spheres baked in as constants, so every change of a scene value compiles a new pass; no
-        meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
-        is slow). The hits are the same; on an H200 the seed scene's pass
-        gained 3-6% samples/s (docs/PERF.md).
-      state: the path pool's lane state between segments: ``"f32"`` (default, the working
-        precision) or ``"packed"`` (throughput and eta2 stored as float16 and computed in
-        float32: 8 fewer bytes per lane; each stored throughput is rounded by up to 2^-11
-        relative, which can bias an image by about that much per segment where the rounding does
-        not average out: not for reference checks; an experiment, docs/PERF.md).
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then updates its statistics on the device (four more film-sized arrays), so it
@@ -251,7 +240,7 @@ class RenderSession:
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
                  rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
-                 intersect: str = "xla", state: str = "f32", noise: bool = False):
+                 noise: bool = False):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
@@ -260,10 +249,6 @@ class RenderSession:
             raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
         if light_sampling not in LIGHT_SAMPLINGS:
             raise ValueError(f"unknown light_sampling {light_sampling!r}; expected one of {LIGHT_SAMPLINGS}")
-        if state not in STATES:
-            raise ValueError(f"unknown state {state!r}; expected one of {STATES}")
-        if intersect not in INTERSECTS:
-            raise ValueError(f"unknown intersect {intersect!r}; expected one of {INTERSECTS}")
         cam = scene.camera
         layout = FilmLayout(cam.width, cam.height, check_filter(filter))
         device_list = None
@@ -288,17 +273,8 @@ class RenderSession:
         self.seed = seed_from_key(key)
         self._platform = (device_list or jax.devices())[0].platform  # where the pass runs
         fences = self._platform == "cpu" if fences is None else bool(fences)
-        baked = None
-        if intersect == "pallas":
-            from .kernels.pallas_hit import baked_primitives
-
-            if np.dtype(cam.eye.dtype) != np.float32:
-                raise ValueError("intersect='pallas' renders in float32 only")
-            baked = baked_primitives(scene)
         self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
-                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences,
-                              pallas=baked, pallas_interpret=baked is not None and self._platform == "cpu",
-                              state=state)
+                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences)
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0

@@ -40,9 +40,9 @@ def _while_eqns(jaxpr):
                     yield from _while_eqns(inner)
 
 
-def _carried_lane_bytes(scene, pool, rng, state="f32"):
+def _carried_lane_bytes(scene, pool, rng):
     """Bytes per lane of the while loop's carry, read from the traced program itself."""
-    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng, state=state)
+    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng)
     assert s.cfg.pool == pool
     jaxpr = jax.make_jaxpr(lambda *a: pass_body(*a, cfg=s.cfg))(*s._args(4))
     loops = list(_while_eqns(jaxpr.jaxpr))
@@ -51,14 +51,12 @@ def _carried_lane_bytes(scene, pool, rng, state="f32"):
     return sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in avals if a.shape and a.shape[0] == pool)
 
 
-@pytest.mark.parametrize("rng,state", [("sobol", "f32"), ("hash", "f32"), ("sobol", "packed")])
+@pytest.mark.parametrize("rng", ["sobol", "hash"])
 @pytest.mark.parametrize("name", ["cornell.txt", "medium.txt"])
-def test_lane_bytes_is_what_the_loop_carries(name, rng, state):
+def test_lane_bytes_is_what_the_loop_carries(name, rng):
     scene = build_scene(_small(SCENES / name))
     pool = 96  # differs from the pass buffer's length (k * cells = 256 at 8x8, 4 spp)
-    assert bench.lane_bytes(scene, rng, state) == _carried_lane_bytes(scene, pool, rng, state)
-    if state == "packed":  # 4 float32 values of the lane become float16
-        assert bench.lane_bytes(scene, rng, state) == bench.lane_bytes(scene, rng) - 8
+    assert bench.lane_bytes(scene, rng) == _carried_lane_bytes(scene, pool, rng)
 
 
 def test_bandwidth_bound_arithmetic():
@@ -90,17 +88,10 @@ def test_ratios_pick_the_fastest_nee_run_and_the_nee_time_to_error():
 
 def test_bench_json_report(capsys):
     rc = bench.main(["--resolution", "16x16", "--spp", "2", "--variants", "regen", "--nee", "on",
-                     "--mitsuba", "off", "--intersect", "xla,pallas", "--json"])
+                     "--mitsuba", "off", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    r, rp = out["runs"]
-    # the Pallas nearest hit (its interpreter on a CPU) renders the same image
-    assert (r["intersect"], rp["intersect"]) == ("xla", "pallas") and rp["image_mean"] == r["image_mean"]
-    with pytest.raises(SystemExit):
-        bench.main(["--intersect", "cuda"])
-    mesh = ["--scenes", str(SCENES / "mesh.txt"), "--intersect", "pallas", "--mitsuba", "off"]
-    assert bench.main(mesh) == 2
-    assert "does not support scenes with meshes" in capsys.readouterr().err
+    (r,) = out["runs"]
     assert r["spp"] == 2 and r["nee"] is True and r["samples_per_second"] > 0
     assert 3.0 <= r["segments_per_sample"] <= 8.0  # the seed scene at depth 8
     bw = r["bandwidth"]

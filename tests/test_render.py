@@ -15,7 +15,7 @@ from scipy import stats
 
 from conftest import box_scene
 from jaxpt.build import build_scene
-from jaxpt.metrics import block_means, relmse
+from jaxpt.metrics import block_means
 from jaxpt.render import RenderSession, render
 from jaxpt.io.scene_file import load_scene, parse_scene
 
@@ -117,31 +117,6 @@ def test_seed_scene_matches_independent_reference(reference_100, light_sampling)
         # The same test must catch a biased estimator: truncating paths at depth 4.
         t_bad, *_ = _two_seed_stat(lambda s: render(sc, spp=32, key=s, depth=4), ref_b, 10)
         assert t_bad > 3 * limit, t_bad
-
-
-def test_packed_state_is_unbiased_and_close_to_float32(reference_100):
-    """state="packed" (throughput and eta2 as float16 between segments): the block test
-    against the independent reference as above, and seed 1's image within float16 rounding of
-    the float32 state's: float16 changes
-    some paths' later decisions, so the images differ, but by under 2% of the relMSE between
-    two seeds (measured 0.2%), and the image means by under 1e-3 (measured 9e-5)."""
-    sc = build_scene(seed_desc(100))
-    ref_b = block_means(reference_100, 10)
-
-    def image(seed, state):
-        s = RenderSession(sc, spp=32, key=seed, state=state)
-        for _ in s.passes():
-            pass
-        assert s.nonfinite_samples == 0
-        return s.image().astype(np.float64)
-
-    t, _, a, c = _two_seed_stat(lambda s: image(s, "packed"), ref_b, 10)
-    assert t < stats.f.ppf(0.999, ref_b.size, ref_b.size), t
-    f32 = image(1, "f32")
-    assert 0 < relmse(a, f32) < 0.02 * relmse(c, f32), (relmse(a, f32), relmse(c, f32))
-    assert abs(a.mean() / f32.mean() - 1) < 1e-3
-    with pytest.raises(ValueError, match="unknown state"):
-        RenderSession(sc, spp=1, state="f8")
 
 
 def test_nee_and_plain_pt_agree_and_nee_wins(reference_100):

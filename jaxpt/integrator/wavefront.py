@@ -23,7 +23,7 @@ from ..kernels.camera import generate_ray
 from ..kernels.film import FilmLayout, film_point
 from ..kernels.lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
 from ..kernels.materials import eval_bsdf, has_continuous, sample_bsdf
-from ..kernels.shapes import Hit, SurfacePoint, kind_counts, nearest_hit_lanes, offset_origin, surface_point
+from ..kernels.shapes import Hit, SurfacePoint, nearest_hit_lanes, offset_origin, surface_point
 from ..kernels.vecmath import dot
 
 VARIANTS = ("regen", "mask", "compact", "sort")
@@ -59,14 +59,8 @@ class PassConfig:
     # for near faces; fewer samples to an error, dearer per sample on the CPU: docs/PERF.md)
     fences: bool = False  # fusion fences (jaxpt.kernels.fusion): stage outputs computed once and
     # stored, not recomputed in each consumer; on by default on a CPU (docs/PERF.md)
-    pallas: tuple | None = None  # the scene's cubes and spheres baked for the Pallas nearest hit
-    # (jaxpt.kernels.pallas_hit.baked_primitives; None: XLA's nearest_hit_lanes, the default)
-    pallas_interpret: bool = False  # run that kernel in Pallas's interpreter (on a CPU)
     lens: str = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
     # lens's edge: the boundary term of the aperture derivative)
-    state: str = "f32"  # the loop's lane state: "f32" (working precision) or "packed"
-    # (float16: throughput and eta2 kept as float16 between segments, computed in
-    # float32; an experiment, docs/PERF.md)
 
 
 class PoolState(NamedTuple):
@@ -90,26 +84,6 @@ class PoolState(NamedTuple):
     medium: jax.Array | None = None  # (P,) material id of the medium the ray is in, -1 none
     v_prev: jax.Array | None = None  # (P,3) last scattering vertex (MIS across matched boundaries)
     s_index: jax.Array | None = None  # (P,) uint32 the lane's sample index in its cell (rng "sobol")
-
-
-STATES = ("f32", "packed")
-# The float16 fields of a "packed" state: the throughput (bounded by Russian roulette and the
-# weights' bounds) and eta2, each rounded by up to 2^-11 relative where it is stored (a bias of
-# up to that size where every path carries the same value: the stability case
-# media_camera_inside measures 2.6e-4 against its 1e-4 tolerance). The rest stays float32:
-# radiance and pdfs exceed float16's range (65504: an emitter of EMITTANCE 1e6 seen directly, a
-# SPECEX 1e6 lobe's pdf of about 1.6e5), and a float16 direction (5e-4 rad) lets a chain of 512
-# total internal reflections in a sphere wander out of its angle (tir_depth_512 fails with it).
-PACKED_FIELDS = ("beta", "eta2")
-
-
-def _pack(st: PoolState) -> PoolState:
-    """The "packed" state between segments: ``PACKED_FIELDS`` as float16 (round to nearest)."""
-    return st._replace(**{f: getattr(st, f).astype(jnp.float16) for f in PACKED_FIELDS})
-
-
-def _unpack(st: PoolState, dt) -> PoolState:
-    return st._replace(**{f: getattr(st, f).astype(dt) for f in PACKED_FIELDS})
 
 
 def _permute_lanes(st: PoolState, variant: str) -> PoolState:
@@ -148,7 +122,6 @@ def cell_sample_index(cfg: PassConfig, sid, pass_index):
 
 RNGS = ("sobol", "hash", "threefry")
 LIGHT_SAMPLINGS = ("area", "solid_angle")
-INTERSECTS = ("xla", "pallas")  # the nearest hit: XLA's nearest_hit_lanes or jaxpt.kernels.pallas_hit
 DEFAULT_RNG = "sobol"  # docs/PERF.md: 16% fewer samples to equal error on the seed scene
 
 
@@ -279,16 +252,8 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     seed = jnp.asarray(seed, jnp.uint32)
 
     cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
-    if cfg.pallas is not None:  # one Pallas kernel per batch of rays (intersect="pallas")
-        from ..kernels.pallas_hit import nearest_hit_baked
-
-        counts = kind_counts(scene)
-
-        def nearest(o, d, mesh_tmax=None, mesh_any_hit=False):  # no meshes: the mesh arguments are moot
-            return nearest_hit_baked(cfg.pallas, counts, o, d, interpret=cfg.pallas_interpret)
-    else:
-        def nearest(o, d, mesh_tmax=None, mesh_any_hit=False):
-            return nearest_hit_lanes(scene, o, d, mesh_tmax=mesh_tmax, mesh_any_hit=mesh_any_hit)
+    def nearest(o, d, mesh_tmax=None, mesh_any_hit=False):
+        return nearest_hit_lanes(scene, o, d, mesh_tmax=mesh_tmax, mesh_any_hit=mesh_any_hit)
     if scene.meshes is None:
         def hit_fn(o, d, live):
             return nearest(o, d)
@@ -303,7 +268,6 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         cell, s = cell_sample_index(cfg, jnp.maximum(sid, 0), pass_index)
         return lane_hash(seed, cell, s, bounce, cfg.rng)
 
-    packed = cfg.state == "packed"
     permute = cfg.variant in ("compact", "sort") and not scan
     regen = cfg.variant in ("regen", "sort") and not scan
 
@@ -543,8 +507,6 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
 
     def body(st: PoolState) -> PoolState:
         """One iteration of the loop: the wavefront stages over every lane of the pool."""
-        if packed:
-            st = _unpack(st, dt)
         if permute:
             st = _permute_lanes(st, cfg.variant)
         st, active = regenerate(st)
@@ -561,7 +523,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         st, end = roulette(st, sc, end, rand)
         st = advance(st, v, fl, sc, going)
         st = write(st, active, end)
-        return _pack(st) if packed else st
+        return st
 
     def cond(st: PoolState):
         return (st.next_id < n_total) | jnp.any(st.sid >= 0)
@@ -576,8 +538,6 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
         nonfinite=jnp.zeros((), jnp.int32), segments=jnp.zeros((), jnp.int32),
         medium=jnp.full((P,), -1, jnp.int32) if med else None, v_prev=z3 if med else None,
         s_index=jnp.zeros((P,), jnp.uint32) if cfg.rng == "sobol" else None)
-    if packed:
-        init = _pack(init)
     with fences(traced_one(k_valid, dt) if cfg.fences else None):
         if cfg.depth <= 0:
             final = init
@@ -586,8 +546,6 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             final, _ = jax.lax.scan(lambda st, _: (body(st), None), init, None, length=cfg.depth)
         else:
             final = jax.lax.while_loop(cond, body, init)
-    if packed:
-        final = _unpack(final, dt)
     if scan:
         ok = jnp.all(jnp.isfinite(final.L), axis=-1) & (jnp.arange(P, dtype=jnp.int32) < n_total)
         buf = jnp.where(ok[:, None], final.L, 0.0).reshape(cfg.k, lay.cells_h, lay.cells_w, 3)

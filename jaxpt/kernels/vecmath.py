@@ -54,8 +54,7 @@ def apply_linear(m, v):
 
 def safe_div(a, b):
     """a / b with b == 0 giving a large finite value of a's sign, not inf/NaN."""
-    # Python scalars (weakly typed: b's dtype), not a negated constant array, which Pallas's
-    # Triton lowering cannot take (jaxpt.kernels.pallas_hit).
+    # Python scalars (weakly typed: the result keeps b's dtype).
     return a / jnp.where(jnp.abs(b) < 1e-30, jnp.where(b < 0, -1e-30, 1e-30), b)
 
 

@@ -30,7 +30,7 @@ from ..bundled import bundled_scene
 from ..converge import first_below
 from ..integrator.passes import default_pool_size, device_kind
 from ..render import RenderSession
-from ..integrator.wavefront import DEFAULT_RNG, INTERSECTS, PACKED_FIELDS, STATES
+from ..integrator.wavefront import DEFAULT_RNG
 from ..io.scene_file import load_scene
 
 
@@ -47,14 +47,12 @@ def _peak_bytes() -> int | None:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def lane_bytes(scene, rng: str = DEFAULT_RNG, state: str = "f32") -> int:
-    """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``;
-    ``state="packed"``: beta and eta2 in float16)."""
+def lane_bytes(scene, rng: str = DEFAULT_RNG) -> int:
+    """Bytes of pool state per lane, as the while loop carries it (see ``wavefront.PoolState``)."""
     f = 4 if scene.camera.eye.dtype == np.float32 else 8
-    half = PACKED_FIELDS if state == "packed" else ()
-    # sid, bounce (int32), key (uint32); the float fields (float16 where packed); delta_prev (bool)
+    # sid, bounce (int32), key (uint32); the float fields; delta_prev (bool)
     widths = {"o": 3, "d": 3, "beta": 3, "L": 3, "pdf_prev": 1, "eta2": 1}
-    n = 4 + 4 + 4 + sum(w * (2 if k in half else f) for k, w in widths.items()) + 1
+    n = 4 + 4 + 4 + sum(w * f for w in widths.values()) + 1
     if scene.features.media:
         n += 4 + 3 * f  # medium id, last scattering vertex
     if rng == "sobol":
@@ -91,15 +89,14 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
-               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None,
-               intersect="xla", state="f32"):
+               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None):
     """One timed render; returns a dict of measurements (compile excluded from rates).
     ``workers``: on CPU worker processes (:mod:`jaxpt.parallel.workers`) instead of ``devices``; their
     rate is that of the whole render (the workers report no warm-up pass apart).
     ``worker_pool``: a :class:`jaxpt.parallel.workers.WorkerPool` of ``workers`` processes to render on
     (default: processes of the run's own)."""
     kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
-              light_sampling=light_sampling, fences=fences, **_experiments(intersect, state))
+              light_sampling=light_sampling, fences=fences)
     if workers:
         from ..parallel.workers import WorkerSession
 
@@ -123,8 +120,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     return {
         "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
         "devices": s.n_workers if workers else s.n_devices, "workers": workers, "rng": rng,
-        "light_sampling": light_sampling, "fences": s.cfg.fences, "intersect": intersect,
-        "state": state,
+        "light_sampling": light_sampling, "fences": s.cfg.fences,
         "spp_per_pass": s.cfg.k, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
@@ -135,23 +131,15 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     }
 
 
-def _experiments(intersect: str, state: str) -> dict:
-    """The session options of the experimental levers (``intersect``, ``state``), only where
-    they differ from the defaults (worker processes take the defaults only: ``main`` refuses
-    the experiments with workers)."""
-    chosen = (("intersect", intersect, "xla"), ("state", state, "f32"))
-    return {k: v for k, v, default in chosen if v != default}
-
-
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
                   seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
-                  fences=None, workers=None, worker_pool=None, intersect="xla", state="f32"):
+                  fences=None, workers=None, worker_pool=None):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target. ``workers``:
     on CPU worker processes: the error of each snapshot (:meth:`WorkerSession.snapshot`, taken
     while the workers go on), timed at the end of the last pass that the snapshot holds
     (``worker_pool``: as for :func:`throughput`)."""
     kw = dict(key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
-              light_sampling=light_sampling, fences=fences, **_experiments(intersect, state))
+              light_sampling=light_sampling, fences=fences)
     if workers:
         from ..parallel.workers import WorkerSession
 
@@ -168,8 +156,6 @@ def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", m
         s.compile()
         r = first_below(_pass_points(s), reference, target, max_seconds)
     r["fences"] = s.cfg.fences
-    r["intersect"] = intersect
-    r["state"] = state
     return r
 
 
@@ -218,10 +204,6 @@ def _parser() -> argparse.ArgumentParser:
                    "solid_angle (near cube-light faces by solid angle)")
     p.add_argument("--fences", default="auto", help="comma list: auto (the default: on on a CPU), "
                    "on, off (fusion fences, jaxpt.kernels.fusion)")
-    p.add_argument("--intersect", default="xla", help="comma list: xla (the default), pallas (one "
-                   "Pallas kernel for the nearest hit, scene values baked in: jaxpt.kernels.pallas_hit)")
-    p.add_argument("--state", default="f32", help="comma list: f32 (the default), packed (the "
-                   "pool's throughput and eta2 in float16 between segments)")
     p.add_argument("--devices", default=None, metavar="N|all|one",
                    help="devices per render (default as jaxpt render: on a CPU one device per core)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
@@ -240,14 +222,6 @@ def main(argv=None) -> int:
     for f in a.fences.split(","):
         if f not in _FENCES:
             p.error(f"--fences {f!r}: expected auto, on or off")
-    for x in a.intersect.split(","):
-        if x not in INTERSECTS:
-            p.error(f"--intersect {x!r}: expected one of {', '.join(INTERSECTS)}")
-    for x in a.state.split(","):
-        if x not in STATES:
-            p.error(f"--state {x!r}: expected one of {', '.join(STATES)}")
-    if a.workers and (a.intersect != "xla" or a.state != "f32"):
-        p.error("--intersect and --state run in this process only, not with --workers")
 
     from ..parallel import distributed
     from . import peer_mitsuba
@@ -292,32 +266,28 @@ def main(argv=None) -> int:
         for si, path in enumerate(scenes):
             desc = load_scene(path).with_camera(width=w, height=h)
             scene = build_scene(desc)
-            if "pallas" in a.intersect.split(",") and scene.meshes is not None:
-                print(f"jaxpt bench: {path}: --intersect pallas does not support scenes with meshes",
-                      file=sys.stderr)
-                return 2
             pools = [int(x) for x in a.pool_sizes.split(",")] if a.pool_sizes else [None]
             for variant in a.variants.split(","):
                 for nee in a.nee.split(","):
                     for pool in pools:
-                        for rng, ls, fe, ix, stt in _choices(a):
+                        for rng, ls, fe in _choices(a):
                             r = throughput(scene, spp=spp, nee=nee == "on", variant=variant,
                                            pool_size=pool, devices=devices, rng=rng, light_sampling=ls,
                                            fences=fe, workers=a.workers,
-                                           worker_pool=worker_pool, intersect=ix, state=stt)
+                                           worker_pool=worker_pool)
                             r["scene"] = path
-                            r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng, stt), copy_bps)
+                            r["bandwidth"] = bandwidth_bound(r, lane_bytes(scene, rng), copy_bps)
                             out["runs"].append(r)
                             _log(r)
             ref = None
             if a.reference and si == 0:
                 ref, _ = load_reference(a.reference, w, h)
                 for nee in a.nee.split(","):
-                    for rng, ls, fe, ix, stt in _choices(a):
+                    for rng, ls, fe in _choices(a):
                         r = time_to_error(scene, ref, target=a.target, nee=nee == "on",
                                           max_seconds=a.max_seconds, devices=devices, rng=rng,
                                           light_sampling=ls, fences=fe, workers=a.workers,
-                                          worker_pool=worker_pool, intersect=ix, state=stt)
+                                          worker_pool=worker_pool)
                         r.update(scene=path, nee=nee == "on", rng=rng, light_sampling=ls)
                         out.setdefault("time_to_error", []).append(r)
                         _log(r)
@@ -336,9 +306,9 @@ _FENCES = {"auto": None, "on": True, "off": False}
 
 
 def _choices(a):
-    """(rng, light_sampling, fences, intersect, state) of the command line, the first of each first."""
-    return [(r, ls, _FENCES[f], x, st) for r in a.rng.split(",") for ls in a.light_sampling.split(",")
-            for f in a.fences.split(",") for x in a.intersect.split(",") for st in a.state.split(",")]
+    """(rng, light_sampling, fences) of the command line, the first of each first."""
+    return [(r, ls, _FENCES[f]) for r in a.rng.split(",") for ls in a.light_sampling.split(",")
+            for f in a.fences.split(",")]
 
 
 def _mitsuba_runs(peer, desc, path, out, ref, spp, a) -> dict:
@@ -388,7 +358,7 @@ def ratios(out: dict) -> list[dict]:
 
 
 def _log(r):
-    keys = ("renderer", "scene", "variant", "nee", "rng", "light_sampling", "fences", "intersect", "state",
+    keys = ("renderer", "scene", "variant", "nee", "rng", "light_sampling", "fences",
             "devices", "pool_size", "spp", "compile_seconds",
             "samples_per_second", "segments_per_second", "peak_bytes", "seconds", "relmse",
             "samples_per_second_ratio", "seconds_to_target_ratio")

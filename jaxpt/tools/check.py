@@ -135,8 +135,7 @@ class Probe:
     the case's own numbering (1, 2, ...); each renders with :func:`case_seed` of the case's name.
     ``alpha``: the false-alarm rate of each of the case's statistical comparisons."""
 
-    def __init__(self, state: str = "f32", name: str = "", salt: int = 0, alpha: float | None = None):
-        self.state = state  # the pool's lane state (RenderSession(state=...))
+    def __init__(self, name: str = "", salt: int = 0, alpha: float | None = None):
         self.name = name
         self.salt = int(salt)
         self.alpha = CASE_ALPHA if alpha is None else float(alpha)
@@ -152,13 +151,12 @@ class Probe:
         dt = np.dtype(dtype)
         key = self.key(key)
         try:
-            ck = (desc, spp, key, depth, nee, dt.name, filter, self.state)
+            ck = (desc, spp, key, depth, nee, dt.name, filter)
             hash(ck)
         except TypeError:
-            ck = (repr(desc), spp, key, depth, nee, dt.name, filter, self.state)
+            ck = (repr(desc), spp, key, depth, nee, dt.name, filter)
         if ck not in _CACHE:
-            _CACHE[ck] = _render(desc, spp=spp, key=key, depth=depth, nee=nee, dtype=dt, filter=filter,
-                                 state=self.state)
+            _CACHE[ck] = _render(desc, spp=spp, key=key, depth=depth, nee=nee, dtype=dt, filter=filter)
         img, nonfinite = _CACHE[ck]
         self.images += 1
         self.nonfinite += nonfinite
@@ -166,7 +164,7 @@ class Probe:
         return img
 
 
-def _render(desc, *, spp, key, depth, nee, dtype, filter, state="f32"):
+def _render(desc, *, spp, key, depth, nee, dtype, filter):
     import jax
 
     from ..build import build_scene
@@ -174,7 +172,7 @@ def _render(desc, *, spp, key, depth, nee, dtype, filter, state="f32"):
 
     def go():
         sc = build_scene(desc, dtype=dtype)
-        s = RenderSession(sc, spp=spp, key=key, depth=depth, nee=nee, filter=filter, state=state)
+        s = RenderSession(sc, spp=spp, key=key, depth=depth, nee=nee, filter=filter)
         for _ in s.passes():
             pass
         return s.image(), int(s.nonfinite_samples)
@@ -328,13 +326,12 @@ class Case:
     f64: Callable[[], tuple] | None = None  # (desc, spp, depth, nee): the scene for f32 vs f64
 
 
-def run_case(case: Case, state: str = "f32", *, alpha: float | None = None, salt: int = 0) -> dict:
-    """Run one case; a crash, a non-finite image or a dropped sample fails it. ``state``: the
-    pool's lane state of its renders (``"packed"``: float16 throughput, docs/PERF.md).
+def run_case(case: Case, *, alpha: float | None = None, salt: int = 0) -> dict:
+    """Run one case; a crash, a non-finite image or a dropped sample fails it.
     ``alpha``: the false-alarm rate of the case's statistical comparison (default
     :data:`CASE_ALPHA`, the whole battery's share of :data:`RUN_ALPHA`); ``salt``: another
     independent seed set (seeds are :func:`case_seed` of the case's name and ``salt``)."""
-    probe = Probe(state, case.name, salt, alpha)
+    probe = Probe(case.name, salt, alpha)
     t0 = time.perf_counter()
     try:
         measured, passed, details = case.fn(probe)
