@@ -1,9 +1,9 @@
-"""Embree (jaxpt.embree) against the XLA BVH on the CPU, per triangle count: the Cornell box of
+"""Embree (jaxpt.kernels.embree) against the XLA BVH on the CPU, per triangle count: the Cornell box of
 bench_mesh.py with one icosphere of 80 ... 1.31 M triangles (subdivisions 1..8).
 
 For each size: the build (numpy BVH + device layout, against the Embree scene), the ray rate
 of a batch of ``--rays`` random rays into the bare icosphere (half from inside, half from
-outside aimed at it; nearest and any hit; Embree through jaxpt.embree.query, embreex's own
+outside aimed at it; nearest and any hit; Embree through jaxpt.kernels.embree.query, embreex's own
 ``EmbreeScene.run`` for comparison, and the XLA BVH's traversal unless ``--no-xla-rays``), and
 the render's samples/s with each intersector (best of ``--repeat`` after compiling). Writes
 JSON to benchmarks/results/embree_cpu.json (``--out``).
@@ -28,12 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_mesh import SCENE  # noqa: E402
 
-from jaxpt import embree  # noqa: E402
+from jaxpt.kernels import embree  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
-from jaxpt.bvh_build import build_bvh  # noqa: E402
-from jaxpt.obj import icosphere, write_obj  # noqa: E402
+from jaxpt.io.bvh_build import build_bvh  # noqa: E402
+from jaxpt.io.obj import icosphere, write_obj  # noqa: E402
 from jaxpt.render import RenderSession, device_kind  # noqa: E402
-from jaxpt.scene_file import parse_scene  # noqa: E402
+from jaxpt.io.scene_file import parse_scene  # noqa: E402
 
 
 def _rays(n, seed=0):
@@ -90,7 +90,7 @@ def ray_rates(tv, n_rays, repeat, xla_rays):
         import jax
         import jax.numpy as jnp
 
-        from jaxpt.bvh import device_bvh, intersect_triangles_bvh
+        from jaxpt.kernels.bvh import device_bvh, intersect_triangles_bvh
 
         t0 = time.perf_counter()
         bvh = build_bvh(tv)

@@ -8,8 +8,9 @@ from jaxpt.build import build_scene
 from jaxpt.bundled import bundled_scene
 from jaxpt.converge import load_reference
 from jaxpt.metrics import relmse
-from jaxpt.render import RenderSession, device_kind
-from jaxpt.scene_file import load_scene
+from jaxpt.integrator.passes import device_kind
+from jaxpt.render import RenderSession
+from jaxpt.io.scene_file import load_scene
 
 ref, _ = load_reference(sys.argv[1], 200, 200)
 desc = load_scene(bundled_scene())

@@ -1,7 +1,7 @@
 """The public rendering entry points: ``render`` and the progressive ``RenderSession``.
 
-One jitted function traces a pass (``wavefront.run_pass``) and resolves it into the running
-sum; a pass holds ``spp_per_pass`` samples per film cell. Passes are accumulated in order,
+One jitted function traces a pass (``integrator.passes.pass_step``) and resolves it into the
+running sum; a pass holds ``spp_per_pass`` samples per film cell. Passes are accumulated in order,
 so the image depends on (scene, seed, spp, spp_per_pass) only, never on the pool size.
 """
 
@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import os
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -19,38 +18,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import sampling
-from .film import FilmLayout, check_filter, resolve
+from .kernels import sampling
+from .kernels.film import FilmLayout, check_filter
 from .metrics import PassNoise
 from .scene import Scene
-from .camera import exact_film_positions
-from .vecmath import round_up
-from .wavefront import (DEFAULT_RNG, INTERSECTS, LIGHT_SAMPLINGS, RNGS, STATES, VARIANTS, PassConfig, _keys,
-                        camera_uniforms, run_pass)
-
-
-def device_kind() -> str:
-    """'cpu' or the accelerator's name."""
-    d = jax.devices()[0]
-    return "cpu" if d.platform == "cpu" else getattr(d, "device_kind", d.platform)
-
-
-@functools.lru_cache(maxsize=None)
-def _cpu_has_avx512() -> bool:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return any(line.startswith("flags") and " avx512f" in line for line in f)
-    except OSError:
-        return False
-
-
-def compiler_options(platform: str) -> dict | None:
-    """XLA options for the pass program on ``platform``. On a CPU with AVX-512: 512-bit vectors
-    (LLVM's default prefers 256; the pass measured 8-10% more samples/s on the 2-core test
-    machine's Xeon: docs/PERF.md). Nothing when ``XLA_FLAGS`` sets the width."""
-    if platform != "cpu" or "xla_cpu_prefer_vector_width" in os.environ.get("XLA_FLAGS", ""):
-        return None
-    return {"xla_cpu_prefer_vector_width": 512} if _cpu_has_avx512() else None
+from .kernels.vecmath import round_up
+from .integrator.passes import (compiler_options, default_pool_size, default_spp_per_pass, pass_step,
+                                pass_step_traced)
+from .integrator.wavefront import DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig
 
 
 # Pool sizes are rounded up to a multiple of this many lanes. On a CPU every loop over the pool's
@@ -70,22 +45,6 @@ NOISE_PASSES = 32
 NOISE_MAX_SPP_PER_PASS = 16
 
 
-def default_pool_size() -> int:
-    """Lanes in the path pool: 8192 on a CPU (the pool's state stays in cache: 4096-8192 was
-    fastest on the 2-core test machine, 2x faster than 65536; docs/PERF.md), 1M on an
-    accelerator."""
-    return 1 << 13 if device_kind() == "cpu" else 1 << 20
-
-
-def default_spp_per_pass(n_cells: int, spp: int) -> int:
-    """Samples per cell per pass: enough that a pass is many pools long, so the pass's tail
-    (lanes idle while the last paths finish) is short: 32 pools on a CPU (at 200x200, 7 spp
-    per pass instead of 1; 4-16 spp per pass measured 10-20% faster than 1: docs/PERF.md),
-    4 on an accelerator."""
-    target = (32 if device_kind() == "cpu" else 4) * default_pool_size()
-    return int(max(1, min(spp, 256, math.ceil(target / n_cells))))
-
-
 def seed_from_key(key) -> int:
     """A uint32 seed from an int or a JAX PRNG key."""
     if isinstance(key, (int, np.integer)):
@@ -97,37 +56,6 @@ def seed_from_key(key) -> int:
         h = ((h ^ int(w)) * 0x01000193) & 0xFFFFFFFF
     return h
 
-
-def _pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
-    """One pass traced and resolved into the running sum ``total`` (H, W, 3)."""
-    lay = cfg.layout
-    seed = jnp.asarray(seed, jnp.uint32)
-    sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
-    cell, s = _keys(cfg, sid, pass_index)
-    dt = scene.camera.eye.dtype
-    jit, u_lens = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss, cfg.rng))(cell, s)
-    jit, u_lens = jit.astype(dt), u_lens.astype(dt)
-    weight = None
-    ray_scene = scene
-    if cfg.gradient == "exact":
-        # Rays see the camera with focus and field of view detached; the film positions carry
-        # their whole dependence (camera.exact_film_positions).
-        cam = scene.camera
-        ray_cam = dataclasses.replace(cam, focus_distance=jax.lax.stop_gradient(cam.focus_distance),
-                                      fovy=jax.lax.stop_gradient(cam.fovy))
-        ray_scene = dataclasses.replace(scene, camera=ray_cam)
-        jit, weight = jax.vmap(lambda c, j, u: exact_film_positions(
-            cam, lay, c, j, u, scene.features.thin_lens))(cell, jit, u_lens)
-        weight = weight.reshape(cfg.k, lay.cells_h, lay.cells_w)
-    buf, nonfinite, segments = run_pass(ray_scene, cfg, seed, pass_index, k_valid)
-    if weight is not None:
-        buf = buf * weight[..., None]
-    jit = jit.reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
-    return total + resolve(lay, buf, jit, k_valid), nonfinite, segments
-
-
-_pass_step = partial(jax.jit, static_argnames=("cfg",), donate_argnums=(1,))(_pass_body)
-_pass_step_traced = partial(jax.jit, static_argnames=("cfg",))(_pass_body)
 
 GRADIENTS = ("exact", "naive")
 
@@ -153,7 +81,7 @@ def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
     total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
     for pi in range(math.ceil(spp / cfg.k)):
         kv = min(cfg.k, spp - pi * cfg.k)
-        total, _, _ = _pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+        total, _, _ = pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
     return total / spp
 
 
@@ -213,8 +141,8 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
         if scene.features.thin_lens:  # (a pinhole's image is even in a: its derivative is 0)
             rim = _render_passes(scene, dataclasses.replace(cfg, lens="rim"), seed, spp)
     # Values that weight paths without moving them: forward mode by columns, reverse mode by
-    # path replay (jaxpt.replay), whatever their number. The rest (IOR, camera): columns.
-    from .replay import LOCAL_LEAVES
+    # path replay (jaxpt.integrator.replay), whatever their number. The rest (IOR, camera): columns.
+    from .integrator.replay import LOCAL_LEAVES
 
     local = [m for m in moved if m[0] in LOCAL_LEAVES]
     moved = [m for m in moved if m[0] not in LOCAL_LEAVES]
@@ -266,8 +194,8 @@ def _columns(scene: Scene, moved, cfg: PassConfig, seed: int, spp: int):
 def _local_tangent(scene: Scene, local, cfg: PassConfig, seed, spp: int):
     """The image's derivative along the tangents of ``local`` (values path replay covers), as
     one linear map: applied by forward-mode columns, transposed (jax.grad) by path replay."""
-    from .ad import linear_map
-    from .replay import with_leaves_values
+    from .kernels.ad import linear_map
+    from .integrator.replay import with_leaves_values
 
     names = tuple(n for n, _, _ in local)
 
@@ -285,7 +213,7 @@ def _local_tangent(scene: Scene, local, cfg: PassConfig, seed, spp: int):
 
 def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct):
     """Cotangents of the leaves ``names`` for the image cotangent ``ct``, pass by pass."""
-    from .replay import replay_config
+    from .integrator.replay import replay_config
 
     rcfg = replay_config(cfg)
     ct = ct / spp
@@ -299,7 +227,7 @@ def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct):
 
 @functools.lru_cache(maxsize=None)
 def _replay_jit():
-    from .replay import replay_pass
+    from .integrator.replay import replay_pass
 
     return jax.jit(replay_pass, static_argnames=("names", "cfg"))
 
@@ -338,33 +266,22 @@ class RenderSession:
       devices: ``None`` (one device, the default path), ``"all"``, a count (the first N of
         ``jax.devices()``) or a sequence of devices: each pass runs one sub-pass of
         ``spp_per_pass`` samples per cell on every device and sums the images once (the same
-        samples and random numbers as one device; see ``jaxpt.distributed``).
+        samples and random numbers as one device; see ``jaxpt.parallel.distributed``).
       rng: the sampler: ``"sobol"`` (default: Owen-scrambled Sobol points, a pixel's samples
         stratified in every pair of dimensions of a vertex; Burley 2020), ``"hash"``
         (independent uniforms from a counter hash) or ``"threefry"`` (JAX's generator, for
         comparison). Each keys its numbers by (seed, pixel, sample index, bounce, purpose).
       reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
-        then add in device order: bit-identical to ``distributed.partitioned_reference``).
+        then add in device order: bit-identical to ``parallel.reference.partitioned_reference``).
       light_sampling: how next-event estimation picks a point on a cube light: ``"area"``
         (default: uniform on the faces the shading point can see) or ``"solid_angle"`` (faces
         near the point uniform in solid angle, Urena et al. 2013: about 25% fewer samples to an
         error on the seed scene, but 1.5-1.7x the time per sample on the CPU; docs/PERF.md).
-      fences: fusion fences (:mod:`jaxpt.fusion`): each stage's outputs computed once and
+      fences: fusion fences (:mod:`jaxpt.kernels.fusion`): each stage's outputs computed once and
         stored instead of recomputed inside every consumer. ``None`` (default): on when the
         pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md),
         off on an accelerator. The image is the same up to float rounding (bit
         for bit in most configurations measured).
-      intersect: the nearest-hit kernel of camera and shadow rays: ``"xla"`` (default) or
-        ``"pallas"`` (:mod:`jaxpt.pallas_hit`: one Pallas kernel with the scene's cubes and
-        spheres baked in as constants, so every change of a scene value compiles a new pass; no
-        meshes, float32 only; on a CPU it runs in Pallas's interpreter, which checks values and
-        is slow). The hits are the same; on an H200 the seed scene's pass
-        gained 3-6% samples/s (docs/PERF.md).
-      state: the path pool's lane state between segments: ``"f32"`` (default, the working
-        precision) or ``"packed"`` (throughput and eta2 stored as float16 and computed in
-        float32: 8 fewer bytes per lane; each stored throughput is rounded by up to 2^-11
-        relative, which can bias an image by about that much per segment where the rounding does
-        not average out: not for reference checks; an experiment, docs/PERF.md).
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then updates its statistics on the device (four more film-sized arrays), so it
@@ -377,7 +294,7 @@ class RenderSession:
                  nee: bool = True, pool_size: int | None = None, variant: str = "regen",
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
                  rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
-                 intersect: str = "xla", state: str = "f32", noise: bool = False):
+                 noise: bool = False):
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
         if variant not in VARIANTS:
@@ -386,15 +303,11 @@ class RenderSession:
             raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
         if light_sampling not in LIGHT_SAMPLINGS:
             raise ValueError(f"unknown light_sampling {light_sampling!r}; expected one of {LIGHT_SAMPLINGS}")
-        if state not in STATES:
-            raise ValueError(f"unknown state {state!r}; expected one of {STATES}")
-        if intersect not in INTERSECTS:
-            raise ValueError(f"unknown intersect {intersect!r}; expected one of {INTERSECTS}")
         cam = scene.camera
         layout = FilmLayout(cam.width, cam.height, check_filter(filter))
         device_list = None
         if devices is not None:
-            from . import distributed
+            from .parallel import distributed
 
             if reduction not in distributed.REDUCTIONS:
                 raise ValueError(f"unknown reduction {reduction!r}; expected one of {distributed.REDUCTIONS}")
@@ -410,7 +323,7 @@ class RenderSession:
         if depth < 0:
             raise ValueError(f"depth must be >= 0, got {depth}")
         if scene.meshes is not None:  # an Embree mesh scene made in another process: built here
-            from .embree import prepare
+            from .kernels.embree import prepare
 
             prepare(scene)
         self.scene = scene
@@ -418,17 +331,8 @@ class RenderSession:
         self.seed = seed_from_key(key)
         self._platform = (device_list or jax.devices())[0].platform  # where the pass runs
         fences = self._platform == "cpu" if fences is None else bool(fences)
-        baked = None
-        if intersect == "pallas":
-            from .pallas_hit import baked_primitives
-
-            if np.dtype(cam.eye.dtype) != np.float32:
-                raise ValueError("intersect='pallas' renders in float32 only")
-            baked = baked_primitives(scene)
         self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
-                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences,
-                              pallas=baked, pallas_interpret=baked is not None and self._platform == "cpu",
-                              state=state)
+                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences)
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0
@@ -443,7 +347,7 @@ class RenderSession:
         if device_list is None:
             self._total = jnp.zeros((cam.height, cam.width, 3), scene.camera.eye.dtype)
         else:
-            from . import distributed
+            from .parallel import distributed
 
             self._sharded = distributed.sharded_state(scene, self.cfg, self.seed, self._spp, device_list,
                                                       reduction)
@@ -506,7 +410,7 @@ class RenderSession:
             if self._sharded is not None:
                 self._compiled = self._sharded.step_fn.lower(*self._args(self.cfg.k)).compile(opts)
             else:
-                self._compiled = _pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile(opts)
+                self._compiled = pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile(opts)
             self.compile_seconds = time.perf_counter() - t0
         return self.compile_seconds
 
@@ -525,7 +429,7 @@ class RenderSession:
     def run_sub_pass(self, q: int, k_valid: int) -> PassInfo:
         """Single-device sessions: run pass ``q`` (sample indices ``q*k ...``) with ``k_valid``
         samples per cell into the running sum, outside the order 0, 1, 2, ... that ``step``
-        follows; for another split of the passes (:mod:`jaxpt.workers`)."""
+        follows; for another split of the passes (:mod:`jaxpt.parallel.workers`)."""
         if self._sharded is not None:
             raise ValueError("run_sub_pass: single-device sessions only (devices=None)")
         return self._run(q, k_valid)
@@ -539,7 +443,7 @@ class RenderSession:
         self._total = total
         self.spp_done += k_valid
         if self._sharded is not None:
-            from .distributed import host_value
+            from .parallel.distributed import host_value
 
             for d, (_, kv) in enumerate(self._sharded.plan[index]):
                 self._sharded.device_spp[d] += kv

@@ -13,11 +13,12 @@ import jax
 import numpy as np
 import pytest
 
-from jaxpt import bench, peer_mitsuba
+from jaxpt.tools import bench, peer_mitsuba
 from jaxpt.build import build_scene
 from jaxpt.bundled import bundled_scene
-from jaxpt.render import RenderSession, _pass_body
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.integrator.passes import pass_body
+from jaxpt.render import RenderSession
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 SCENES = bundled_scene().parent
 
@@ -39,25 +40,23 @@ def _while_eqns(jaxpr):
                     yield from _while_eqns(inner)
 
 
-def _carried_lane_bytes(scene, pool, rng, state="f32"):
+def _carried_lane_bytes(scene, pool, rng):
     """Bytes per lane of the while loop's carry, read from the traced program itself."""
-    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng, state=state)
+    s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng)
     assert s.cfg.pool == pool
-    jaxpr = jax.make_jaxpr(lambda *a: _pass_body(*a, cfg=s.cfg))(*s._args(4))
+    jaxpr = jax.make_jaxpr(lambda *a: pass_body(*a, cfg=s.cfg))(*s._args(4))
     loops = list(_while_eqns(jaxpr.jaxpr))
     assert len(loops) == 1
     avals = [v.aval for v in loops[0].outvars]
     return sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in avals if a.shape and a.shape[0] == pool)
 
 
-@pytest.mark.parametrize("rng,state", [("sobol", "f32"), ("hash", "f32"), ("sobol", "packed")])
+@pytest.mark.parametrize("rng", ["sobol", "hash"])
 @pytest.mark.parametrize("name", ["cornell.txt", "medium.txt"])
-def test_lane_bytes_is_what_the_loop_carries(name, rng, state):
+def test_lane_bytes_is_what_the_loop_carries(name, rng):
     scene = build_scene(_small(SCENES / name))
     pool = 96  # differs from the pass buffer's length (k * cells = 256 at 8x8, 4 spp)
-    assert bench.lane_bytes(scene, rng, state) == _carried_lane_bytes(scene, pool, rng, state)
-    if state == "packed":  # 4 float32 values of the lane become float16
-        assert bench.lane_bytes(scene, rng, state) == bench.lane_bytes(scene, rng) - 8
+    assert bench.lane_bytes(scene, rng) == _carried_lane_bytes(scene, pool, rng)
 
 
 def test_bandwidth_bound_arithmetic():
@@ -89,17 +88,10 @@ def test_ratios_pick_the_fastest_nee_run_and_the_nee_time_to_error():
 
 def test_bench_json_report(capsys):
     rc = bench.main(["--resolution", "16x16", "--spp", "2", "--variants", "regen", "--nee", "on",
-                     "--mitsuba", "off", "--intersect", "xla,pallas", "--json"])
+                     "--mitsuba", "off", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    r, rp = out["runs"]
-    # the Pallas nearest hit (its interpreter on a CPU) renders the same image
-    assert (r["intersect"], rp["intersect"]) == ("xla", "pallas") and rp["image_mean"] == r["image_mean"]
-    with pytest.raises(SystemExit):
-        bench.main(["--intersect", "cuda"])
-    mesh = ["--scenes", str(SCENES / "mesh.txt"), "--intersect", "pallas", "--mitsuba", "off"]
-    assert bench.main(mesh) == 2
-    assert "does not support scenes with meshes" in capsys.readouterr().err
+    (r,) = out["runs"]
     assert r["spp"] == 2 and r["nee"] is True and r["samples_per_second"] > 0
     assert 3.0 <= r["segments_per_sample"] <= 8.0  # the seed scene at depth 8
     bw = r["bandwidth"]
@@ -120,7 +112,7 @@ def test_bench_on_workers(capsys, monkeypatch):
     ref = Path(__file__).resolve().parent / "data" / "sampleScene.ref.100x100.npy"
     args = ["--resolution", "20x20", "--spp", "4", "--variants", "regen", "--nee", "on", "--mitsuba", "off",
             "--json"]
-    from jaxpt import workers
+    from jaxpt.parallel import workers
 
     started, start = [], workers.WorkerPool.start
     monkeypatch.setattr(workers.WorkerPool, "start",

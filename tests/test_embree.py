@@ -1,4 +1,4 @@
-"""Embree (jaxpt.embree) against the XLA BVH: the same hits ray by ray (random and grazing rays,
+"""Embree (jaxpt.kernels.embree) against the XLA BVH: the same hits ray by ray (random and grazing rays,
 shared edges, degenerate, tiny and sliver triangles), any hit against nearest hit, derivatives,
 renders of the mesh scene, the stability battery's mesh cases, the once-per-frame build, and
 the fallback to the XLA BVH where Embree is not installed.
@@ -19,11 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpt import embree
+from jaxpt.kernels import embree
 from jaxpt.build import build_scene
-from jaxpt.bvh import device_bvh, intersect_triangles_bvh
-from jaxpt.bvh_build import build_bvh
-from jaxpt.obj import box_mesh, icosphere
+from jaxpt.kernels.bvh import device_bvh, intersect_triangles_bvh
+from jaxpt.io.bvh_build import build_bvh
+from jaxpt.io.obj import box_mesh, icosphere
 from test_bvh import _edge_and_vertex_targets, _rays_at, _t_bound
 
 needs_embree = pytest.mark.skipif(not embree.available(), reason="embreex (>= 4) is not installed")
@@ -221,8 +221,8 @@ def test_derivatives_are_the_xla_bvhs():
 # ------------------------------------------------------------------------------- renders
 
 def _mesh_desc(res=16):
-    from jaxpt.check import with_camera
-    from jaxpt.scene_file import load_scene
+    from jaxpt.tools.check import with_camera
+    from jaxpt.io.scene_file import load_scene
 
     return with_camera(load_scene(SCENES / "mesh.txt"), width=res, height=res)
 
@@ -282,7 +282,7 @@ def test_scene_built_once_per_frame_and_rebuilt_in_another_process(monkeypatch):
 def test_stability_mesh_cases_with_embree(name, monkeypatch):
     """The stability battery's mesh cases (degenerate triangles, 1e7-long slivers, a mesh seen
     exactly edge-on) with Embree tracing the meshes."""
-    from jaxpt.check import battery, clear_cache, run_case
+    from jaxpt.tools.check import battery, clear_cache, run_case
 
     monkeypatch.setattr(embree, "MODE", "on")
     clear_cache()
@@ -313,7 +313,7 @@ def test_mode_off_and_the_default():
     import os
 
     env = dict(os.environ, JAXPT_EMBREE="0", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    code = ("import sys, jaxpt, jaxpt.embree as e; assert 'embreex' not in sys.modules and not e._LIB; "
-            "assert not e.use_embree(); print('ok')")
+    code = ("import sys, jaxpt, jaxpt.kernels.embree as e; "
+            "assert 'embreex' not in sys.modules and not e._LIB; assert not e.use_embree(); print('ok')")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

@@ -19,7 +19,7 @@ from scipy import stats
 from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.render import RenderSession, render
-from jaxpt.scene_file import load_scene, parse_scene
+from jaxpt.io.scene_file import load_scene, parse_scene
 
 BLACK_MIRROR = "1 1 1\nREFL 1\nSPECRGB 0 0 0"  # injected after the walls' RGB
 EYE = np.array([0.0, 5.0, 7.5])
@@ -271,10 +271,10 @@ def test_stiff_media_are_finite_and_bounded(kind):
 
 
 def _lowered_text(sc):
-    from jaxpt.render import _pass_step
+    from jaxpt.integrator.passes import pass_step
 
     s = RenderSession(sc, spp=1)
-    return _pass_step.lower(*s._args(1), cfg=s.cfg).as_text(debug_info=True)
+    return pass_step.lower(*s._args(1), cfg=s.cfg).as_text(debug_info=True)
 
 
 def test_medium_code_only_in_medium_scenes():

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from conftest import box_scene
 from jaxpt.build import build_scene
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 from test_param_grad import camera_scene, check_against_fd, medium_scene
 
 GLOSSY = "\nMATERIAL 2\nRGB 0 0 0\nSPECX 3\nSPECRGB 1 1 1\nREFL 1\n"

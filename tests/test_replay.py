@@ -1,4 +1,4 @@
-"""Reverse mode by path replay (jaxpt.replay) against forward mode on the same key.
+"""Reverse mode by path replay (jaxpt.integrator.replay) against forward mode on the same key.
 
 Path replay and forward mode trace the same paths with the same random numbers, so the
 gradient of a weighted image sum must equal the forward-mode columns contracted with the same
@@ -21,7 +21,7 @@ from conftest import box_scene
 from jaxpt.build import build_scene
 from jaxpt.params import parameters, replace_parameters
 from jaxpt.render import render
-from jaxpt.scene_file import parse_scene
+from jaxpt.io.scene_file import parse_scene
 
 MATERIALS = """
 MATERIAL 2

@@ -1,6 +1,6 @@
 """Reverse mode by path replay (Vicini, Speierer and Jakob 2021, "Path Replay Backpropagation").
 
-With sampling detached (``jaxpt.ad``), a path's radiance is ``L = sum_j beta_j c_j(theta)``
+With sampling detached (``jaxpt.kernels.ad``), a path's radiance is ``L = sum_j beta_j c_j(theta)``
 with ``beta_{j+1} = beta_j w_j(theta)``: every vertex's contribution ``c_j`` (emission,
 next-event estimation) and throughput factor ``w_j`` (BSDF weight, free-flight weight) is a
 function of the parameters and of that vertex's detached state only. So
@@ -27,9 +27,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from .film import resolve
-from .fusion import fences, traced_one
-from .wavefront import PassConfig, _keys, camera_uniforms, pass_program, run_pass
+from ..kernels.film import resolve
+from ..kernels.fusion import fences, traced_one
+from .wavefront import PassConfig, camera_uniforms, cell_sample_index, pass_program, run_pass
 
 # Scene leaves (as jax.tree_util.keystr names them) whose derivatives path replay computes.
 LOCAL_LEAVES = (
@@ -50,7 +50,7 @@ def replay_config(cfg: PassConfig) -> PassConfig:
     """The configuration both passes of a replay run: the image's samples and paths (keys follow
     samples, so every lane-order variant traces the same paths), with regeneration in working
     precision; dropped samples marked."""
-    return dataclasses.replace(cfg, variant="regen", loop="while", state="f32", gradient="none",
+    return dataclasses.replace(cfg, variant="regen", loop="while", gradient="none",
                                dropped="nan")
 
 
@@ -59,7 +59,7 @@ def _sample_cotangents(scene, cfg: PassConfig, seed, pass_index, k_valid, ct_ima
     lay = cfg.layout
     dt = scene.camera.eye.dtype
     sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
-    cell, s = _keys(cfg, sid, pass_index)
+    cell, s = cell_sample_index(cfg, sid, pass_index)
     jit, _ = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss, cfg.rng))(cell, s)
     jit = jit.astype(dt).reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
     zero = jnp.zeros((cfg.k, lay.cells_h, lay.cells_w, 3), dt)

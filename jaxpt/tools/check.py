@@ -36,7 +36,7 @@ from typing import Callable
 
 import numpy as np
 
-from .metrics import block_means
+from ..metrics import block_means
 
 __all__ = ["Case", "Probe", "battery", "scene_battery", "run_case", "scale_desc", "main"]
 
@@ -83,7 +83,7 @@ def furnace(a=0.5, k=1.0, extra_mats=(), extra_objs=(), **cam) -> str:
 
 
 def parse(text):
-    from .scene_file import parse_scene
+    from ..io.scene_file import parse_scene
 
     return parse_scene(text)
 
@@ -135,8 +135,7 @@ class Probe:
     the case's own numbering (1, 2, ...); each renders with :func:`case_seed` of the case's name.
     ``alpha``: the false-alarm rate of each of the case's statistical comparisons."""
 
-    def __init__(self, state: str = "f32", name: str = "", salt: int = 0, alpha: float | None = None):
-        self.state = state  # the pool's lane state (RenderSession(state=...))
+    def __init__(self, name: str = "", salt: int = 0, alpha: float | None = None):
         self.name = name
         self.salt = int(salt)
         self.alpha = CASE_ALPHA if alpha is None else float(alpha)
@@ -152,13 +151,12 @@ class Probe:
         dt = np.dtype(dtype)
         key = self.key(key)
         try:
-            ck = (desc, spp, key, depth, nee, dt.name, filter, self.state)
+            ck = (desc, spp, key, depth, nee, dt.name, filter)
             hash(ck)
         except TypeError:
-            ck = (repr(desc), spp, key, depth, nee, dt.name, filter, self.state)
+            ck = (repr(desc), spp, key, depth, nee, dt.name, filter)
         if ck not in _CACHE:
-            _CACHE[ck] = _render(desc, spp=spp, key=key, depth=depth, nee=nee, dtype=dt, filter=filter,
-                                 state=self.state)
+            _CACHE[ck] = _render(desc, spp=spp, key=key, depth=depth, nee=nee, dtype=dt, filter=filter)
         img, nonfinite = _CACHE[ck]
         self.images += 1
         self.nonfinite += nonfinite
@@ -166,15 +164,15 @@ class Probe:
         return img
 
 
-def _render(desc, *, spp, key, depth, nee, dtype, filter, state="f32"):
+def _render(desc, *, spp, key, depth, nee, dtype, filter):
     import jax
 
-    from .build import build_scene
-    from .render import RenderSession
+    from ..build import build_scene
+    from ..render import RenderSession
 
     def go():
         sc = build_scene(desc, dtype=dtype)
-        s = RenderSession(sc, spp=spp, key=key, depth=depth, nee=nee, filter=filter, state=state)
+        s = RenderSession(sc, spp=spp, key=key, depth=depth, nee=nee, filter=filter)
         for _ in s.passes():
             pass
         return s.image(), int(s.nonfinite_samples)
@@ -328,13 +326,12 @@ class Case:
     f64: Callable[[], tuple] | None = None  # (desc, spp, depth, nee): the scene for f32 vs f64
 
 
-def run_case(case: Case, state: str = "f32", *, alpha: float | None = None, salt: int = 0) -> dict:
-    """Run one case; a crash, a non-finite image or a dropped sample fails it. ``state``: the
-    pool's lane state of its renders (``"packed"``: float16 throughput, docs/PERF.md).
+def run_case(case: Case, *, alpha: float | None = None, salt: int = 0) -> dict:
+    """Run one case; a crash, a non-finite image or a dropped sample fails it.
     ``alpha``: the false-alarm rate of the case's statistical comparison (default
     :data:`CASE_ALPHA`, the whole battery's share of :data:`RUN_ALPHA`); ``salt``: another
     independent seed set (seeds are :func:`case_seed` of the case's name and ``salt``)."""
-    probe = Probe(state, case.name, salt, alpha)
+    probe = Probe(case.name, salt, alpha)
     t0 = time.perf_counter()
     try:
         measured, passed, details = case.fn(probe)
@@ -384,8 +381,8 @@ def _grazing_kernel(probe):
     import jax
     import jax.numpy as jnp
 
-    from .build import build_scene
-    from .shapes import nearest_hit, offset_origin, surface_point
+    from ..build import build_scene
+    from ..kernels.shapes import nearest_hit, offset_origin, surface_point
 
     desc = parse(scene_text(["RGB 0.5 0.5 0.5"], [("cube", 0, (0, 0, 0), (1, 1, 1)),
                                                     ("sphere", 0, (3, 3, 0), (1, 1, 1))], res=(1, 1)))
@@ -564,7 +561,7 @@ def _ior_case(ior, kernel=False):
         if kernel:
             import jax.numpy as jnp
 
-            from .materials import fresnel_dielectric
+            from ..kernels.materials import fresnel_dielectric
 
             cos = np.linspace(0.0, 1.0, 1001)[1:].astype(np.float32)  # cos_i = 0 (parallel) left out
             f, cos_t = fresnel_dielectric(jnp.asarray(cos), jnp.asarray(np.float32(1.0)))
@@ -622,8 +619,8 @@ def tir_expected(sub=32):
 
 
 def _tir(probe):
-    from .build import build_scene
-    from .render import RenderSession
+    from ..build import build_scene
+    from ..render import RenderSession
 
     n2 = TIR["ior"] ** 2
     spp = 4
@@ -659,8 +656,8 @@ def _lobe_kernel(specx, n=4096, dtype=np.float32):
     import jax
     import jax.numpy as jnp
 
-    from .build import build_scene
-    from .materials import eval_bsdf, sample_bsdf
+    from ..build import build_scene
+    from ..kernels.materials import eval_bsdf, sample_bsdf
 
     f = dtype
     ctx = jax.enable_x64(True) if np.dtype(f) == np.float64 else _null()
@@ -729,13 +726,13 @@ def _ks_uniform(x):
 def _glossy_overflow(probe):
     import jax.numpy as jnp
 
-    from .materials import _phong_cos_pow
+    from ..kernels.materials import phong_cos_pow
 
     bad = 0
     worst = []
     for e in (1e-3, 1.0, 1e3, 1e6, 1e7):
         cos = np.array([-1.0, -1e-30, 0.0, 1e-38, 1e-30, 1e-6, 0.5, 1 - 1e-7, 1.0], np.float32)
-        v = np.asarray(_phong_cos_pow(jnp.asarray(cos), jnp.asarray(np.float32(e))))
+        v = np.asarray(phong_cos_pow(jnp.asarray(cos), jnp.asarray(np.float32(e))))
         norm = (np.float32(e) + np.float32(2)) / np.float32(2 * math.pi)
         vals = norm * v
         bad += int(np.sum(~np.isfinite(vals) | (vals < 0) | (v > 1)))
@@ -871,8 +868,8 @@ def _session_render(probe, desc, *, spp, key, depth=None, nee=True, dtype=np.flo
     """Render through a RenderSession (for its segment count), recorded by ``probe``."""
     import jax
 
-    from .build import build_scene
-    from .render import RenderSession
+    from ..build import build_scene
+    from ..render import RenderSession
 
     ctx = jax.enable_x64(True) if np.dtype(dtype) == np.float64 else _null()
     t0 = time.perf_counter()
@@ -1188,7 +1185,7 @@ def _mesh_scene(builder, objs_text: dict, **kw):
     import tempfile
     from pathlib import Path
 
-    from .scene_file import parse_scene
+    from ..io.scene_file import parse_scene
 
     if not _MESH_DIR:
         _MESH_DIR.append(Path(tempfile.mkdtemp(prefix="jaxpt-check-")))
@@ -1291,7 +1288,7 @@ def battery(quick: bool = False) -> list[Case]:
 def scene_battery(path, *, max_res: int = 32, spp: int = 8) -> list[Case]:
     """The checks that apply to one scene file: scale, finite output, float32 vs float64, at
     low resolution (longest side ``max_res``)."""
-    from .scene_file import load_scene
+    from ..io.scene_file import load_scene
 
     src = load_scene(path)
     c = src.camera
@@ -1367,7 +1364,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 < args.alpha < 1:
         ap.error(f"--alpha {args.alpha}: expected a rate between 0 and 1")
     if args.scene:
-        from .errors import SceneError
+        from ..errors import SceneError
 
         try:
             cases = scene_battery(args.scene)

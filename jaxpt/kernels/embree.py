@@ -65,7 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .scene import pytree_dataclass
+from ..scene import pytree_dataclass
 
 MODE = os.environ.get("JAXPT_EMBREE", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
 PACKET = 16  # rays per Embree packet: 4, 8 or 16 (rtcIntersect16)
@@ -169,8 +169,8 @@ def use_embree() -> bool:
         return False
     if mode in ("on", "1", "true", "yes"):
         if not available():
-            raise RuntimeError("Embree was asked for (jaxpt.embree.MODE / JAXPT_EMBREE) but cannot be "
-                               "loaded; pip install 'jaxpt[embree]' (embreex >= 4)")
+            raise RuntimeError("Embree was asked for (jaxpt.kernels.embree.MODE / JAXPT_EMBREE) but "
+                               "cannot be loaded; pip install 'jaxpt[embree]' (embreex >= 4)")
         return True
     return jax.default_backend() == "cpu" and available()
 
@@ -351,7 +351,7 @@ def query(handle: int, o, d, tmin, tmax, any_hit: bool = False):
     sc = _REGISTRY.get(int(handle))
     if sc is None:
         raise RuntimeError(f"no Embree scene {int(handle)} in this process "
-                           "(jaxpt.embree.prepare(scene) builds it)")
+                           "(jaxpt.kernels.embree.prepare(scene) builds it)")
     ok = (np.all(np.isfinite(o), axis=1) & np.all(np.isfinite(d), axis=1) & np.any(d != 0, axis=1)
           & (tmax > tmin) & ~np.isnan(tmin))
     if sc.ptr is None:
