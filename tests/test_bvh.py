@@ -374,6 +374,13 @@ def _sphere_rays(n, seed=0):
     return tv, jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
 
 
+# The compacted traversal of a ray batch with per-ray tmax, traced with ``_COMPACT_FROM = 2`` and
+# the other knobs at their defaults: the two tests that run exactly that program (on the same
+# 3000 rays) share one compile. Only call it under that setting: a jit's cache does not see the
+# module's knobs.
+_compacted = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, 0)))
+
+
 def test_compacted_batch_equals_per_ray_loop(monkeypatch):
     """The vmap rule (lane compaction) gives bit-identical results to the plain per-ray
     loop, for batched and unbatched tmax, and falls back to a plain vmap over BVHs."""
@@ -384,7 +391,7 @@ def test_compacted_batch_equals_per_ray_loop(monkeypatch):
     nodes, tris = device_bvh(build_bvh(tv), tv)
     tmax = jnp.asarray(np.random.default_rng(1).uniform(1, 6, len(o)), jnp.float32)
     plain = jax.jit(jax.vmap(B._nearest_one, in_axes=(None, None, 0, 0, 0, None)))
-    fast = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, 0)))
+    fast = _compacted
     ref = plain(nodes, tris, o, d, tmax, jnp.float32(0))
     for a, b in zip(ref, fast(nodes, tris, o, d, tmax), strict=True):
         assert np.array_equal(np.asarray(a), np.asarray(b))
@@ -436,6 +443,7 @@ def test_hit_derivatives(width):
     rng = np.random.default_rng(3)
     do = jnp.asarray(rng.normal(size=o.shape), jnp.float32)
 
+    @jax.jit  # one program for both finite-difference evaluations (eager vmap retraces the loop)
     def t_of(o_):
         return jax.vmap(lambda a, b: intersect_triangles_bvh(nodes, tris, a, b)[0])(o_, d)
 
@@ -453,7 +461,7 @@ def test_hit_derivatives(width):
     close = np.abs(fd - np.asarray(dt)) <= 1e-2 * (1 + np.abs(fd))
     assert both.sum() > 200 and close[both].mean() > 0.97
     assert np.all(np.asarray(dt)[~np.isfinite(t)] == 0)
-    g = jax.grad(lambda x: jnp.sum(jnp.where(jnp.isfinite(t_of(x)), t_of(x), 0.0)))(o)
+    g = jax.jit(jax.grad(lambda x: jnp.sum(jnp.where(jnp.isfinite(t_of(x)), t_of(x), 0.0))))(o)
     assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -469,7 +477,10 @@ def test_any_hit_finds_an_occluder_exactly_when_the_nearest_hit_exists(monkeypat
     tv, o, d = _sphere_rays(3000)
     nodes, tris = device_bvh(build_bvh(tv), tv)
     tmax = jnp.asarray(np.random.default_rng(2).uniform(0.5, 6, len(o)), jnp.float32)
-    near = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, 0)))(nodes, tris, o, d, tmax)
+    nearest = _compacted  # traced here under compaction, or a fresh jit of the same function without
+    if not compact:
+        nearest = jax.jit(jax.vmap(intersect_triangles_bvh, in_axes=(None, None, 0, 0, 0)))
+    near = nearest(nodes, tris, o, d, tmax)
     anyh = jax.jit(jax.vmap(lambda n_, t_, a, b, x: intersect_triangles_bvh(n_, t_, a, b, x, any_hit=True),
                             in_axes=(None, None, 0, 0, 0)))(nodes, tris, o, d, tmax)
     t_n, p_n = np.asarray(near[0]), np.asarray(near[1])
