@@ -20,6 +20,7 @@ import numpy as np
 
 from .kernels import sampling
 from .kernels.film import FilmLayout, check_filter
+from .io.description import MAX_SPP
 from .metrics import PassNoise
 from .scene import Scene
 from .kernels.vecmath import round_up
@@ -239,6 +240,14 @@ def _replay_step(scene, names, cfg, seed, pass_index, k_valid, ct):
 _render_ad.defjvp(_render_ad_jvp, symbolic_zeros=True)
 
 
+def _check_spp(spp) -> None:
+    if int(spp) < 1:
+        raise ValueError(f"spp must be >= 1, got {spp}")
+    if int(spp) > MAX_SPP:
+        raise ValueError(f"spp must be at most {MAX_SPP} (2^31 - 1: a pixel's sample index is a 32-bit "
+                         f"integer), got {spp}")
+
+
 @dataclass
 class PassInfo:
     """What one pass did: samples per pixel so far, samples dropped, seconds of the pass."""
@@ -295,8 +304,7 @@ class RenderSession:
                  spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
                  rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
                  noise: bool = False):
-        if spp < 1:
-            raise ValueError(f"spp must be >= 1, got {spp}")
+        _check_spp(spp)
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
         if rng not in RNGS:
@@ -367,6 +375,7 @@ class RenderSession:
         value = int(value)
         if value < max(1, self.spp_done):
             raise ValueError(f"spp must be >= {max(1, self.spp_done)} (the samples done), got {value}")
+        _check_spp(value)
         self._spp = value
         if self._sharded is not None:
             self._sharded.replan(self._pass_index, value - self.spp_done, self.cfg.k)

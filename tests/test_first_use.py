@@ -335,12 +335,12 @@ def test_early_ctrl_c_in_main(monkeypatch, capsys):
 
 
 def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
-    """``--spp 5000000000`` at 16x16: the render starts compiling about as soon as JAX is up (no
+    """``--spp 2000000000`` at 16x16: the render starts compiling about as soon as JAX is up (no
     plan of every pass), and a Ctrl-C once passes have run stops it with exit 130, one line that
     says so, and the image of the passes done. A Ctrl-C during compilation (the second run's,
     from the cache) writes nothing."""
     (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=1))
-    args = [sys.executable, "-m", "jaxpt", "render", "box.txt", "--spp", "5000000000", "--depth", "1",
+    args = [sys.executable, "-m", "jaxpt", "render", "box.txt", "--spp", "2000000000", "--depth", "1",
             "--spp-per-pass", "1", "--json"]
     for stop_after, out in (("compiled in", "late.exr"), ("compiling", "early.exr")):
         t0 = time.perf_counter()
@@ -367,10 +367,10 @@ def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
         assert p.returncode == 130, (lines, rest)
         if stop_after == "compiled in":
             line = _one_line(rest, "interrupted: wrote")
-            assert "of 5000000000 spp" in line
+            assert "of 2000000000 spp" in line
             rep = json.loads(stdout)
-            assert rep["interrupted"] is True and 0 < rep["spp"] < 5000000000
-            assert rep["compile_cached"] is False and rep["spp_requested"] == 5000000000
+            assert rep["interrupted"] is True and 0 < rep["spp"] < 2000000000
+            assert rep["compile_cached"] is False and rep["spp_requested"] == 2000000000
             assert read_image(tmp_path / out).shape == (16, 16, 3)
         else:  # the compilation finishes, then no pass runs
             said = [ln for ln in rest.splitlines() if "interrupted" in ln]
@@ -423,3 +423,19 @@ def test_worker_plans_do_not_grow_with_spp():
     first = [next(iter(huge)) for _ in range(1)]
     assert first == [(1, 256)] and len(pickle.dumps(huge)) < 200
     assert time.perf_counter() - t0 < 0.1
+
+
+def test_spp_beyond_the_sample_index_is_refused_before_anything_runs(tmp_path):
+    """More samples per pixel than a 32-bit sample index holds: a usage error (exit 2) naming
+    the limit, before JAX starts; and from the library, a ValueError."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=1))
+    r = subprocess.run([sys.executable, "-m", "jaxpt", "render", "box.txt", "--spp", "2147483648"],
+                       cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "at most 2147483647" in r.stderr, r.stderr
+    assert not (tmp_path / "box.exr").exists()
+    from jaxpt.build import build_scene
+    from jaxpt.io.scene_file import parse_scene
+    from jaxpt.render import RenderSession
+
+    with pytest.raises(ValueError, match="at most 2147483647"):
+        RenderSession(build_scene(parse_scene(box_scene("box.exr", spp=1))), spp=2**31)

@@ -233,7 +233,7 @@ BAD_LINE_CASES = [
     ("res-zero", ("RES 20 10", "RES 0 10"), "RES", ["positive"]),
     ("res-negative", ("RES 20 10", "RES 20 -10"), "RES", ["positive"]),
     ("res-one-value", ("RES 20 10", "RES 20"), "RES", ["expected 2 values"]),
-    ("iterations-zero", ("ITERATIONS 4", "ITERATIONS 0"), "ITERATIONS", [">= 1"]),
+    ("iterations-zero", ("ITERATIONS 4", "ITERATIONS 0"), "ITERATIONS", ["[1, 2147483647]"]),
     ("iterations-float", ("ITERATIONS 4", "ITERATIONS 4.5"), "ITERATIONS", ["integer"]),
     ("fovy-90", ("FOVY 30", "FOVY 90"), "FOVY", ["(0, 90)"]),
     ("fovy-0", ("FOVY 30", "FOVY 0"), "FOVY", ["(0, 90)"]),
@@ -298,6 +298,8 @@ BAD_LINE_CASES = [
     ("specex-huge", ("RGB 1 1 1", "SPECEX 1e12"), "SPECEX", ["SPECEX must lie in [0, 1e+09]"]),
     ("ior-huge", ("RGB 1 1 1", "REFR 1\nREFRIOR 1e20"), "REFRIOR", ["1e+06"]),
     ("absorption-huge", ("RGB 1 1 1", "SCATTER 1\nABSCOEFF 1 1e31 1"), "ABSCOEFF", ["1e+30"]),
+    ("iterations-beyond-int32", ("ITERATIONS 4", "ITERATIONS 2147483648"), "ITERATIONS",
+     ["[1, 2147483647]", "32-bit"]),
     ("iterations-beyond-int64", ("ITERATIONS 4", "ITERATIONS 99999999999999999999"), "ITERATIONS",
      ["ITERATIONS must lie in"]),
 ]

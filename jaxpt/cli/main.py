@@ -171,6 +171,17 @@ def _int_at_least(lo: int):
     return parse
 
 
+def _spp_count(text: str) -> int:
+    """An argparse type: samples per pixel, 1 to MAX_SPP."""
+    from ..io.description import MAX_SPP
+
+    v = _int_at_least(1)(text)
+    if v > MAX_SPP:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_SPP} samples per pixel (a pixel's sample "
+                                         f"index is a 32-bit integer), found {v}")
+    return v
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, description="A physically based wavefront path tracer in JAX.",
@@ -184,7 +195,7 @@ def _parser() -> argparse.ArgumentParser:
                        description="Render a scene progressively and write the image (.exr linear, "
                                    ".png sRGB; other extensions are written as .png beside them).")
     r.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
-    r.add_argument("--spp", type=_int_at_least(1), metavar="N",
+    r.add_argument("--spp", type=_spp_count, metavar="N",
                    help="samples per pixel (replaces ITERATIONS)")
     r.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
                    "(replaces DEPTH)")
@@ -307,7 +318,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
     g.add_argument("--wrt", choices=("focal", "fovy"), required=True,
                    help="the camera parameter: focal (focus distance) or fovy (degrees)")
-    g.add_argument("--spp", type=_int_at_least(1), metavar="N",
+    g.add_argument("--spp", type=_spp_count, metavar="N",
                    help="samples per pixel (replaces ITERATIONS)")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     g.add_argument("--method", choices=("exact", "naive"), default="exact",

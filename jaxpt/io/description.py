@@ -87,6 +87,9 @@ class TransformDesc:
 
 
 OBJECT_KINDS = ("sphere", "cube", "mesh")
+# Samples per pixel at most: a pixel's sample index is a 32-bit signed integer in the pass
+# arithmetic (and a Sobol point index).
+MAX_SPP = 2**31 - 1
 
 
 @dataclass(frozen=True)

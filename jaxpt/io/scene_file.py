@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .description import (
+    MAX_SPP,
     CameraDesc,
     CameraFrame,
     MaterialDesc,
@@ -456,8 +457,9 @@ class _Parser:
         if key == "FOVY" and not 0 < v[0] < 90:
             raise self.fail(f"CAMERA: FOVY (a half-angle in degrees) must lie in (0, 90), found {found}",
                             ln.no)
-        if key == "ITERATIONS" and v[0] < 1:
-            raise self.fail(f"CAMERA: ITERATIONS must be an integer >= 1, found {found}", ln.no)
+        if key == "ITERATIONS" and not 1 <= v[0] <= MAX_SPP:
+            raise self.fail(f"CAMERA: ITERATIONS must be an integer in [1, {MAX_SPP}] (a pixel's sample "
+                            f"index is a 32-bit integer), found {found}", ln.no)
         if key in ("DEPTH", "FOCAL", "APERTURE") and v[0] < 0:
             raise self.fail(f"CAMERA: {key} must be >= 0, found {found}", ln.no)
 
