@@ -75,6 +75,12 @@ UP 0 1 0
     return mats + cam + objs + extra_objects
 
 
+def scene_object(i: int, kind: str, material: int, trans: str, scale: str, rotat: str = "0 0 0") -> str:
+    """One OBJECT block of the scene format (frame 0)."""
+    return (f"\nOBJECT {i}\n{kind}\nmaterial {material}\nframe 0\nTRANS {trans}\nROTAT {rotat}\n"
+            f"SCALE {scale}\n")
+
+
 @pytest.fixture
 def seed_scene_path():
     from pathlib import Path

@@ -34,13 +34,14 @@ K = 8  # independent keys per check
 LEVEL = 1e-4  # two-sided level of each block's t test
 RESOLVED = 60.0  # the sum over blocks of (mean / standard error)^2 a derivative must exceed
 
-SPHERES = """
+GLOSSY_2 = """
 MATERIAL 2
 RGB 0.6 0.3 0.2
 SPECX 30
 SPECRGB 0.9 0.8 0.7
 REFL 0.5
-
+"""
+SPHERES = GLOSSY_2 + """
 MATERIAL 3
 RGB 0 0 0
 SPECRGB 1 1 1

@@ -17,19 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import box_scene
+from conftest import box_scene, scene_object
 from jaxpt.build import build_scene
 from jaxpt.params import parameters, replace_parameters
 from jaxpt.render import render
+from test_param_grad import GLOSSY_2
 from jaxpt.io.scene_file import parse_scene
 
-MATERIALS = """
-MATERIAL 2
-RGB 0.6 0.3 0.2
-SPECX 30
-SPECRGB 0.9 0.8 0.7
-REFL 0.5
-
+MATERIALS = GLOSSY_2 + """
 MATERIAL 3
 RGB 0.2 0.2 0.2
 SPECRGB 0.8 0.9 1
@@ -47,39 +42,10 @@ SCATTER 1
 ABSCOEFF 0.05 0.1 0.2
 RSCTCOEFF 0.3
 """
-OBJECTS = """
-OBJECT 7
-sphere
-material 2
-frame 0
-TRANS -2.5 2.5 0
-ROTAT 0 0 0
-SCALE 3 3 3
-
-OBJECT 8
-sphere
-material 3
-frame 0
-TRANS 2.5 2.5 -1
-ROTAT 0 0 0
-SCALE 3 3 3
-
-OBJECT 9
-sphere
-material 4
-frame 0
-TRANS -2 7 1
-ROTAT 0 0 0
-SCALE 3 3 3
-
-OBJECT 10
-cube
-material 5
-frame 0
-TRANS 2 6.5 1
-ROTAT 0 30 0
-SCALE 3 3 3
-"""
+OBJECTS = (scene_object(7, "sphere", 2, "-2.5 2.5 0", "3 3 3")
+           + scene_object(8, "sphere", 3, "2.5 2.5 -1", "3 3 3")
+           + scene_object(9, "sphere", 4, "-2 7 1", "3 3 3")
+           + scene_object(10, "cube", 5, "2 6.5 1", "3 3 3", "0 30 0"))
 NAMES = ("material.0.rgb", "material.1.emittance", "material.2.specx", "material.2.specrgb",
          "material.2.refl", "material.3.refl", "material.3.specrgb", "material.4.refr",
          "material.5.abscoeff", "material.5.rsctcoeff")
