@@ -421,8 +421,10 @@ def _build_meshes(parts, total_power, arr):
     if embree.use_embree():  # Embree's scene; the triangles keep their order
         nodes, dtris, order = embree.device_meshes(tris)
     else:
-        bvh = build_bvh(tris.astype(np.float32))
-        nodes, dtris = device_bvh(bvh, tris)
+        from . import pallas_bvh
+
+        bvh = build_bvh(tris.astype(np.float32))  # traced by the Pallas kernel on a GPU, else the XLA BVH
+        nodes, dtris = (pallas_bvh.device_nodes if pallas_bvh.use_pallas() else device_bvh)(bvh, tris)
         order = np.asarray(bvh.prim_order)
     pmf = power[order] / total_power if total_power > 0 else np.zeros(len(order))
     meshes = Meshes(nodes=nodes, tris=dtris,

@@ -530,9 +530,14 @@ def intersect_triangles_embree(nodes: EmbreeNodes, tris, o, d, tmax=jnp.inf, tmi
 
 def intersect_triangles(nodes, tris, o, d, tmax=jnp.inf, tmin=0.0, any_hit: bool = False):
     """The mesh's nearest (or any) hit of one ray by whichever intersector ``nodes`` is for:
-    Embree (:class:`EmbreeNodes`) or the XLA BVH (``bvh.BVHNodes``)."""
+    Embree (:class:`EmbreeNodes`), the Pallas kernel (``pallas_bvh.PallasNodes``) or the XLA BVH
+    (``bvh.BVHNodes``)."""
     if isinstance(nodes, EmbreeNodes):
         return intersect_triangles_embree(nodes, tris, o, d, tmax=tmax, tmin=tmin, any_hit=any_hit)
+    from .pallas_bvh import PallasNodes, intersect_triangles_pallas
+
+    if isinstance(nodes, PallasNodes):  # the fused Pallas kernel (GPU)
+        return intersect_triangles_pallas(nodes, tris, o, d, tmax=tmax, tmin=tmin, any_hit=any_hit)
     from .bvh import intersect_triangles_bvh
 
     return intersect_triangles_bvh(nodes, tris, o, d, tmax=tmax, tmin=tmin, any_hit=any_hit)
