@@ -8,14 +8,15 @@ reads of one step fall in one cache line of each array):
 
 * ``f`` (16 N,) float32: an interior node's own box ``lo, hi`` in words 0-5; a leaf's
   triangle ``v0, v1, v2`` in words 0-8 (the triangle's test stands in for the leaf's box).
-* ``i`` (16 N,) int32: words 0-7, per ray octant ``o``, the node to go to when the ray hits
-  an interior node's box: its child nearer along the node's split axis for that octant (a
-  threaded BVH ordered per octant), or, for a leaf, ``-1 - j`` (reordered triangle j) in all
-  eight; words 8-15, per octant, the *skip link*: the node after this node's subtree in that
-  octant's order (-1 at the end).
+* ``i`` (16 N,) int32: for each ray octant ``o`` (bit k: ``d[k] < 0``) a pair of words,
+  ``2 o``: the node to go to when the ray hits an interior node's box, its child nearer along
+  the node's split axis for that octant (a threaded BVH ordered per octant, pbrt-v4's
+  near-child-first rule), or, for a leaf, ``-1 - j`` (reordered triangle j); ``2 o + 1``: the
+  *skip link*, the node after this node's subtree in that octant's order (-1 at the end). The
+  two words a step reads are adjacent: one 32-byte sector.
 
 Traversal of one ray (no stack): start at the root; at an interior node test its box against
-(tmin, t_best): on a hit go to the near child (word ``oct``), else follow the skip link; at a
+(tmin, t_best): on a hit go to the near child (word ``2 oct``), else follow the skip link; at a
 leaf run the watertight test (``bvh._watertight``, the XLA traversal's own function, so t and
 barycentrics are those numbers; on the GPU up to the compilers' contraction of a*b+c into FMAs)
 and follow the skip link; any hit stops at the first hit. The box test is ``bvh._slab`` with
@@ -112,7 +113,7 @@ def threaded_layout(bvh, tv, prim_ids=None) -> tuple[np.ndarray, np.ndarray]:
     leaf = np.flatnonzero(~inner)
     f[leaf, :9] = np.asarray(tv, np.float32)[off[leaf]].reshape(-1, 9)
     ids = off[leaf] if prim_ids is None else np.asarray(prim_ids, np.int64)[off[leaf]]
-    i[leaf, :8] = (-1 - ids)[:, None]
+    i[leaf, 0::2] = (-1 - ids)[:, None]
     nin = np.flatnonzero(inner)
     f[nin, 0:3] = bmin[nin]
     f[nin, 3:6] = bmax[nin]
@@ -132,10 +133,10 @@ def threaded_layout(bvh, tv, prim_ids=None) -> tuple[np.ndarray, np.ndarray]:
             a, b = p + 1, off[p]
             first = np.where(first_c1, b, a)
             second = np.where(first_c1, a, b)
-            i[p, o] = first
+            i[p, 2 * o] = first
             skip[first] = second
             skip[second] = skip[p]
-        i[:, 8 + o] = skip
+        i[:, 2 * o + 1] = skip
     return f.reshape(-1), i.reshape(-1)
 
 
@@ -226,8 +227,8 @@ def _kernel(ox_r, oy_r, oz_r, dx_r, dy_r, dz_r, tmin_r, tmax_r, f_r, i_r, t_r, p
         act = node >= 0
         base = jnp.maximum(node, 0) * ROW
         g = [f_r[base + j] for j in range(9)]  # gathers of one 64-byte row per lane
-        near = i_r[base + octant]
-        skip = i_r[base + 8 + octant]
+        near = i_r[base + 2 * octant]
+        skip = i_r[base + 2 * octant + 1]
         leaf = near < 0
         h, th, hb1, hb2 = _watertight(ray, (tuple(g[0:3]), tuple(g[3:6]), tuple(g[6:9])), tmin, t)
         better = act & leaf & h

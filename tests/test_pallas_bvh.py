@@ -94,22 +94,32 @@ def _rays_at(tv, n, rng, spread=0.3, origin_scale=2.0):
 
 def test_layout_threads_every_node_once_per_octant():
     """Following near-child links on every box (a ray that hits everything) visits each node
-    exactly once, in every octant's order, and ends at -1; skip links jump over subtrees."""
+    exactly once, in every octant's order, and ends at -1; a skip link leads to the node after
+    the subtree in that order."""
     tv, pn, _, _ = _scene("ico")
     i = np.asarray(pn.i).reshape(-1, PB.ROW)
     n = len(i)
     leaves = np.flatnonzero(i[:, 0] < 0)
+    assert np.all(i[leaves, 0::2] == i[leaves, :1])
     assert len(leaves) == len(tv) and n == 2 * len(tv) - 1
     assert sorted(-1 - i[leaves, 0]) == list(range(len(tv)))
-    assert np.all(i[leaves, :8] == i[leaves, :1])
+    bvh = build_bvh(tv)  # the same build as the scene's: node sizes of the subtrees
+    size = np.ones(n, np.int64)
+    for k in range(n - 1, -1, -1):  # children after parents in the depth-first order
+        if bvh.count[k] == 0:
+            size[k] = 1 + size[k + 1] + size[bvh.offset[k]]
     for o in range(8):
         seen, node = [], 0
         while node >= 0:
             seen.append(node)
-            node = i[node, 8 + o] if i[node, o] < 0 else i[node, o]
+            node = i[node, 2 * o + 1] if i[node, 2 * o] < 0 else i[node, 2 * o]
             assert len(seen) <= n
         assert sorted(seen) == list(range(n))
-        assert i[0, 8 + o] == -1  # missing the root ends the walk
+        pos = np.empty(n, np.int64)
+        pos[seen] = np.arange(n)
+        after = np.append(np.asarray(seen), -1)[pos + size]  # the node after each subtree
+        np.testing.assert_array_equal(i[:, 2 * o + 1], after)
+        assert i[0, 2 * o + 1] == -1  # missing the root ends the walk
 
 
 @pytest.mark.parametrize("name", ["ico", "soup"])
