@@ -388,43 +388,41 @@ def _probe() -> tuple[bool, str]:
     except Exception as e:  # noqa: BLE001
         return False, f"Pallas Triton does not import: {e}"
     try:
-        err = self_check(n_rays=256)
+        err = self_check(n_rays=128, subdivisions=1, reference="brute")
     except Exception as e:  # noqa: BLE001
         return False, f"{type(e).__name__}: {e}"
     return (err == 0), ("ok" if err == 0 else f"{err} mismatches against the XLA BVH")
 
 
-def self_check(n_rays: int = 256, subdivisions: int = 2, interpret: bool | None = None) -> int:
-    """Traces ``n_rays`` random rays at an icosphere with the kernel and the XLA BVH; returns the
-    number of rays whose hit (prim, or t beyond 1e-4 relative) differs. Raises on a failure to
-    compile or run."""
-    from .bvh import device_bvh, intersect_triangles_bvh
+def self_check(n_rays: int = 256, subdivisions: int = 2, interpret: bool | None = None,
+               reference: str = "xla") -> int:
+    """Traces ``n_rays`` random rays at an icosphere with the kernel and a reference, the XLA
+    BVH (``reference="xla"``) or every triangle (``"brute"``, quicker to compile); returns the
+    number of rays whose hit differs (hit or miss, or the triangle where t differs beyond 1e-4
+    relative). Raises on a failure to compile or run."""
+    from .bvh import device_bvh, intersect_triangles_brute, intersect_triangles_bvh
     from .bvh_build import build_bvh
     from .obj import icosphere
 
     tv = np.asarray(icosphere(subdivisions).triangles, np.float32)
     bvh = build_bvh(tv)
     pn, tris = device_nodes(bvh, tv)
-    bn, _ = device_bvh(bvh, tv, width=2)
     rng = np.random.default_rng(0)
     o = jnp.asarray(rng.normal(size=(n_rays, 3)) * 0.5, jnp.float32)
     d = jnp.asarray(rng.normal(size=(n_rays, 3)), jnp.float32)
     tmax = jnp.full((n_rays,), jnp.inf, jnp.float32)
     tmin = jnp.zeros((n_rays,), jnp.float32)
-    prev = globals()["INTERPRET"]
-    if interpret is not None:
-        globals()["INTERPRET"] = interpret
-    try:
-        a = jax.jit(lambda *r: query(pn, *r))(o, d, tmax, tmin)
-        a = jax.block_until_ready(a)
-    finally:
-        globals()["INTERPRET"] = prev
-    b = jax.jit(jax.vmap(lambda *r: intersect_triangles_bvh(bn, tris, *r)))(o, d, tmax, tmin)
+    a = jax.block_until_ready(jax.jit(lambda *r: query(pn, *r, interpret=interpret))(o, d, tmax, tmin))
+    if reference == "brute":
+        b = jax.jit(jax.vmap(lambda o_, d_, x_, m_: intersect_triangles_brute(tris, o_, d_, x_, m_)))(
+            o, d, tmax, tmin)
+    else:
+        bn, _ = device_bvh(bvh, tv, width=2)
+        b = jax.jit(jax.vmap(lambda *r: intersect_triangles_bvh(bn, tris, *r)))(o, d, tmax, tmin)
     ta, pa = np.asarray(a[0]), np.asarray(a[1])
     tb, pb = np.asarray(b[0]), np.asarray(b[1])
-    bad = (pa != pb) & ~np.isclose(ta, tb, rtol=1e-4)
-    bad |= ~np.isclose(ta, tb, rtol=1e-4) & np.isfinite(tb)
-    bad |= np.isfinite(ta) != np.isfinite(tb)
+    far = ~np.isclose(ta, tb, rtol=1e-4)
+    bad = ((pa != pb) & far) | (far & np.isfinite(tb)) | (np.isfinite(ta) != np.isfinite(tb))
     return int(bad.sum())
 
 

@@ -258,6 +258,7 @@ def test_self_check_and_cuda_lowering():
     """The probe's check passes in the interpreter, and the kernel lowers to Triton IR for CUDA
     (Pallas's Triton lowering runs on the CPU; Triton's own compile is the GPU's)."""
     assert PB.self_check(n_rays=64, subdivisions=1, interpret=True) == 0
+    assert PB.self_check(n_rays=64, subdivisions=1, interpret=True, reference="brute") == 0
     _, pn, _, _ = _scene("box")
     args = (jnp.zeros((40, 3)), jnp.ones((40, 3)), jnp.full((40,), jnp.inf), jnp.zeros((40,)))
     for any_hit in (False, True):
