@@ -11,8 +11,8 @@ bench_mesh.py with that icosphere rendered at ``--resolution`` and ``--spp`` wit
 compile seconds and how far the two images differ. Every case is caught: a failure (a Triton
 lowering error, say) is reported with its message and the rest goes on. ``--budget`` seconds
 bounds the whole run (the cases left are reported as skipped). JSON to ``--out`` (default
-$OUT/bench_pallas_bvh.json where $OUT is set, else benchmarks/results/pallas_bvh_gpu.json), and a
-table on stdout.
+$OUT/bench_pallas_bvh.json where $OUT is set, else none), a JSON line per size and a table on
+stdout.
 
     PYTHONPATH=. python benchmarks/bench_pallas_bvh.py --smoke      # compile + check once: OK or the error
     PYTHONPATH=. python benchmarks/bench_pallas_bvh.py              # the full run (~5 min on an H100)
@@ -269,8 +269,7 @@ def main(argv=None):
     from jaxpt.obj import icosphere
 
     a.blocks = [int(b) for b in a.blocks.split(",")]
-    out = a.out or (str(Path(os.environ["OUT"]) / "bench_pallas_bvh.json") if os.environ.get("OUT")
-                    else str(Path(__file__).resolve().parent / "results" / "pallas_bvh_gpu.json"))
+    out = a.out or (str(Path(os.environ["OUT"]) / "bench_pallas_bvh.json") if os.environ.get("OUT") else None)
     meta = dict(jax=jax.__version__, backend=jax.default_backend(), devices=[str(x) for x in jax.devices()],
                 machine=platform.machine(), rays=a.rays, blocks=a.blocks, resolution=a.resolution, spp=a.spp)
     try:
@@ -300,8 +299,9 @@ def main(argv=None):
             rows.append(row)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}),
                   flush=True)
-            Path(out).parent.mkdir(parents=True, exist_ok=True)
-            Path(out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=1) + "\n")
+            if out:
+                Path(out).parent.mkdir(parents=True, exist_ok=True)
+                Path(out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=1) + "\n")
     ok = [r for r in rows if "xla_nearest_rays_per_s" in r]
     if len(ok) >= 2:
         for b in a.blocks:
@@ -309,10 +309,12 @@ def main(argv=None):
             if k in ok[0] and k in ok[-1]:
                 meta[f"pallas{b}_nearest_cost_growth"] = ok[0][k] / ok[-1][k]
         meta["xla_nearest_cost_growth"] = ok[0]["xla_nearest_rays_per_s"] / ok[-1]["xla_nearest_rays_per_s"]
-    Path(out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=1) + "\n")
+    if out:
+        Path(out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=1) + "\n")
     _table(rows, a.blocks)
     print({k: round(v, 3) for k, v in meta.items() if k.endswith("growth")})
-    print(f"wrote {out} ({time.perf_counter() - T0:.0f} s)")
+    where = f"wrote {out}" if out else "no --out or $OUT: the JSON rows above only"
+    print(f"{where} ({time.perf_counter() - T0:.0f} s)")
     return 0
 
 

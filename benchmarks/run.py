@@ -54,6 +54,10 @@ BENCHMARKS = {
         "Pallas nearest-hit kernel against XLA's, ms per call and rays/s per block size",
         "--json > benchmarks/results/pallas.json",
         "JSON on stdout (--json; after the text rows)"),
+    "bench_pallas_bvh": (
+        "Pallas BVH kernel against the XLA traversal per icosphere size (GPU): rays/s, mismatches, renders",
+        "--out benchmarks/results/pallas_bvh_gpu.json  (--smoke: compile and check once)",
+        "JSON to --out or $OUT"),
     "scaling": (
         "multi-device scaling of one render: speedup, efficiency, reduction time",
         "--json > benchmarks/results/scaling.json",
