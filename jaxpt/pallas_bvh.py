@@ -23,7 +23,11 @@ and follow the skip link; any hit stops at the first hit. The box test is ``bvh.
 ``t_best`` clipping, so nearest-hit traversal prunes by the hit found so far; the order is fixed
 per octant (near child first along each node's split axis, not sorted by entry distance per
 ray), which is what lets fixed links replace the stack. A ray that cannot hit anything (empty
-interval, non-finite or zero direction) starts done, as in ``bvh._start``.
+interval, non-finite or zero direction) starts done, as in ``bvh._start``. Cost: a step tests
+one box (or one triangle), where a step of the XLA traversal tests both children's boxes, so
+rays take more, cheaper steps: on the rays of ``benchmarks/bench_pallas_bvh.py`` (nearest hit,
+icospheres of 80 / 5 120 / 81 920 triangles) 30 / 43 / 53 steps a ray on average against 18 /
+25 / 30 for the binary XLA traversal and 11 / 15 / 17 for its 4-wide one (CPU count).
 
 Kernel (``pl.pallas_call``, grid over blocks of ``BLOCK`` rays, ``num_warps = BLOCK / 32``):
 each program loads its block's ray components as vectors, runs one ``lax.while_loop`` until
