@@ -50,6 +50,10 @@ BENCHMARKS = {
         "cost of RenderSession(noise=True), the reference-free error estimate",
         "--resolution 800 --spp 256 --rounds 2",
         "text"),
+    "bench_pallas_bvh": (
+        "Pallas BVH kernel against the XLA traversal per icosphere size (GPU): rays/s, mismatches, renders",
+        "--out benchmarks/results/pallas_bvh_gpu.json  (--smoke: compile and check once)",
+        "JSON to --out or $OUT"),
     "scaling": (
         "multi-device scaling of one render: speedup, efficiency, reduction time",
         "--json > benchmarks/results/scaling.json",
