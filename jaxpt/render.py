@@ -338,6 +338,11 @@ class RenderSession:
         self.segments = 0
         self.render_seconds = 0.0
         self.compile_seconds = None
+        # True: the compiled pass came from the program cache (jaxpt.integrator.program_cache,
+        # on only under the command line), nothing traced; False: compiled (and stored); None:
+        # that cache was off.
+        self.program_loaded = None
+        self._loaded_untried = True  # a loaded program that has not run a pass yet
         self._pass_index = 0
         self._compiled = None
         self.device_list = device_list
@@ -410,9 +415,28 @@ class RenderSession:
             if self._sharded is not None:
                 self._compiled = self._sharded.step_fn.lower(*self._args(self.cfg.k)).compile(opts)
             else:
-                self._compiled = pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile(opts)
+                from .integrator import program_cache
+
+                self._compiled, self.program_loaded = program_cache.compile_program(
+                    pass_step, "pass_step", self._args(self.cfg.k), {"cfg": self.cfg}, opts)
             self.compile_seconds = time.perf_counter() - t0
         return self.compile_seconds
+
+    def _recompile_loaded(self) -> bool:
+        """A program from the program cache failed its first pass: drop its entry, and compile
+        the pass afresh when its input sum survived (the call failed before donating it)."""
+        from .integrator import program_cache
+
+        program_cache.discard(self._compiled)
+        self._loaded_untried = False
+        if self._total.is_deleted():
+            return False
+        t0 = time.perf_counter()
+        self._compiled = pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile(
+            compiler_options(self._platform))
+        self.program_loaded = False
+        self.compile_seconds = (self.compile_seconds or 0.0) + time.perf_counter() - t0
+        return True
 
     def step(self) -> PassInfo:
         """Run the next pass (blocking until it is done)."""
@@ -437,8 +461,16 @@ class RenderSession:
     def _run(self, index: int, k_valid: int) -> PassInfo:
         self.compile()
         t0 = time.perf_counter()
-        total, nonfinite, segments = self._compiled(*self._args(k_valid, index))
-        total.block_until_ready()
+        try:
+            total, nonfinite, segments = self._compiled(*self._args(k_valid, index))
+            total.block_until_ready()
+        except Exception:
+            if not (self.program_loaded and self._loaded_untried) or not self._recompile_loaded():
+                raise
+            t0 = time.perf_counter()
+            total, nonfinite, segments = self._compiled(*self._args(k_valid, index))
+            total.block_until_ready()
+        self._loaded_untried = False
         dt = time.perf_counter() - t0
         self._total = total
         self.spp_done += k_valid

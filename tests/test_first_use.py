@@ -24,7 +24,7 @@ import pytest
 import jaxpt
 from jaxpt import read_image
 from jaxpt.cli import main as cli
-from jaxpt.integrator import wavefront
+from jaxpt.integrator import program_cache, wavefront
 from test_cli import _FakeSession, box_scene
 
 ROOT = Path(jaxpt.__file__).resolve().parent.parent
@@ -165,20 +165,23 @@ def test_library_does_not_turn_on_the_cache(tmp_path, monkeypatch, capsys):
     def compile_(self):
         seen["dir"] = jax.config.jax_compilation_cache_dir
         seen["min_secs"] = jax.config.jax_persistent_cache_min_compile_time_secs
+        seen["programs"] = program_cache.directory()
         return real_compile(self)
 
     monkeypatch.setattr(_FakeSession, "compile", compile_)
     monkeypatch.setattr(_FakeSession, "passes", lambda self: iter(()))  # no Ctrl-C here
     assert cli.main(["render", "box.txt", "--json", "--quiet"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    assert seen == {"dir": str(tmp_path / "cache"), "min_secs": 0.0}
+    assert seen == {"dir": str(tmp_path / "cache"), "min_secs": 0.0,
+                    "programs": tmp_path / "cache" / cli.PROGRAMS_SUBDIR}
     assert rep["compilation_cache"] == str(tmp_path / "cache") and rep["compile_cached"] is False
     assert jax.config.jax_compilation_cache_dir is None
     assert jax.config.jax_persistent_cache_min_compile_time_secs == 1.0
+    assert program_cache.directory() is None
     assert cli.main(["render", "box.txt", "--json", "--quiet", "--no-cache"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["compilation_cache"] is None and rep["compile_cached"] is None
-    assert seen["dir"] is None
+    assert seen["dir"] is None and seen["programs"] is None
     for off in ("", "0", "off", "OFF"):
         monkeypatch.setenv("JAXPT_CACHE_DIR", off)
         assert cli.cache_dir() is None
@@ -188,24 +191,46 @@ def test_library_does_not_turn_on_the_cache(tmp_path, monkeypatch, capsys):
 
 
 def test_second_render_comes_from_the_cache(tmp_path):
-    """The same tiny render twice in fresh processes: the second one's pass program comes from
-    the persistent cache (``compile_cached``), compiles in less time, says so on its status
-    line, and writes the same image."""
+    """The same tiny render in fresh processes. The first compiles (``compile_from``
+    "compiler") and stores the executable; the second loads it from the program cache
+    (nothing traced or lowered: jaxpt.integrator.program_cache), says so in ``--json`` and on
+    its status line, compiles in less time and writes the same image, bit for bit. A corrupt
+    entry is ignored: that render compiles again (bypassing JAX's own cache, whose copy of the
+    executable would serialize without its kernels), writes the same image and rewrites the
+    entry, which the next render loads and runs."""
     (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=2))
     env = dict(JAXPT_CACHE_DIR=str(tmp_path / "cache"), JAXPT_CPU_DEVICES="1")
-    reps = []
-    for name in ("a.exr", "b.exr"):
+
+    def render(name):
         r = _run("render", "box.txt", "--out", name, "--json", cwd=tmp_path, **env)
         assert r.returncode == 0, r.stderr
-        reps.append((json.loads(r.stdout), r.stderr))
-    (first, err1), (second, err2) = reps
+        return json.loads(r.stdout), r.stderr
+
+    (first, err1), (second, err2) = render("a.exr"), render("b.exr")
     assert first["compile_cached"] is False and second["compile_cached"] is True, (first, second)
+    assert first["compile_from"] == "compiler" and second["compile_from"] == "program cache"
     assert first["compilation_cache"] == str(tmp_path / "cache")
     assert second["compile_seconds"] < first["compile_seconds"]
+    # Loading takes 0.3 s on the 2-core test machine (docs/PERF.md); this only catches a
+    # hit that traces or compiles after all, even on a loaded machine.
+    assert second["compile_seconds"] < 5.0, second
     assert "compiling the render program (8x8, depth 3) ..." in err1 and "(cached)" not in err1
     assert "(cached)" in err2
-    assert any((tmp_path / "cache").iterdir())
-    np.testing.assert_array_equal(read_image(tmp_path / "a.exr"), read_image(tmp_path / "b.exr"))
+    (entry,) = (tmp_path / "cache" / cli.PROGRAMS_SUBDIR).glob("pass_step-*.bin")
+    a = read_image(tmp_path / "a.exr")
+    np.testing.assert_array_equal(a, read_image(tmp_path / "b.exr"))
+
+    data = bytearray(entry.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one corrupt byte
+    entry.write_bytes(bytes(data))
+    third, err3 = render("c.exr")
+    assert third["compile_from"] == "compiler" and third["compile_cached"] is False, third
+    assert "ignoring" in err3 and "corrupt" in err3
+    np.testing.assert_array_equal(a, read_image(tmp_path / "c.exr"))
+    assert entry.read_bytes() != bytes(data)  # rewritten
+    fourth, _ = render("d.exr")
+    assert fourth["compile_from"] == "program cache", fourth
+    np.testing.assert_array_equal(a, read_image(tmp_path / "d.exr"))
 
 
 class _DroppingSession(_FakeSession):

@@ -545,7 +545,7 @@ def _render_frames(args, worker_pool) -> int:
         else:
             session = RenderSession(scene, spp=cam.iterations, devices=device_list, reduction=args.reduction,
                                     noise=args.target_relmse is not None, **options)
-        estimate, reached, cached = None, False, None
+        estimate, reached, cached, compile_from = None, False, None, None
         with _StopAfterPass() as stop:
             try:
                 if status:
@@ -554,7 +554,10 @@ def _render_frames(args, worker_pool) -> int:
                 mark = args.cache.mark()
                 session.compile()
                 if args.workers is None:  # the workers compile in their own processes
-                    cached = args.cache.cached_since(mark, session.compile_seconds)
+                    loaded = getattr(session, "program_loaded", None)
+                    cached = True if loaded else args.cache.cached_since(mark, session.compile_seconds)
+                    compile_from = ("program cache" if loaded else "jax cache" if cached
+                                    else "compiler")
                 if status:
                     _note(f"compiled in {session.compile_seconds or 0.0:.2f} s"
                           + (" (cached)" if cached else ""))
@@ -603,7 +606,8 @@ def _render_frames(args, worker_pool) -> int:
                          segments=session.segments, features=session.features, pool_size=session.cfg.pool,
                          spp_per_pass=getattr(session.cfg, "k", None),
                          spp_per_device=list(getattr(session, "device_spp", [session.spp_done])),
-                         estimated_relmse=estimate, reached_target=reached, compile_cached=cached))
+                         estimated_relmse=estimate, reached_target=reached, compile_cached=cached,
+                         compile_from=compile_from))
         if not args.quiet and not args.json:
             on = f", {n_dev} devices" if n_dev > 1 else ""
             est = "" if estimate is None else f", estimated relMSE {estimate:.3g}"
@@ -658,6 +662,7 @@ def _render_frames(args, worker_pool) -> int:
             "estimated_relmse": runs[0]["estimated_relmse"] if one else [r["estimated_relmse"] for r in runs],
             "reached_target": runs[0]["reached_target"] if one else [r["reached_target"] for r in runs],
             "compile_cached": runs[0]["compile_cached"] if one else [r["compile_cached"] for r in runs],
+            "compile_from": runs[0]["compile_from"] if one else [r["compile_from"] for r in runs],
             "compilation_cache": None if args.cache.dir is None else str(args.cache.dir),
             "version": _version(),
         }
@@ -811,6 +816,9 @@ _CACHE_OFF = ("", "0", "off", "no", "false", "none")
 _CACHE_CONFIG = {"jax_compilation_cache_dir": None,  # set to the directory
                  "jax_persistent_cache_min_compile_time_secs": 0.0,  # the pass program, however quick
                  "jax_persistent_cache_min_entry_size_bytes": -1}  # and however small
+# Compiled pass programs, loaded without tracing on a hit (jaxpt.integrator.program_cache),
+# are kept in this subdirectory of the cache directory; JAX's own entries beside it.
+PROGRAMS_SUBDIR = "programs"
 _CACHE_EVENTS = {"/jax/compilation_cache/cache_hits": "hits",
                  "/jax/compilation_cache/cache_misses": "misses"}
 
@@ -862,6 +870,7 @@ class _compilation_cache:
     def __init__(self, off: bool):
         self.cache = _Cache(None if off else cache_dir())
         self._saved_config: dict = {}
+        self._programs = None  # the executable cache's context (jaxpt.integrator.program_cache)
 
     def __enter__(self) -> _Cache:
         cache = self.cache
@@ -892,6 +901,10 @@ class _compilation_cache:
             cache.observed = True
         except (ImportError, AttributeError):
             pass
+        from ..integrator import program_cache
+
+        self._programs = program_cache.active(cache.dir / PROGRAMS_SUBDIR)
+        self._programs.__enter__()
         return cache
 
     def __exit__(self, *exc):
@@ -900,6 +913,9 @@ class _compilation_cache:
             return False
         import jax
 
+        if self._programs is not None:
+            self._programs.__exit__(None, None, None)
+            self._programs = None
         if cache.observed:
             try:
                 jax.monitoring.unregister_event_listener(cache._listener)
