@@ -411,16 +411,23 @@ class RenderSession:
         """Compile the pass program (once); returns the seconds it took."""
         if self._compiled is None:
             t0 = time.perf_counter()
-            opts = compiler_options(self._platform)
-            if self._sharded is not None:
-                self._compiled = self._sharded.step_fn.lower(*self._args(self.cfg.k)).compile(opts)
-            else:
-                from .integrator import program_cache
+            from .integrator import program_cache
 
-                self._compiled, self.program_loaded = program_cache.compile_program(
-                    pass_step, "pass_step", self._args(self.cfg.k), {"cfg": self.cfg}, opts)
+            fn, name, static, devices, salt = self._program()
+            self._compiled, self.program_loaded = program_cache.compile_program(
+                fn, name, self._args(self.cfg.k), static, compiler_options(self._platform), devices,
+                salt)
             self.compile_seconds = time.perf_counter() - t0
         return self.compile_seconds
+
+    def _program(self):
+        """(the jitted pass, its name, its static arguments, the devices it runs on in the
+        order it assigns them, what else determines it) for ``program_cache``."""
+        if self._sharded is None:
+            return pass_step, "pass_step", {"cfg": self.cfg}, list(self._total.devices()), ()
+        mesh = self._sharded.mesh  # make_step(cfg, mesh, reduction) closes over these
+        return (self._sharded.step_fn, "sharded_pass", {}, list(mesh.devices.flat),
+                (self.cfg, self.reduction, mesh.axis_names, mesh.devices.shape))
 
     def _recompile_loaded(self) -> bool:
         """A program from the program cache failed its first pass: drop its entry, and compile
@@ -432,7 +439,8 @@ class RenderSession:
         if self._total.is_deleted():
             return False
         t0 = time.perf_counter()
-        self._compiled = pass_step.lower(*self._args(self.cfg.k), cfg=self.cfg).compile(
+        fn, _, static, _, _ = self._program()
+        self._compiled = fn.lower(*self._args(self.cfg.k), **static).compile(
             compiler_options(self._platform))
         self.program_loaded = False
         self.compile_seconds = (self.compile_seconds or 0.0) + time.perf_counter() - t0

@@ -233,6 +233,22 @@ def test_second_render_comes_from_the_cache(tmp_path):
     np.testing.assert_array_equal(a, read_image(tmp_path / "d.exr"))
 
 
+def test_multi_device_render_comes_from_the_cache(tmp_path):
+    """The sharded pass (the CLI's default on a multi-core CPU) is cached the same way: the
+    second render loads it and writes the same image."""
+    (tmp_path / "box.txt").write_text(box_scene("box.exr", res="8 8", spp=2))
+    env = dict(JAXPT_CACHE_DIR=str(tmp_path / "cache"), JAXPT_CPU_DEVICES="2")
+    reps = []
+    for name in ("a.exr", "b.exr"):
+        r = _run("render", "box.txt", "--out", name, "--json", "--devices", "2", cwd=tmp_path, **env)
+        assert r.returncode == 0, r.stderr
+        reps.append(json.loads(r.stdout))
+    assert [r["devices"] for r in reps] == [2, 2]
+    assert [r["compile_from"] for r in reps] == ["compiler", "program cache"], reps
+    assert len(list((tmp_path / "cache" / cli.PROGRAMS_SUBDIR).glob("sharded_pass-*.bin"))) == 1
+    np.testing.assert_array_equal(read_image(tmp_path / "a.exr"), read_image(tmp_path / "b.exr"))
+
+
 class _DroppingSession(_FakeSession):
     """Two passes, no Ctrl-C, three non-finite samples dropped."""
 

@@ -37,7 +37,7 @@ def cache(tmp_path):
 
 
 def _compile(args, scale=2.0):
-    return pc.compile_program(_step, "step", args, {"scale": scale}, None)
+    return pc.compile_program(_step, "step", args, {"scale": scale}, None, [jax.devices()[0]])
 
 
 def test_off_by_default():
@@ -111,7 +111,7 @@ def test_host_callbacks_are_not_stored(cache):
     def f(x):
         return jax.pure_callback(lambda v: np.asarray(v) * 2, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
 
-    compiled, loaded = pc.compile_program(f, "callback", (jnp.ones(4),), {}, None)
+    compiled, loaded = pc.compile_program(f, "callback", (jnp.ones(4),), {}, None, [jax.devices()[0]])
     assert loaded is False and not list(cache.glob("callback-*"))
     np.testing.assert_array_equal(np.asarray(compiled(jnp.ones(4))), 2 * np.ones(4))
 
@@ -136,7 +136,7 @@ def test_session_recovers_from_a_loaded_program_that_fails(cache, monkeypatch):
 
     broken = Broken()
     pc._LOADED.clear()
-    monkeypatch.setattr(pc, "load", lambda path, k, args: broken)
+    monkeypatch.setattr(pc, "load", lambda *a: broken)
     s = RenderSession(scene, spp=2)
     s.compile()
     assert s.program_loaded is True and s._compiled is broken

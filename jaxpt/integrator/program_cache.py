@@ -147,8 +147,8 @@ def _storable(lowered) -> bool:
                 or args.get("unordered_effects") or args.get("const_args"))
 
 
-def load(path: Path, k: str, args: tuple):
-    """The executable stored at ``path`` under key ``k``, loaded, or None."""
+def load(path: Path, k: str, args: tuple, devices: list):
+    """The executable stored at ``path`` under key ``k``, loaded onto ``devices``, or None."""
     import jax
     from jax.experimental import serialize_executable as se
 
@@ -168,7 +168,7 @@ def load(path: Path, k: str, args: tuple):
             raise ValueError("another argument structure")
         try:
             return se.deserialize_and_load(entry["executable"], in_tree, entry["out_tree"],
-                                           execution_devices=[jax.devices()[0]])
+                                           execution_devices=list(devices))
         except TypeError:  # an older JAX: no execution_devices
             return se.deserialize_and_load(entry["executable"], in_tree, entry["out_tree"])
     except Exception as e:  # noqa: BLE001 -- any failure is a miss: compile instead
@@ -205,22 +205,28 @@ def store(path: Path, k: str, lowered, compiled) -> bool:
         return False
 
 
-def compile_program(fn, name: str, args: tuple, static: dict, options: dict | None):
+def compile_program(fn, name: str, args: tuple, static: dict, options: dict | None, devices: list,
+                    salt=()):
     """``fn.lower(*args, **static).compile(options)``, or the same executable from the cache
-    (when ``active``). Returns (compiled, loaded): ``loaded`` is True when it came from this
-    cache (nothing traced or lowered), False when it was compiled, None when the cache is off."""
-    d = _DIR[0]
+    (when ``active``), run on ``devices`` (in the order the program assigns them). ``salt``:
+    whatever else determines the program (what ``fn`` closes over). Returns (compiled, loaded):
+    ``loaded`` is True when it came from this cache (nothing traced or lowered), False when it
+    was compiled, None when the cache is off (or the process is one of several)."""
+    import jax
+
+    d = _DIR[0] if jax.process_count() == 1 else None
     k = None
     if d is not None:
         try:
-            k = key(name, tuple(sorted(static.items())), args, options)
+            k = key(name, (tuple(sorted(static.items())), salt, tuple(x.id for x in devices)),
+                    args, options)
         except Exception as e:  # noqa: BLE001 -- no key (another JAX): no cache
             logger.warning("jaxpt program cache: off (%s: %s)", type(e).__name__, e)
         if k is not None:
             path = _path(d, name, k)
             compiled = _LOADED.get((d, k), (None,))[0]
             if compiled is None:
-                compiled = load(path, k, args)
+                compiled = load(path, k, args, devices)
             if compiled is not None:
                 _remember((d, k), compiled, path)
                 return compiled, True
