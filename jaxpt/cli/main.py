@@ -23,8 +23,10 @@ seed's program did); a bare ``jaxpt`` prints the usage and exits 2 without rende
 ``--help`` and argument errors import no JAX (the library is imported by the commands that
 need it). ``render``, ``converge`` and ``grad`` keep JAX's persistent compilation cache in
 ``$JAXPT_CACHE_DIR`` (default ``$XDG_CACHE_HOME/jaxpt/xla``, else ``~/.cache/jaxpt/xla``;
-empty, ``0`` or ``off``: none; ``--no-cache``: not this run); ``render --json`` reports
-``compile_cached``. The library API never turns the cache on.
+empty, ``0`` or ``off``: none; ``--no-cache``: not this run), and beside it, in ``programs/``,
+the compiled pass program that ``render`` and ``converge`` load on a hit without tracing it
+(``jaxpt.integrator.program_cache``); ``render --json`` reports ``compile_cached`` and
+``compile_from``. The library API never turns the cache on.
 
 Exit status:
   0    done; the image(s) are written (``grad``: the derivative and the primal, both .exr).

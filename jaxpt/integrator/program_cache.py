@@ -2,7 +2,7 @@
 lowering or hashing it.
 
 JAX's persistent compilation cache keys an entry by a hash of the lowered module, so a hit
-still traces the pass (0.5-0.7 s for the seed scene on the 2-core CPU), lowers it to StableHLO
+still traces the pass (0.5-0.7 s for the seed scene on the 2-core EPYC CPU), lowers it to StableHLO
 (0.2-0.3 s) and hashes it before it loads the executable (0.25 s): about 1-1.3 s. This cache
 keys the executable by everything that determines the program instead, computed in a few
 milliseconds from what the caller has in hand:
