@@ -62,6 +62,11 @@ BENCHMARKS = {
         "the convergence study of every bundled scene against a jaxpt reference",
         "--resolution 100x100 --out benchmarks/results/convergence_bundled",
         "studies.json, summary.json, tables.txt in --out"),
+    "bench_scenes": (
+        "every bundled scene and two long specular chains, jaxpt against Mitsuba 3 on the CPU: "
+        "samples/s, segments/s, relMSE and efficiency at equal spp, time to relMSE 1e-2",
+        "--resolution 128x128 --spp 256 --rounds 3 --out benchmarks/results/scenes_cpu",
+        "OUT.json and the table OUT.md made from it"),
     "sampler_study": (
         "error at equal samples: jaxpt's samplers against Mitsuba 3's",
         "--reference REF --json benchmarks/results/samplers.json",

@@ -89,8 +89,10 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
 
 
 def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
-               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None):
+               rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None,
+               keep_image=False):
     """One timed render; returns a dict of measurements (compile excluded from rates).
+    ``keep_image``: also return the rendered image (``"image"``, a numpy array of all its spp).
     ``workers``: on CPU worker processes (:mod:`jaxpt.parallel.workers`) instead of ``devices``; their
     rate is that of the whole render (the workers report no warm-up pass apart).
     ``worker_pool``: a :class:`jaxpt.parallel.workers.WorkerPool` of ``workers`` processes to render on
@@ -114,6 +116,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     for _ in s.passes():
         pass
     n_pix = scene.camera.width * scene.camera.height
+    image = np.asarray(s.image())
     more = s.spp_done > warm_spp  # time only the passes after the warm-up, when there are any
     timed_spp = s.spp_done - warm_spp if more else s.spp_done
     secs = s.render_seconds - warm if more else s.render_seconds
@@ -127,7 +130,8 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
         "segments_per_sample": s.segments / (n_pix * s.spp_done),
         "segments_per_second": s.segments / (n_pix * s.spp_done) * n_pix * timed_spp / secs,
         "nonfinite_samples": s.nonfinite_samples, "peak_bytes": None if workers else _peak_bytes(),
-        "image_mean": [float(x) for x in s.image().mean(axis=(0, 1))],
+        "image_mean": [float(x) for x in image.mean(axis=(0, 1))],
+        **({"image": image} if keep_image else {}),
     }
 
 
