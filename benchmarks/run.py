@@ -65,7 +65,7 @@ BENCHMARKS = {
     "bench_scenes": (
         "every bundled scene and two long specular chains, jaxpt against Mitsuba 3 on the CPU: "
         "samples/s, segments/s, relMSE and efficiency at equal spp, time to relMSE 1e-2",
-        "--resolution 128x128 --spp 256 --rounds 3 --out benchmarks/results/scenes_cpu",
+        "--resolution 128x128 --spp 64 --rounds 3 --ref-spp 1024 --out benchmarks/results/scenes_cpu",
         "OUT.json and the table OUT.md made from it"),
     "sampler_study": (
         "error at equal samples: jaxpt's samplers against Mitsuba 3's",
