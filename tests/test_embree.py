@@ -1,6 +1,6 @@
 """Embree (jaxpt.kernels.embree) against the XLA BVH: the same hits ray by ray (random and grazing rays,
 shared edges, degenerate, tiny and sliver triangles), any hit against nearest hit, derivatives,
-renders of the mesh scene, the stability battery's mesh cases, the once-per-frame build, and
+renders of the mesh scene, the once-per-frame build, and
 the fallback to the XLA BVH where Embree is not installed.
 
 Embree picks the triangle; t and the barycentrics are the watertight test's on it (the XLA
@@ -275,24 +275,6 @@ def test_scene_built_once_per_frame_and_rebuilt_in_another_process(monkeypatch):
     for _ in s2.passes():
         pass
     np.testing.assert_array_equal(np.asarray(s2.image()), img)
-
-
-@needs_embree
-@pytest.mark.parametrize("name", ["mesh_degenerate", "mesh_slivers", "mesh_edge_on"])
-def test_stability_mesh_cases_with_embree(name, monkeypatch):
-    """The stability battery's mesh cases (degenerate triangles, 1e7-long slivers, a mesh seen
-    exactly edge-on) with Embree tracing the meshes."""
-    from jaxpt.tools.check import battery, clear_cache, run_case
-
-    monkeypatch.setattr(embree, "MODE", "on")
-    clear_cache()
-    case = {c.name: c for c in battery()}[name]
-    builds = embree.BUILDS[0]
-    r = run_case(case)
-    clear_cache()
-    assert embree.BUILDS[0] > builds  # its mesh scenes went through Embree
-    assert r["passed"], f"{name}: expected {r['expectation']}; measured {r['measured']}"
-    assert r["nonfinite_samples"] == 0
 
 
 # ------------------------------------------------------------------------------- selection

@@ -1,13 +1,11 @@
 """Camera derivatives: the exact (film-reparametrised) derivative against finite differences
-at defocused silhouettes, the naive per-ray derivative failing the same comparison, fovy,
-reverse mode, and degenerate inputs."""
+at defocused silhouettes, the naive per-ray derivative failing the same comparison, fovy, and
+degenerate inputs (reverse mode against forward mode: tests/test_replay.py, test_param_grad.py)."""
 
 from __future__ import annotations
 
 import dataclasses
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import stats
@@ -127,33 +125,6 @@ def test_pinhole_focus_derivative_is_exactly_zero():
 def test_extreme_focus_distances_give_finite_derivatives(focal):
     img, d = focus_gradient(dof_scene(focal=focal), spp=2, key=1)
     assert np.all(np.isfinite(img)) and np.all(np.isfinite(d))
-
-
-def _material_loss(sc, loop):
-    def loss(rgb, emittance):
-        mats = dataclasses.replace(sc.materials, rgb=rgb, emittance=emittance)
-        return render(dataclasses.replace(sc, materials=mats), spp=2, key=3, loop=loop).mean()
-
-    return loss
-
-
-def test_reverse_mode_agrees_with_forward_mode():
-    """jax.grad works with the default loop: the gradient with respect to every material RGB
-    and EMITTANCE equals forward mode (the same derivative columns) and a central difference of
-    one wall albedo (every parameter family: tests/test_param_grad.py)."""
-    loop = "while"
-    sc = build_scene(parse_scene(box_scene(res=(8, 8), spp=2, depth=3)))
-    rgb, em = sc.materials.rgb, sc.materials.emittance
-    g_rgb, g_em = jax.grad(_material_loss(sc, loop), argnums=(0, 1))(rgb, em)
-    loss_w = _material_loss(sc, loop)
-    e00 = jnp.zeros_like(rgb).at[0, 0].set(1.0)
-    fwd_rgb = jax.jvp(lambda r: loss_w(r, em), (rgb,), (e00,))[1]
-    fwd_em = jax.jvp(lambda e: loss_w(rgb, e), (em,), (jnp.zeros_like(em).at[1].set(1.0),))[1]
-    np.testing.assert_allclose(g_rgb[0, 0], fwd_rgb, rtol=1e-5)
-    np.testing.assert_allclose(g_em[1], fwd_em, rtol=1e-5)
-    h = 0.01
-    fd = (loss_w(rgb + h * e00, em) - loss_w(rgb - h * e00, em)) / (2 * h)
-    np.testing.assert_allclose(g_rgb[0, 0], fd, rtol=2e-2)
 
 
 def test_naive_derivative_is_finite_with_grazing_light_samples():

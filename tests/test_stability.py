@@ -5,7 +5,9 @@ sample may be dropped by the film guard (``nonfinite_samples == 0``).
 Statistical cases compare block means against a two-seed noise estimate: the ratio T must lie
 below the quantile of F(nu, 2 nu) at the case's share of the battery's 1% false-alarm rate
 (jaxpt.tools.check.block_t; each case draws its own seeds); mean checks allow 4 standard errors
-estimated from the pixels; zero-variance furnaces allow a relative 1e-5."""
+estimated from the pixels; zero-variance furnaces allow a relative 1e-5. The mesh cases run with
+the default intersector: Embree on a CPU where embreex is installed (as in CI), the XLA BVH
+otherwise (whose watertight and grazing-ray hits tests/test_bvh.py checks)."""
 
 from __future__ import annotations
 
