@@ -50,6 +50,10 @@ BENCHMARKS = {
         "cost of RenderSession(noise=True), the reference-free error estimate",
         "--resolution 800 --spp 256 --rounds 2",
         "text"),
+    "focus_nan_probe": (
+        "non-finite values of the naive and exact focus derivative on a thin-lens box at 256x256",
+        "--out benchmarks/results/focus_nan.json",
+        "JSON on stdout and to --out"),
     "bench_pallas_bvh": (
         "Pallas BVH kernel against the XLA traversal per icosphere size (GPU): rays/s, mismatches, renders",
         "--out benchmarks/results/pallas_bvh_gpu.json  (--smoke: compile and check once)",
