@@ -571,22 +571,30 @@ def _make_nearest(any_hit: bool):
         mode, and ``custom_vmap`` never sees a JVP tracer."""
         nodes, tris, o, d, tmax, tmin = primals
         out = nearest(nodes, tris, o, d, tmax, tmin)
-        t, prim, b1, b2 = out
-        i = jnp.maximum(prim, 0)
-
-        def replay(tris, o, d, tmin):
-            corners = tuple(tuple(c[i] for c in corner) for corner in _components(tris))
-            _, th, hb1, hb2 = _watertight(_prepare_ray(o, d), corners, tmin, jnp.float32(jnp.inf))
-            return th, hb1, hb2
-
-        tan = (tangents[1], tangents[2], tangents[3], tangents[5])
-        _, (dt, db1, db2) = jax.jvp(replay, (tris, o, d, tmin), tan)
-        hit = prim >= 0
-        zero = jnp.zeros_like(dt)
-        return out, (jnp.where(hit, dt, zero), np.zeros(prim.shape, jax.dtypes.float0),
-                     jnp.where(hit, db1, zero), jnp.where(hit, db2, zero))
+        return out, hit_tangents(primals, tangents, out[1])
 
     return nearest_diff
+
+
+def hit_tangents(primals, tangents, prim):
+    """The tangents of a mesh query's (t, prim, b1, b2) for the arguments ``(nodes, tris, o, d,
+    tmax, tmin)`` and their tangents: the watertight test of the hit triangle ``prim`` replayed
+    and differentiated (zero on a miss; ``prim``'s tangent is float0). Any traversal of the
+    same triangles (the XLA BVH's, the Pallas kernel's) shares this rule."""
+    _, tris, o, d, _, tmin = primals
+    i = jnp.maximum(prim, 0)
+
+    def replay(tris, o, d, tmin):
+        corners = tuple(tuple(c[i] for c in corner) for corner in _components(tris))
+        _, th, hb1, hb2 = _watertight(_prepare_ray(o, d), corners, tmin, jnp.float32(jnp.inf))
+        return th, hb1, hb2
+
+    tan = (tangents[1], tangents[2], tangents[3], tangents[5])
+    _, (dt, db1, db2) = jax.jvp(replay, (tris, o, d, tmin), tan)
+    hit = prim >= 0
+    zero = jnp.zeros_like(dt)
+    return (jnp.where(hit, dt, zero), np.zeros(prim.shape, jax.dtypes.float0),
+            jnp.where(hit, db1, zero), jnp.where(hit, db2, zero))
 
 
 _NEAREST = {flag: _make_nearest(flag) for flag in (False, True)}
