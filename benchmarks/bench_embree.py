@@ -32,7 +32,8 @@ from jaxpt.kernels import embree  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
 from jaxpt.io.bvh_build import build_bvh  # noqa: E402
 from jaxpt.io.obj import icosphere, write_obj  # noqa: E402
-from jaxpt.render import RenderSession, device_kind  # noqa: E402
+from jaxpt.integrator.passes import device_kind  # noqa: E402
+from jaxpt.render import RenderSession  # noqa: E402
 from jaxpt.io.scene_file import parse_scene  # noqa: E402
 
 
@@ -108,6 +109,7 @@ def ray_rates(tv, n_rays, repeat, xla_rays):
 
 
 def render_rate(sc, spp, repeat):
+    """The best of ``repeat`` renders of ``sc`` (one compile): (rates and seconds, its image)."""
     best = None
     for _ in range(max(1, repeat)):
         s = RenderSession(sc, spp=spp, key=1)
@@ -120,7 +122,8 @@ def render_rate(sc, spp, repeat):
             best = s
     cam = sc.camera
     return dict(samples_per_s=cam.width * cam.height * best.spp_done / best.render_seconds,
-                compile_s=best.compile_seconds, render_s=best.render_seconds, segments=int(best.segments))
+                compile_s=best.compile_seconds, render_s=best.render_seconds,
+                segments=int(best.segments)), best.image()
 
 
 def main(argv=None):
@@ -156,7 +159,7 @@ def main(argv=None):
                     t0 = time.perf_counter()
                     sc = build_scene(desc)
                     row[f"build_scene_s_{'xla' if mode == 'off' else 'embree'}"] = time.perf_counter() - t0
-                    r = render_rate(sc, a.spp, a.repeat)
+                    r, _ = render_rate(sc, a.spp, a.repeat)
                     row.update({f"{k}_{'xla' if mode == 'off' else 'embree'}": v for k, v in r.items()})
                     del sc
                 embree.MODE = "auto"

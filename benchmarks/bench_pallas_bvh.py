@@ -1,5 +1,5 @@
-"""The Pallas BVH kernel (jaxpt.kernels.pallas_bvh) against the XLA traversal (jaxpt.kernels.bvh) on the GPU, per
-triangle count: icospheres of 80 ... 1.31 M triangles (subdivisions 1..8).
+"""The Pallas BVH kernel (jaxpt.kernels.pallas_bvh) against the XLA traversal (jaxpt.kernels.bvh)
+on the GPU, per triangle count: icospheres of 80 ... 1.31 M triangles (subdivisions 1..8).
 
 For each size: the host build (numpy BVH, XLA layout, threaded layout), then for ``--rays``
 random rays into the bare icosphere (half from inside, half from outside aimed at it, as
@@ -142,25 +142,8 @@ def ray_cases(tv, a, row):
                 row["pallas_vmap_nearest"] = _err(e)
 
 
-def render_rate(sc, spp, repeat):
-    from jaxpt.render import RenderSession
-
-    best = None
-    for _ in range(max(1, repeat)):
-        s = RenderSession(sc, spp=spp, key=1)
-        if best is not None:
-            s._compiled, s.compile_seconds = best._compiled, best.compile_seconds
-        s.compile()
-        for _ in s.passes():
-            pass
-        if best is None or s.render_seconds < best.render_seconds:
-            best = s
-    cam = sc.camera
-    return dict(samples_per_s=cam.width * cam.height * best.spp_done / best.render_seconds,
-                compile_s=best.compile_seconds, render_s=best.render_seconds), best.image()
-
-
 def render_cases(sub, a, row, tmp):
+    from bench_embree import render_rate  # the best of a few renders, one compile
     from bench_mesh import SCENE
 
     from jaxpt.kernels import embree
