@@ -164,14 +164,15 @@ def _columns(scene: Scene, moved, cfg: PassConfig, seed: int, spp: int):
     sizes = [f.shape[0] for f in flat]
     x0 = jnp.concatenate(flat)
     x_dot = jnp.concatenate([jnp.ravel(t).astype(dt) for _, _, t in moved])
-    where = {n: i for i, (n, _, _) in enumerate(moved)}
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(scene)
+    from .integrator.replay import with_leaves
+
+    names = tuple(n for n, _, _ in moved)
 
     def image(x):
         parts = jnp.split(x, np.cumsum(sizes)[:-1])
-        new = [parts[where[jax.tree_util.keystr(p)]].reshape(jnp.shape(v)).astype(v.dtype)
-               if jax.tree_util.keystr(p) in where else v for p, v in leaves]
-        return _render_passes(jax.tree_util.tree_unflatten(treedef, new), cfg, seed, spp)
+        values = tuple(p.reshape(jnp.shape(v)).astype(v.dtype)
+                       for p, (_, v, _) in zip(parts, moved, strict=True))
+        return _render_passes(with_leaves(scene, names, values), cfg, seed, spp)
 
     n = x0.shape[0]
     if n == 1:  # one column: a plain jvp (a vmapped pass of width 1 compiles twice as long)
