@@ -30,6 +30,10 @@
 #         seconds to relMSE 1e-2. ~1.5 min.
 # PART 12: the medium scene's convergence beside Mitsuba's volpath integrator
 #         (benchmarks/convergence_bundled.py --scenes medium, 400x400). ~2 min.
+# PART 15: the Pallas BVH kernel against the XLA traversal (benchmarks/bench_pallas_bvh.py), the
+#         cost of the derivatives (benchmarks/bench_grad.py, 256x256), the focus-derivative NaN
+#         probe, and the first use of the command line: a cold and a warm `jaxpt render` of the
+#         default scene (the program cache's hit). ~7 min.
 # PART 14: the cost of the reference-free error estimate (RenderSession(noise=True)): the seed
 #         scene at 800x800, 256 and 1024 spp, with and without it (benchmarks/bench_noise.py). ~1 min.
 #
@@ -144,5 +148,15 @@ fi
 if want 14; then
     run timeout 120 python3 benchmarks/bench_noise.py --resolution 800 --spp 256 --rounds 2 >>"$log"
     run timeout 120 python3 benchmarks/bench_noise.py --resolution 800 --spp 1024 --rounds 1 >>"$log"
+fi
+if want 15; then
+    run timeout 60 python3 benchmarks/bench_pallas_bvh.py --smoke >>"$log"
+    run timeout 230 python3 benchmarks/bench_pallas_bvh.py --budget 200 --out "$out/bench_pallas_bvh.json" >>"$log"
+    run timeout 120 python3 benchmarks/bench_grad.py --res 256 --spp 64 --repeat 2 --out "$out/grad_gpu_256.json" >>"$log"
+    run timeout 60 python3 benchmarks/focus_nan_probe.py --out "$out/focus_nan.json" >>"$log"
+    export JAXPT_CACHE_DIR=/tmp/jaxpt_cache
+    for k in cold warm; do
+        run timeout 60 python3 -m jaxpt.cli.main render --quiet --json --out /tmp/first_$k.png >>"$log"
+    done
 fi
 exit 0
