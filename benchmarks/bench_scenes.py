@@ -79,14 +79,18 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def reference(name, desc, *, spp, chunk, ref_dir: Path, variant) -> dict:
-    """Mitsuba's reference image and its own relMSE (from its two halves), cached on disk."""
+def reference(name, desc, *, spp, chunk, ref_dir: Path, variant, text: bytes | None = None,
+              mi_scene=None) -> dict:
+    """Mitsuba's reference image and its own relMSE (from its two halves), cached on disk under
+    ``name`` and a hash of ``text`` (default: the scene file's bytes; it must identify the
+    scene, meshes included), the size, spp and Mitsuba version. ``mi_scene``: the translated
+    scene, loaded with the ``independent`` sampler, when the caller has it (else it is loaded)."""
     import mitsuba as mi
 
     from jaxpt.tools.peer_mitsuba import load_peer_scene, render_mitsuba
 
     w, h = desc.camera.width, desc.camera.height
-    text = scene_path(name).read_bytes()
+    text = scene_path(name).read_bytes() if text is None else text
     key = hashlib.sha1(text + f"{w}x{h} {spp} {chunk} {mi.__version__} {variant}".encode()).hexdigest()[:10]
     f = ref_dir / f"{name}_{w}x{h}_{spp}spp_{key}.npz"
     if f.is_file():
@@ -95,7 +99,8 @@ def reference(name, desc, *, spp, chunk, ref_dir: Path, variant) -> dict:
                 "seconds": float(z["seconds"]), "file": _rel(f), "cached": True}
     n = max(2, spp // chunk)
     n += n % 2
-    mi_scene, _ = load_peer_scene(desc, variant, "independent")
+    if mi_scene is None:
+        mi_scene, _ = load_peer_scene(desc, variant, "independent")
     imgs, secs = render_mitsuba(mi_scene, [chunk] * n, seed0=1_000_000)
     a, b = np.mean(imgs[: n // 2], axis=0), np.mean(imgs[n // 2:], axis=0)
     ref = 0.5 * (a + b)

@@ -75,6 +75,11 @@ BENCHMARKS = {
         "samples/s, segments/s, relMSE and efficiency at equal spp, time to relMSE 1e-2",
         "--resolution 128x128 --spp 64 --rounds 3 --ref-spp 1024 --out benchmarks/results/scenes_cpu",
         "OUT.json and the table OUT.md made from it"),
+    "bench_mesh_series": (
+        "the mesh scene with an icosphere of 80 to 1.31 M triangles and a displaced one, jaxpt against "
+        "Mitsuba 3 in one process (CPU or GPU): samples/s, time to relMSE 1e-2, build, compile, memory",
+        "--resolution 400 --spp 64 --rounds 1 --ref-spp 128 --out benchmarks/results/mesh_series_cpu",
+        "OUT.json and the table OUT.md made from it"),
     "sampler_study": (
         "error at equal samples: jaxpt's samplers against Mitsuba 3's",
         "--reference REF --json benchmarks/results/samplers.json",

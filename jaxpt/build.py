@@ -394,9 +394,6 @@ def _build_meshes(parts, total_power, arr):
     (triangle index in BVH order, power) | None, outer medium per triangle in BVH order)."""
     if not parts:
         return None, None, None
-    from .kernels.bvh import device_bvh
-    from .io.bvh_build import build_bvh
-
     keep = np.concatenate([p["area"] for p in parts]) > 0
     if not keep.all():  # triangles that collapse in world space can never be hit
         import warnings
@@ -416,16 +413,7 @@ def _build_meshes(parts, total_power, arr):
         geo = [np.repeat(_unit_normals(p["tris"])[:, None, :], 3, axis=1) for p in parts]
         normals = np.concatenate([p["normals"] if p["normals"] is not None else g
                                   for p, g in zip(parts, geo, strict=True)])
-    from .kernels import embree
-
-    if embree.use_embree():  # Embree's scene; the triangles keep their order
-        nodes, dtris, order = embree.device_meshes(tris)
-    else:
-        from .kernels import pallas_bvh
-
-        bvh = build_bvh(tris.astype(np.float32))  # traced by the Pallas kernel on a GPU, else the XLA BVH
-        nodes, dtris = (pallas_bvh.device_nodes if pallas_bvh.use_pallas() else device_bvh)(bvh, tris)
-        order = np.asarray(bvh.prim_order)
+    nodes, dtris, order = mesh_accelerator(tris)
     pmf = power[order] / total_power if total_power > 0 else np.zeros(len(order))
     meshes = Meshes(nodes=nodes, tris=dtris,
                     normals=arr(normals[order]) if has_normals else None,
@@ -435,6 +423,24 @@ def _build_meshes(parts, total_power, arr):
     rows = (emissive.astype(np.int32), power[order][emissive]) if len(emissive) else None
     outer = np.concatenate([np.full(len(p["tris"]), p.get("outer", -1), np.int32) for p in parts])
     return meshes, rows, outer[order]
+
+
+def mesh_accelerator(tris):
+    """What ``build_scene`` traces a frame's world-space (F, 3, 3) mesh triangles with: Embree's
+    scene on a CPU where Embree loads (the triangles in their own order), else the binned-SAH BVH,
+    laid out for the Pallas kernel where it is used (a GPU) or for the XLA traversal. Returns
+    (nodes, device triangles, order: the input index of each device triangle)."""
+    from .kernels import embree
+
+    if embree.use_embree():
+        return embree.device_meshes(tris)
+    from .io.bvh_build import build_bvh
+    from .kernels import pallas_bvh
+    from .kernels.bvh import device_bvh
+
+    bvh = build_bvh(np.asarray(tris, np.float32))
+    nodes, dtris = (pallas_bvh.device_nodes if pallas_bvh.use_pallas() else device_bvh)(bvh, tris)
+    return nodes, dtris, np.asarray(bvh.prim_order)
 
 
 def _unit_normals(tris):

@@ -295,3 +295,62 @@ def box_mesh() -> MeshData:
         np.int64,
     )
     return MeshData(v, f, None, 0, None)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) of an indexed mesh (zero where no face meets)."""
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # 2 * area * unit normal
+    n = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(n, faces[:, k], cross)
+    return _unit(n)[0]
+
+
+def triangle_areas(mesh: MeshData) -> np.ndarray:
+    """(F,) areas of ``mesh``'s triangles."""
+    t = mesh.triangles
+    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=-1)
+
+
+def displaced_icosphere(subdivisions: int = 7, radius: float = 1.0, *, pole_ratio: float = 3000.0,
+                        amplitude: float = 0.15, octaves: int = 5, waves: int = 6,
+                        seed: int = 0) -> MeshData:
+    """A closed mesh shaped like a scan: very uneven triangle sizes over a bumpy surface.
+
+    The icosphere of ``subdivisions`` (its faces unchanged, so the mesh stays watertight and
+    outward-wound) has its vertices slid over the sphere by a conformal map (a Moebius boost
+    along z) that crowds them toward the -z pole, so triangle areas near the two poles differ
+    by ``pole_ratio``; then each vertex moves inward along its direction by ``amplitude *
+    radius * u``, ``u`` in [0, 1] a sum of ``octaves`` octaves of ``waves`` random plane waves
+    (seeded by ``seed``). Every vertex stays within ``radius`` of the origin and beyond
+    ``(1 - amplitude) * radius``; the surface is star-shaped, so it does not intersect itself.
+    Normals: area-weighted vertex normals.
+    """
+    if not 0.0 <= amplitude < 1.0:
+        raise ValueError("amplitude must lie in [0, 1)")
+    if pole_ratio < 1.0:
+        raise ValueError("pole_ratio must be at least 1")
+    ico = icosphere(subdivisions)
+    p = ico.vertices
+    # the boost z' = (z - b) / (1 - b z) magnifies areas by ((1 + b) / (1 - b))^2 from pole to pole
+    s = math.sqrt(pole_ratio)
+    b = (s - 1.0) / (s + 1.0)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    den = 1.0 - b * z
+    k = math.sqrt(1.0 - b * b) / den
+    q = np.stack([x * k, y * k, (z - b) / den], axis=1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    u = np.zeros(len(q))
+    total = 0.0
+    for o in range(octaves):
+        d = rng.normal(size=(waves, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        phase = rng.uniform(0.0, 2.0 * math.pi, waves)
+        w = 0.5**o
+        u += w * np.abs(np.sin((2.0 ** (o + 1)) * (q @ d.T) + phase)).sum(axis=1) / waves
+        total += w
+    u /= total
+    v = q * (radius * (1.0 - amplitude * u))[:, None]
+    return MeshData(v, ico.faces, vertex_normals(v, ico.faces), 0, None)

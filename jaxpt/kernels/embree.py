@@ -268,7 +268,7 @@ def build(tris) -> EmbreeNodes:
 
 
 def device_meshes(tris):
-    """(nodes, device triangles, order) for ``build._build_meshes``: the Embree scene of the
+    """(nodes, device triangles, order) for ``build.mesh_accelerator``: the Embree scene of the
     world-space (F, 3, 3) triangles in their own order (order = identity)."""
     from .bvh import triangles_from_array
 

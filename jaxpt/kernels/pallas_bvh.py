@@ -47,7 +47,7 @@ same outputs, vmap it over rays; a ``custom_vmap`` hands the whole batch to the 
 reordered triangles, as the XLA BVH's does. Any hit returns the first hit found (its t, prim
 and barycentrics), like the XLA BVH's any hit.
 
-Selection (:func:`use_pallas`): ``build._build_meshes`` builds :class:`PallasNodes` instead of
+Selection (:func:`use_pallas`): ``build.mesh_accelerator`` builds :class:`PallasNodes` instead of
 the XLA BVH's nodes when ``MODE`` is "auto" (the default; env ``JAXPT_PALLAS_BVH``) and the
 default backend is a CUDA GPU where the Pallas Triton backend imports and a probe kernel
 compiles and agrees with the XLA traversal; "on" requires it, "off" keeps the XLA BVH (the

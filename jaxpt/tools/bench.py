@@ -35,16 +35,53 @@ from ..io.scene_file import load_scene
 
 
 def _peak_bytes() -> int | None:
+    """The device's peak bytes in use, else (the CPU) the process's resident high-water mark."""
+    dev = device_memory()
+    return dev["peak_bytes_in_use"] if dev else host_memory()["peak_rss_bytes"]
+
+
+def host_memory() -> dict:
+    """This process's resident memory: ``rss_bytes`` now and ``peak_rss_bytes``, its high-water
+    mark (``VmHWM`` of /proc/self/status since the start or the last :func:`reset_host_peak`;
+    where there is no /proc, ``getrusage``'s ``ru_maxrss``, since the start). Process-wide: it
+    counts every library in the process, jaxpt's and any other's alike."""
+    out = {}
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                key = "rss_bytes" if line.startswith("VmRSS") else "peak_rss_bytes"
+                out[key] = int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    if "peak_rss_bytes" not in out:
+        out["peak_rss_bytes"] = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    return out
+
+
+def reset_host_peak() -> bool:
+    """Restart the high-water mark of :func:`host_memory` at the present resident size (Linux:
+    ``5`` written to /proc/self/clear_refs). False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def device_memory() -> dict | None:
+    """``bytes_in_use`` and ``peak_bytes_in_use`` of JAX's first device (the peak since the process
+    started: JAX cannot reset it), or None where the backend keeps no statistics (the CPU)."""
     import jax
 
-    d = jax.devices()[0]
     try:
-        stats = d.memory_stats()
+        stats = jax.devices()[0].memory_stats()
     except Exception:  # noqa: BLE001 - CPU backends may not implement it
         stats = None
-    if stats and "peak_bytes_in_use" in stats:
-        return int(stats["peak_bytes_in_use"])
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    if not stats or "peak_bytes_in_use" not in stats:
+        return None
+    return {"bytes_in_use": int(stats.get("bytes_in_use", 0)),
+            "peak_bytes_in_use": int(stats["peak_bytes_in_use"])}
 
 
 def lane_bytes(scene, rng: str = DEFAULT_RNG) -> int:
