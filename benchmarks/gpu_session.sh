@@ -36,7 +36,7 @@
 #         default scene (the program cache's hit). ~7 min.
 # PART 16: the mesh series against Mitsuba 3 cuda_ad_rgb in one process
 #         (benchmarks/bench_mesh_series.py): scenes/mesh.txt at 400x400, 64 spp, with an icosphere
-#         of 80, 1 280, 20 480, 327 680 and 1.31 M triangles and a displaced one of 327 680:
+#         of 80, 5 120, 327 680 and 1.31 M triangles and a displaced one of 327 680:
 #         samples/s, time to relMSE 1e-2 against a 1 024-spp reference, build, compile, peak
 #         memory; writes OUTDIR/mesh_series_gpu.json and .md. ~6 min.
 # PART 14: the cost of the reference-free error estimate (RenderSession(noise=True)): the seed
@@ -165,7 +165,7 @@ if want 15; then
     done
 fi
 if want 16; then
-    run timeout 420 python3 benchmarks/bench_mesh_series.py --subdivs 1,3,5,7,8 --displaced 7 \
+    run timeout 420 python3 benchmarks/bench_mesh_series.py --subdivs 1,4,7,8 --displaced 7 \
         --resolution 400 --spp 64 --rounds 2 --ref-spp 1024 --ref-chunk 256 --budget 330 \
         --ref-dir /tmp/mesh_series_refs --out "$out/mesh_series_gpu" >>"$log"
 fi
