@@ -72,26 +72,31 @@ def _assert_same(grad, jac_fwd):
                                    atol=1e-4 * scale, err_msg=n)
 
 
-def test_replay_equals_forward_mode_for_every_covered_family(scene):
-    """Every family path replay covers, in one scene, tent filter (the lobes, the Fresnel-free
-    glass pick of REFR, emission and the medium's coefficients); the derivatives are non-zero."""
+@pytest.fixture(scope="module")
+def forward_columns(scene):
+    """The forward-mode derivatives of the weighted image sum (tent filter, 8 spp) with
+    respect to every covered family, and the values they are taken at."""
     p0 = parameters(scene)
     values = {n: p0[n] for n in NAMES}
-    f = _loss(scene, 8, filter="tent")
-    grad = jax.grad(f)(values)
-    fwd = jax.jacfwd(f)(values)
+    return values, jax.jacfwd(_loss(scene, 8, filter="tent"))(values)
+
+
+def test_replay_equals_forward_mode_for_every_covered_family(scene, forward_columns):
+    """Every family path replay covers, in one scene, tent filter (the lobes, the Fresnel-free
+    glass pick of REFR, emission and the medium's coefficients); the derivatives are non-zero."""
+    values, fwd = forward_columns
+    grad = jax.grad(_loss(scene, 8, filter="tent"))(values)
     _assert_same(grad, fwd)
     for n in NAMES:
         assert float(jnp.max(jnp.abs(grad[n]))) > 0, n
 
 
-def test_replay_follows_the_lane_order_variants(scene):
+def test_replay_follows_the_lane_order_variants(scene, forward_columns):
     """The replay traces with regeneration whatever the image's variant (here masking with a
-    stable partition of the lanes): keys follow samples, so the gradient is forward mode's."""
-    p0 = parameters(scene)
-    values = {n: p0[n] for n in ("material.0.rgb", "material.2.refl")}
-    f = _loss(scene, 4, variant="compact")
-    _assert_same(jax.grad(f)(values), jax.jacfwd(f)(values))
+    stable partition of the lanes): keys follow samples, so the gradient of an image rendered
+    with the compacting variant is forward mode's of the same samples."""
+    values, fwd = forward_columns
+    _assert_same(jax.grad(_loss(scene, 8, filter="tent", variant="compact"))(values), fwd)
 
 
 def test_batched_transforms_of_reverse_mode():
