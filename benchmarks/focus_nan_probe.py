@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+os.environ.setdefault("JAXPT_TEST_CODEGEN", "default")  # no CPU codegen flag from the test set-up
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -39,6 +39,7 @@
 #         of 80, 5 120, 327 680 and 1.31 M triangles and a displaced one of 327 680:
 #         samples/s, time to relMSE 1e-2 against a 1 024-spp reference, build, compile, peak
 #         memory; writes OUTDIR/mesh_series_gpu.json and .md. ~6 min.
+# PART 17: part 15's focus probe and first-use renders alone. ~2 min.
 # PART 14: the cost of the reference-free error estimate (RenderSession(noise=True)): the seed
 #         scene at 800x800, 256 and 1024 spp, with and without it (benchmarks/bench_noise.py). ~1 min.
 #
@@ -156,17 +157,19 @@ if want 14; then
 fi
 if want 15; then
     run timeout 60 python3 benchmarks/bench_pallas_bvh.py --smoke >>"$log"
-    run timeout 230 python3 benchmarks/bench_pallas_bvh.py --budget 200 --out "$out/bench_pallas_bvh.json" >>"$log"
+    run timeout 260 python3 benchmarks/bench_pallas_bvh.py --budget 200 --out "$out/bench_pallas_bvh.json" >>"$log"
     run timeout 120 python3 benchmarks/bench_grad.py --res 256 --spp 64 --repeat 2 --out "$out/grad_gpu_256.json" >>"$log"
+fi
+if want 15 || want 17; then  # PART 17: part 15's last two steps alone
     run timeout 60 python3 benchmarks/focus_nan_probe.py --out "$out/focus_nan.json" >>"$log"
     export JAXPT_CACHE_DIR=/tmp/jaxpt_cache
     for k in cold warm; do
-        run timeout 60 python3 -m jaxpt.cli.main render --quiet --json --out /tmp/first_$k.png >>"$log"
+        run timeout 50 python3 -m jaxpt.cli.main render --quiet --json --out /tmp/first_$k.png >>"$log"
     done
 fi
 if want 16; then
-    run timeout 420 python3 benchmarks/bench_mesh_series.py --subdivs 1,4,7,8 --displaced 7 \
-        --resolution 400 --spp 64 --rounds 2 --ref-spp 1024 --ref-chunk 256 --budget 330 \
+    run timeout 360 python3 benchmarks/bench_mesh_series.py --subdivs 1,4,7,8 --displaced 7 \
+        --resolution 400 --spp 64 --rounds 2 --ref-spp 1024 --ref-chunk 256 --budget 300 \
         --ref-dir /tmp/mesh_series_refs --out "$out/mesh_series_gpu" >>"$log"
 fi
 exit 0

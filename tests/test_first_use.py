@@ -314,6 +314,29 @@ def test_output_that_cannot_be_written_fails_before_rendering(tmp_path, monkeypa
     assert (tmp_path / "new" / "dir" / "x.exr").is_file()
 
 
+def test_missing_image_writer_fails_before_rendering(tmp_path, monkeypatch, capsys):
+    """A PNG output whose writer (colour-science) does not import is named in one line with
+    exit 3 before anything renders, not after the render as an unexpected error."""
+    import jaxpt.io.image as image
+
+    (tmp_path / "box.txt").write_text(box_scene("box.png", spp=2))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("JAXPT_CACHE_DIR", "off")
+
+    def rendering(*a, **k):
+        raise AssertionError("rendered although the output cannot be written")
+
+    def no_colour():
+        raise ModuleNotFoundError("No module named 'colour'")
+
+    monkeypatch.setattr(cli, "RenderSession", rendering)
+    monkeypatch.setattr(image, "import_colour", no_colour)
+    assert cli.main(["render", "box.txt", "--quiet"]) == 3
+    line = _one_line(capsys.readouterr().err, "box.png")
+    assert "writer" in line and "colour" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt"]
+
+
 def test_environment_errors_after_rendering(tmp_path, monkeypatch, capsys):
     """A full disk at the final write: the image goes to the temporary directory instead and the
     one-line message says where (exit 3). Out of memory: exit 3 with a one-line message, not

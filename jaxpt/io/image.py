@@ -144,6 +144,18 @@ def unwritable_reason(path: str | os.PathLike) -> str | None:
         os.unlink(tmp)
     except OSError:
         pass
+    return _writer_missing(final)
+
+
+def _writer_missing(final: Path) -> str | None:
+    """Why the library that writes ``final``'s format cannot be imported, or ``None``."""
+    try:
+        if final.suffix.lower() == _EXR:
+            import OpenEXR  # noqa: F401
+        else:
+            import_colour()
+    except ImportError as e:
+        return f"the {final.suffix or '.png'} writer needs a module that does not import ({e})"
     return None
 
 
