@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 
 import jax  # noqa: E402
 
+from jaxpt import options  # noqa: E402
 from jaxpt.parallel import distributed as dist  # noqa: E402
 from jaxpt.build import build_scene  # noqa: E402
 from jaxpt.bundled import bundled_scene  # noqa: E402
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
                    "up to the devices present)")
     p.add_argument("--spp-per-pass", type=int, default=None,
                    help="per device (default: balanced for the largest count)")
-    p.add_argument("--reduction", choices=dist.REDUCTIONS, default="psum")
+    p.add_argument("--reduction", choices=options.CHOICES["reduction"], default=options.DEFAULT_REDUCTION)
     p.add_argument("--reduction-repeats", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -38,7 +38,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from . import metrics
+from . import metrics, options
 
 __all__ = [
     "DEFAULT_SPP_POINTS",
@@ -182,10 +182,10 @@ def desc_for(scene, resolution=None, depth=None):
 
 def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
                 reference: str | os.PathLike | np.ndarray | None = None, seed: int = 0, nee: bool = True,
-                depth: int | None = None, filter: str = "box", variant: str = "regen",
+                depth: int | None = None, filter: options.Filter = "box", variant: options.Variant = "regen",
                 resolution: tuple[int, int] | None = None, time_budget: float | None = None,
                 spp_per_pass: int | None = None, pool_size: int | None = None, frame: int = 0,
-                rng: str | None = None, reference_factor: int = REFERENCE_SPP_FACTOR,
+                rng: options.Rng | None = None, reference_factor: int = REFERENCE_SPP_FACTOR,
                 devices=None, progress: Callable[[dict], None] | None = None) -> dict:
     """Measure error against spp and render time; returns the JSON-shaped report.
 
@@ -218,6 +218,10 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     from .integrator.passes import device_kind
     from .render import NOISE_MIN_PASSES, RenderSession
 
+    options.check("filter", filter)
+    options.check("variant", variant)
+    if rng is not None:
+        options.check("rng", rng)
     pts = [int(p) for p in spp_points]
     if not pts or pts[0] < 1 or any(b <= a for a, b in zip(pts, pts[1:], strict=False)):
         raise ValueError(f"spp points must be positive and strictly increasing, found {pts}")

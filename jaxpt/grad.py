@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import options
 from .render import render
 from .scene import Scene
 
@@ -31,8 +32,8 @@ def with_camera(scene: Scene, **values) -> Scene:
     return dataclasses.replace(scene, camera=dataclasses.replace(cam, **vals))
 
 
-def camera_gradient(scene: Scene, wrt: str, *, spp: int, key=0, filter: str = "tent",
-                    method: str = "exact", **render_kw):
+def camera_gradient(scene: Scene, wrt: options.Wrt, *, spp: int, key=0, filter: options.Filter = "tent",
+                    method: options.Gradient = "exact", **render_kw):
     """(image, d image / d wrt) as float32 numpy arrays (H, W, 3).
 
     Args:
@@ -40,8 +41,8 @@ def camera_gradient(scene: Scene, wrt: str, *, spp: int, key=0, filter: str = "t
       method: 'exact' (film reparametrisation; needs filter 'tent' or 'gaussian') or 'naive'.
       render_kw: passed to :func:`jaxpt.render` (depth, nee, ...).
     """
-    if wrt not in WRT:
-        raise ValueError(f"unknown parameter {wrt!r}; expected one of {sorted(WRT)}")
+    options.check("wrt", wrt)
+    options.check("method", method)
     field = WRT[wrt]
     if field == "focus_distance" and not scene.features.thin_lens:
         warnings.warn("the scene is a pinhole camera (APERTURE 0 or FOCAL 0): the image does not depend "
@@ -56,13 +57,13 @@ def camera_gradient(scene: Scene, wrt: str, *, spp: int, key=0, filter: str = "t
     return np.asarray(img, np.float32), np.asarray(d_img, np.float32)
 
 
-def focus_gradient(scene: Scene, *, spp: int, key=0, filter: str = "tent", method: str = "exact",
-                   **render_kw):
+def focus_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",
+                   method: options.Gradient = "exact", **render_kw):
     """(image, d image / d focus_distance); see :func:`camera_gradient`."""
     return camera_gradient(scene, "focal", spp=spp, key=key, filter=filter, method=method, **render_kw)
 
 
-def fovy_gradient(scene: Scene, *, spp: int, key=0, filter: str = "tent", method: str = "exact",
-                  **render_kw):
+def fovy_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",
+                  method: options.Gradient = "exact", **render_kw):
     """(image, d image / d fovy in degrees); see :func:`camera_gradient`."""
     return camera_gradient(scene, "fovy", spp=spp, key=key, filter=filter, method=method, **render_kw)

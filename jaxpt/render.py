@@ -19,14 +19,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import sampling
-from .kernels.film import FilmLayout, check_filter
+from . import options
+from .kernels.film import FilmLayout
 from .io.description import MAX_SPP
 from .metrics import PassNoise
 from .scene import Scene
 from .kernels.vecmath import round_up
 from .integrator.passes import (compiler_options, default_pool_size, default_spp_per_pass, pass_step,
                                 pass_step_traced)
-from .integrator.wavefront import DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig
+from .integrator.wavefront import PassConfig
+from .options import DEFAULT_RNG
 
 
 # Pool sizes are rounded up to a multiple of this many lanes. On a CPU every loop over the pool's
@@ -57,8 +59,6 @@ def seed_from_key(key) -> int:
         h = ((h ^ int(w)) * 0x01000193) & 0xFFFFFFFF
     return h
 
-
-GRADIENTS = ("exact", "naive")
 
 # The leaves of a Scene that derivatives are taken with respect to: material, medium and camera
 # lens values (jaxpt.params names them). Sampling probabilities and geometry are not among them.
@@ -300,26 +300,22 @@ class RenderSession:
         target is seen soon after it is met.
     """
 
-    def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
-                 nee: bool = True, pool_size: int | None = None, variant: str = "regen",
-                 spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
-                 rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
+    def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None,
+                 filter: options.Filter = "box", nee: bool = True, pool_size: int | None = None,
+                 variant: options.Variant = "regen", spp_per_pass: int | None = None, devices=None,
+                 reduction: options.Reduction = "psum", rng: options.Rng = DEFAULT_RNG,
+                 light_sampling: options.LightSampling = "area", fences: bool | None = None,
                  noise: bool = False):
         _check_spp(spp)
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
-        if rng not in RNGS:
-            raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
-        if light_sampling not in LIGHT_SAMPLINGS:
-            raise ValueError(f"unknown light_sampling {light_sampling!r}; expected one of {LIGHT_SAMPLINGS}")
+        for name, value in (("filter", filter), ("variant", variant), ("reduction", reduction),
+                            ("rng", rng), ("light_sampling", light_sampling)):
+            options.check(name, value)
         cam = scene.camera
-        layout = FilmLayout(cam.width, cam.height, check_filter(filter))
+        layout = FilmLayout(cam.width, cam.height, filter)
         device_list = None
         if devices is not None:
             from .parallel import distributed
 
-            if reduction not in distributed.REDUCTIONS:
-                raise ValueError(f"unknown reduction {reduction!r}; expected one of {distributed.REDUCTIONS}")
             device_list = distributed.resolve_devices(devices)
             k = spp_per_pass or distributed.balanced_spp_per_pass(layout.n_cells, spp, len(device_list))
         else:
@@ -532,11 +528,12 @@ class RenderSession:
         return np.asarray(self._host_total() / self.spp_done, np.float32)
 
 
-def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
-           pool_size: int | None = None, nee: bool = True, variant: str = "regen",
-           spp_per_pass: int | None = None, gradient: str = "exact", loop: str = "while",
-           devices=None, reduction: str = "psum", rng: str = DEFAULT_RNG,
-           light_sampling: str = "area", fences: bool | None = None):
+def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: options.Filter = "box",
+           pool_size: int | None = None, nee: bool = True, variant: options.Variant = "regen",
+           spp_per_pass: int | None = None, gradient: options.Gradient = "exact",
+           loop: options.Loop = "while", devices=None, reduction: options.Reduction = "psum",
+           rng: options.Rng = DEFAULT_RNG, light_sampling: options.LightSampling = "area",
+           fences: bool | None = None):
     """Render one built frame. Returns (H, W, 3) float32 linear radiance.
 
     See :class:`RenderSession` for most arguments. Differentiable: when ``scene`` holds
@@ -555,10 +552,8 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
         across them, one image reduction per pass (primal renders with ``loop="while"`` only).
       reduction: with ``devices``, ``"psum"`` or ``"ordered"`` (see :class:`RenderSession`).
     """
-    if gradient not in GRADIENTS:
-        raise ValueError(f"unknown gradient {gradient!r}; expected one of {GRADIENTS}")
-    if loop not in ("while", "scan"):
-        raise ValueError(f"unknown loop {loop!r}; expected 'while' or 'scan'")
+    options.check("gradient", gradient)
+    options.check("loop", loop)
     traced = _is_traced(scene) or isinstance(key, jax.core.Tracer)
     if devices is not None and (traced or loop != "while"):
         raise ValueError("devices= renders the primal image with loop='while' only; differentiate "

@@ -302,3 +302,16 @@ def test_every_bench_option_has_help():
     assert not bare, f"options without help text: {bare}"
     assert {"--resolution", "--variants", "--nee", "--target", "--max-seconds", "--json"} <= {
         a.option_strings[0] for a in actions}
+
+
+
+def test_bench_refuses_a_bad_list_value_before_running(capsys):
+    """Every value of the comma lists is checked before the first run (``--nee yes`` used to
+    run as ``off``), with the library's message (jaxpt.options.check)."""
+    for flag, value, name in (("--nee", "on,yes", "nee"), ("--variants", "regen,nope", "variant"),
+                              ("--rng", "sobol,nope", "rng"), ("--fences", "maybe", "fences")):
+        with pytest.raises(SystemExit):
+            bench.main(["--mitsuba", "off", flag, value])
+        err = capsys.readouterr().err
+        bad = value.split(",")[-1]
+        assert f"{flag}: unknown {name} {bad!r}; expected one of" in err, err

@@ -205,7 +205,8 @@ def test_bad_arguments_exit_2(tmp_path, monkeypatch, capsys):
                        (["--spp", "0"], "--spp"),
                        (["--frame", "1", "--all-frames"], "--all-frames"),
                        (["--frame", "7"], "frame 7 does not exist"),
-                       (["--filter", "lanczos"], "--filter"),
+                       (["--filter", "lanczos"],
+                        "--filter: unknown filter 'lanczos'; expected one of 'box', 'tent', 'gaussian'"),
                        (["--light-sampling", "cone"], "--light-sampling")):
         assert cli.main(["render", "box.txt", *args]) == 2, args
         err = capsys.readouterr().err

@@ -288,6 +288,11 @@ def test_without_embree_the_xla_bvh_traces_meshes(monkeypatch):
     monkeypatch.setattr(embree, "MODE", "on")
     with pytest.raises(RuntimeError, match="embreex"):
         embree.use_embree()
+    monkeypatch.setattr(embree, "MODE", "xla")  # another name of off
+    assert not embree.use_embree()
+    monkeypatch.setattr(embree, "MODE", "sometimes")  # a misspelt JAXPT_EMBREE is refused, not "auto"
+    with pytest.raises(ValueError, match="unknown JAXPT_EMBREE 'sometimes'; expected one of 'auto'"):
+        embree.use_embree()
 
 
 def test_mode_off_and_the_default():

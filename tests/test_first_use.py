@@ -24,7 +24,8 @@ import pytest
 import jaxpt
 from jaxpt import read_image
 from jaxpt.cli import main as cli
-from jaxpt.integrator import program_cache, wavefront
+from jaxpt import options
+from jaxpt.integrator import program_cache
 from test_cli import _FakeSession, box_scene
 
 ROOT = Path(jaxpt.__file__).resolve().parent.parent
@@ -91,12 +92,24 @@ def test_help_and_bad_arguments_import_no_jax(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt"]  # nothing rendered, nothing cached
 
 
-def test_cli_constants_match_the_renderer():
-    assert cli.RNGS == wavefront.RNGS and cli.DEFAULT_RNG == wavefront.DEFAULT_RNG
-    assert cli.LIGHT_SAMPLINGS == wavefront.LIGHT_SAMPLINGS and cli.VARIANTS == wavefront.VARIANTS
+def test_cli_choices_are_the_renderers(capsys):
+    """The command line's choices and defaults are jaxpt.options', and a bad value is refused
+    with the library's own message (jaxpt.options.check)."""
     helps = cli._parser()._subparsers._group_actions[0].choices
+    for command, flag, name in (("render", "--rng", "rng"), ("render", "--variant", "variant"),
+                                ("render", "--filter", "filter"), ("render", "--reduction", "reduction"),
+                                ("render", "--light-sampling", "light_sampling"),
+                                ("converge", "--rng", "rng"), ("converge", "--variant", "variant"),
+                                ("grad", "--method", "method")):
+        action = next(a for a in helps[command]._actions if flag in a.option_strings)
+        assert tuple(action.choices) == options.CHOICES[name], (command, flag)
+        assert action.default == options.DEFAULTS[name], (command, flag)
+        with pytest.raises(SystemExit):
+            helps[command].parse_args([flag, "nope"])
+        allowed = ", ".join(repr(v) for v in options.CHOICES[name])
+        assert f"argument {flag}: unknown {name} 'nope'; expected one of {allowed}" in capsys.readouterr().err
     rng = next(a for a in helps["render"]._actions if "--rng" in a.option_strings)
-    assert all(name in rng.help for name in ("sobol", "hash", "threefry"))
+    assert all(name in rng.help for name in options.CHOICES["rng"])
 
 
 def test_bare_jaxpt_as_users_run_it(tmp_path):

@@ -278,6 +278,9 @@ def test_use_pallas_is_off_on_the_cpu(monkeypatch):
     monkeypatch.setattr(PB, "MODE", "on")
     with pytest.raises(RuntimeError, match="Pallas BVH"):
         PB.use_pallas()
+    monkeypatch.setattr(PB, "MODE", "sometimes")  # a misspelt JAXPT_PALLAS_BVH is refused, not "auto"
+    with pytest.raises(ValueError, match="unknown JAXPT_PALLAS_BVH 'sometimes'; expected one of 'auto'"):
+        PB.use_pallas()
 
 
 def test_render_matches_the_xla_bvh():

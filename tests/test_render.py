@@ -297,3 +297,48 @@ def test_threefry_rng_renders_the_same_image_within_noise():
     assert abs(d.mean()) < 4 * se, (d.mean(), se)
     with pytest.raises(ValueError, match="unknown rng"):
         RenderSession(scene, spp=1, rng="mt19937")
+
+
+def test_a_bad_option_gives_one_message_at_every_entry_point():
+    """Every string option is checked by ``jaxpt.options.check``, before anything compiles:
+    the message names the option, the bad value and the allowed values, whichever entry point
+    it came through (``reduction`` too without ``devices``, where it used to pass unchecked)."""
+    import re
+
+    from jaxpt import options
+    from jaxpt.converge import convergence
+    from jaxpt.grad import camera_gradient
+    from jaxpt.integrator.wavefront import PassConfig
+    from jaxpt.kernels.film import FilmLayout
+
+    desc = parse_scene(box_scene(res=(4, 4), spp=1))
+    scene = build_scene(desc)
+
+    def message(name, value):
+        allowed = ", ".join(repr(v) for v in options.CHOICES[name])
+        return re.escape(f"unknown {name} {value!r}; expected one of {allowed}")
+
+    for name in ("filter", "variant", "reduction", "rng", "light_sampling"):
+        for call in (RenderSession, render):
+            with pytest.raises(ValueError, match=message(name, "nope")):
+                call(scene, spp=1, **{name: "nope"})
+    for name in ("gradient", "loop"):
+        with pytest.raises(ValueError, match=message(name, "nope")):
+            render(scene, spp=1, **{name: "nope"})
+    with pytest.raises(ValueError, match=message("method", "nope")):
+        camera_gradient(scene, "fovy", spp=1, method="nope")
+    with pytest.raises(ValueError, match=message("wrt", "zoom")):
+        camera_gradient(scene, "zoom", spp=1)
+    for name in ("filter", "variant", "rng"):
+        with pytest.raises(ValueError, match=message(name, "nope")):
+            convergence(desc, spp_points=[1], **{name: "nope"})
+    with pytest.raises(ValueError, match=message("filter", "nope")):
+        FilmLayout(4, 4, "nope")
+    layout = FilmLayout(4, 4, "box")
+    for name in ("variant", "loop", "rng", "light_sampling", "dropped", "lens"):
+        with pytest.raises(ValueError, match=message(name, "nope")):
+            PassConfig(layout=layout, k=1, depth=1, nee=True, pool=32, **{name: "nope"})
+    with pytest.raises(ValueError, match=re.escape("unknown gradient 'nope'; expected one of 'none'")):
+        PassConfig(layout=layout, k=1, depth=1, nee=True, pool=32, gradient="nope")
+    with pytest.raises(ValueError, match=message("rng", None)):
+        RenderSession(scene, spp=1, rng=None)

@@ -72,6 +72,7 @@ if TYPE_CHECKING:  # imported on first use (``_api``): ``--help`` and bad argume
     from ..render import RenderSession
     from ..io.scene_file import load_scene
 
+from .. import options
 from ..errors import SceneError
 
 __all__ = ["main"]
@@ -80,12 +81,6 @@ PROG = "jaxpt"
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_ENVIRONMENT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 _COMMANDS = ("render", "info", "converge", "grad", "bench", "check")
 _DELEGATED = {"bench": "jaxpt.tools.bench", "check": "jaxpt.tools.check"}
-# The renderer's choices, spelt out here so that building the parser imports no JAX
-# (tests/test_first_use.py checks that they match jaxpt.integrator.wavefront's).
-RNGS = ("sobol", "hash", "threefry")
-DEFAULT_RNG = "sobol"
-LIGHT_SAMPLINGS = ("area", "solid_angle")
-VARIANTS = ("regen", "mask", "compact", "sort")
 EPILOG = ("Exit status: 0 done, 1 unexpected failure, 2 rejected scene or bad arguments, "
           "3 environment error (output not writable, disk full, out of memory), "
           "130 interrupted (the image so far is written). "
@@ -173,6 +168,21 @@ def _int_at_least(lo: int):
     return parse
 
 
+def _option(name: str, choices: tuple[str, ...] | None = None) -> dict:
+    """``add_argument`` keywords of a string option of the renderer (:mod:`jaxpt.options`): its
+    allowed values (``choices``: a subset) and a type whose error is the library's message."""
+    allowed = options.CHOICES[name] if choices is None else choices
+
+    def parse(text: str) -> str:
+        try:
+            return options.check(name, text, allowed)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    parse.__name__ = name
+    return {"type": parse, "choices": allowed}
+
+
 def _spp_count(text: str) -> int:
     """An argparse type: samples per pixel, 1 to MAX_SPP."""
     from ..io.description import MAX_SPP
@@ -213,18 +223,18 @@ def _parser() -> argparse.ArgumentParser:
                    help="also write the image so far after the first pass to end SECONDS or more after "
                         "the last write (each write replaces the whole file at once)")
     r.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
-    r.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
+    r.add_argument("--filter", **_option("filter"), default=options.DEFAULT_FILTER,
                    help="pixel reconstruction filter (default box)")
     r.add_argument("--no-nee", dest="nee", action="store_false",
                    help="no next-event estimation (plain path tracing)")
     r.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
                    "(default per device; rounded up to a multiple of 32)")
-    r.add_argument("--variant", choices=VARIANTS, default="regen",
+    r.add_argument("--variant", **_option("variant"), default=options.DEFAULT_VARIANT,
                    help="path pool strategy (default regen)")
-    r.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
+    r.add_argument("--rng", **_option("rng"), default=options.DEFAULT_RNG,
                    help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
                         "(independent uniforms), threefry (JAX's generator)")
-    r.add_argument("--light-sampling", choices=LIGHT_SAMPLINGS, default="area",
+    r.add_argument("--light-sampling", **_option("light_sampling"), default=options.DEFAULT_LIGHT_SAMPLING,
                    help="cube lights: area (default; the faces the point sees, by area) or solid_angle "
                         "(near faces uniformly in solid angle: fewer samples, dearer ones on a CPU)")
     r.add_argument("--target-relmse", type=_positive_relmse, metavar="X",
@@ -248,7 +258,7 @@ def _parser() -> argparse.ArgumentParser:
                            "their images summed once at the end (1.2x the samples/s of one process's "
                            "devices at 800x800 on a 2-core CPU; each worker compiles the pass program "
                            "itself, once for all frames of --all-frames; docs/DISTRIBUTED.md)")
-    dist.add_argument("--reduction", choices=("psum", "ordered"), default="psum",
+    dist.add_argument("--reduction", **_option("reduction"), default=options.DEFAULT_REDUCTION,
                       help="how the devices' images are summed each pass: psum (all-reduce, default) "
                            "or ordered (gathered and added in device order: bit-identical to one "
                            "device with the same --spp-per-pass)")
@@ -291,11 +301,11 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
     c.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
                    "(replaces DEPTH)")
-    c.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
+    c.add_argument("--filter", **_option("filter"), default=options.DEFAULT_FILTER,
                    help="pixel reconstruction filter (default box)")
-    c.add_argument("--variant", choices=VARIANTS, default="regen",
+    c.add_argument("--variant", **_option("variant"), default=options.DEFAULT_VARIANT,
                    help="path pool strategy (default regen)")
-    c.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
+    c.add_argument("--rng", **_option("rng"), default=options.DEFAULT_RNG,
                    help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
                         "(independent uniforms), threefry (JAX's generator)")
     c.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
@@ -318,14 +328,14 @@ def _parser() -> argparse.ArgumentParser:
                     "changes at silhouettes; it needs a smooth filter (tent or gaussian). The naive "
                     "method differentiates each ray and misses them. See docs/GRADIENTS.md.")
     g.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
-    g.add_argument("--wrt", choices=("focal", "fovy"), required=True,
+    g.add_argument("--wrt", **_option("wrt", ("focal", "fovy")), required=True,
                    help="the camera parameter: focal (focus distance) or fovy (degrees)")
     g.add_argument("--spp", type=_spp_count, metavar="N",
                    help="samples per pixel (replaces ITERATIONS)")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
-    g.add_argument("--method", choices=("exact", "naive"), default="exact",
+    g.add_argument("--method", **_option("method"), default=options.DEFAULT_GRADIENT,
                    help="exact (film reparametrisation, default) or naive (per-ray)")
-    g.add_argument("--filter", choices=("tent", "gaussian", "box"), default="tent",
+    g.add_argument("--filter", **_option("filter", ("tent", "gaussian", "box")), default="tent",
                    help="pixel reconstruction filter (default tent; box has no exact derivative)")
     g.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
     g.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "

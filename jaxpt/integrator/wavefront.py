@@ -25,13 +25,9 @@ from ..kernels.lights import light_pdf, power_heuristic, power_heuristic_inv, sa
 from ..kernels.materials import eval_bsdf, has_continuous, sample_bsdf
 from ..kernels.shapes import Hit, SurfacePoint, nearest_hit_lanes, offset_origin, surface_point
 from ..kernels.vecmath import dot
+from .. import options
+from ..options import DEFAULT_RNG
 
-VARIANTS = ("regen", "mask", "compact", "sort")
-# regen: free lanes get fresh samples every iteration (default). mask: the pool is refilled
-# only when every lane is done. compact: as mask, plus a cumsum-based stable partition that
-# moves live lanes to the front each iteration (the seed's stream compaction; with fixed
-# shapes it only reorders). sort: as regen, plus lanes sorted by ray-direction octant each
-# iteration (coherence). All four give the same image bit for bit (keys follow samples).
 _LANE_FIELDS = ("sid", "key", "s_index", "o", "d", "beta", "L", "bounce", "pdf_prev", "delta_prev", "eta2",
                 "medium", "v_prev")
 
@@ -49,20 +45,30 @@ class PassConfig:
     depth: int  # longest path in segments
     nee: bool
     pool: int
-    variant: str = "regen"
+    variant: options.Variant = "regen"  # the pool's strategy (jaxpt.options)
     rr_start: int = 3  # Russian roulette from this many segments on
-    loop: str = "while"  # "while" (regeneration, forward-mode AD) or "scan" (bounded, reverse-mode AD)
-    gradient: str = "none"  # camera derivative: "none", "exact" (film reparametrisation), "naive"
-    rng: str = "sobol"  # "sobol" (Owen-scrambled Sobol, per-pixel dimension pairs; the default),
-    # "hash" (independent uniforms from the triple32 counter hash) or "threefry" (JAX's, for comparison)
-    light_sampling: str = "area"  # cube lights: "area" or "solid_angle" (spherical rectangles
-    # for near faces; fewer samples to an error, dearer per sample on the CPU: docs/PERF.md)
+    loop: options.Loop = "while"  # "while" (regeneration) or "scan" (bounded, no regeneration)
+    gradient: options.CameraGradient = "none"  # camera derivative: "none", "exact" (film
+    # reparametrisation) or "naive"
+    rng: options.Rng = DEFAULT_RNG  # "sobol" (Owen-scrambled Sobol, per-pixel dimension pairs;
+    # the default), "hash" (independent uniforms from the triple32 counter hash) or "threefry"
+    # (JAX's, for comparison)
+    light_sampling: options.LightSampling = "area"  # cube lights: "area" or "solid_angle"
+    # (spherical rectangles for near faces; fewer samples to an error, dearer per sample on the
+    # CPU: docs/PERF.md)
     fences: bool = False  # fusion fences (jaxpt.kernels.fusion): stage outputs computed once and
     # stored, not recomputed in each consumer; on by default on a CPU (docs/PERF.md)
-    dropped: str = "zero"  # what a sample the film guard drops (non-finite) writes: "zero"
+    dropped: options.Dropped = "zero"  # what a sample the film guard drops (non-finite) writes: "zero"
     # (images) or "nan" (path replay: the sample is then left out of the derivative)
-    lens: str = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
+    lens: options.Lens = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
     # lens's edge: the boundary term of the aperture derivative)
+
+    def __post_init__(self):
+        for name, value in (("variant", self.variant), ("loop", self.loop), ("rng", self.rng),
+                            ("light_sampling", self.light_sampling), ("dropped", self.dropped),
+                            ("lens", self.lens)):
+            options.check(name, value)
+        options.check("gradient", self.gradient, options.CHOICES["camera_gradient"])
 
 
 class PoolState(NamedTuple):
@@ -120,11 +126,6 @@ def cell_sample_index(cfg: PassConfig, sid, pass_index):
     j = sid // n_cells
     cell = sid % n_cells
     return cell, pass_index * cfg.k + j
-
-
-RNGS = ("sobol", "hash", "threefry")
-LIGHT_SAMPLINGS = ("area", "solid_angle")
-DEFAULT_RNG = "sobol"  # docs/PERF.md: 16% fewer samples to equal error on the seed scene
 
 
 def lane_hash(seed, cell, s, bounce, rng: str = "hash"):

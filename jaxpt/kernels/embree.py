@@ -65,6 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import options
 from ..scene import pytree_dataclass
 
 MODE = os.environ.get("JAXPT_EMBREE", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
@@ -164,10 +165,10 @@ def available() -> bool:
 
 def use_embree() -> bool:
     """Whether ``build_scene`` traces meshes with Embree (see ``MODE``)."""
-    mode = MODE
-    if mode in ("off", "0", "false", "no", "xla", "bvh"):
+    mode = options.switch("JAXPT_EMBREE", MODE, {"xla": "off", "bvh": "off"})
+    if mode == "off":
         return False
-    if mode in ("on", "1", "true", "yes"):
+    if mode == "on":
         if not available():
             raise RuntimeError("Embree was asked for (jaxpt.kernels.embree.MODE / JAXPT_EMBREE) but "
                                "cannot be loaded; pip install 'jaxpt[embree]' (embreex >= 4)")

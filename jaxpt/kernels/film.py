@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-FILTERS = ("box", "tent", "gaussian")
+from .. import options
+
 GAUSS_SIGMA = 0.5
 GAUSS_RADIUS = 2.0
 _GAUSS_Z = GAUSS_SIGMA * math.sqrt(2 * math.pi) * math.erf(GAUSS_RADIUS / (GAUSS_SIGMA * math.sqrt(2)))
@@ -26,7 +27,10 @@ class FilmLayout:
 
     width: int
     height: int
-    filter: str
+    filter: options.Filter
+
+    def __post_init__(self):
+        options.check("filter", self.filter)
 
     @property
     def margin(self) -> int:
@@ -43,12 +47,6 @@ class FilmLayout:
     @property
     def n_cells(self) -> int:
         return self.cells_w * self.cells_h
-
-
-def check_filter(name: str) -> str:
-    if name not in FILTERS:
-        raise ValueError(f"unknown filter {name!r}; expected one of {', '.join(FILTERS)}")
-    return name
 
 
 def filter_1d(name: str, x):

@@ -66,6 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import options
 from ..scene import pytree_dataclass, static_field
 
 MODE = os.environ.get("JAXPT_PALLAS_BVH", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
@@ -419,11 +420,11 @@ def self_check(n_rays: int = 256, subdivisions: int = 2, interpret: bool | None 
 
 def use_pallas() -> bool:
     """Whether ``build_scene`` builds the Pallas kernel's BVH for meshes (see ``MODE``)."""
-    mode = MODE
-    if mode in ("off", "0", "false", "no"):
+    mode = options.switch("JAXPT_PALLAS_BVH", MODE)
+    if mode == "off":
         return False
     ok = available()
-    if mode in ("on", "1", "true", "yes"):
+    if mode == "on":
         if not ok:
             raise RuntimeError("the Pallas BVH kernel was asked for (jaxpt.kernels.pallas_bvh.MODE / "
                                f"JAXPT_PALLAS_BVH) but cannot be used: {_PROBE[0][1]}")

@@ -42,13 +42,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .. import options
+
 try:  # jax >= 0.6 has jax.shard_map; earlier versions only the experimental one
     from jax import shard_map as _shard_map
 except ImportError:  # pragma: no cover - depends on the installed jax
     from jax.experimental.shard_map import shard_map as _shard_map
 
 AXIS = "devices"
-REDUCTIONS = ("psum", "ordered")
 
 
 def _check_kwarg() -> str:
@@ -318,14 +319,13 @@ def _accumulate(total, part, reduction: str, n: int):
 
 
 @functools.lru_cache(maxsize=16)
-def make_step(cfg, mesh: Mesh, reduction: str = "psum"):
+def make_step(cfg, mesh: Mesh, reduction: options.Reduction = "psum"):
     """The jitted global pass: (scene, total, seed, q[D], k_valid[D]) -> (total', nonfinite,
     segments); ``total`` is donated and, like scene and seed, replicated on the mesh. Cached
     per (cfg, mesh, reduction): a second render of the same configuration compiles nothing."""
     from ..integrator.passes import pass_body
 
-    if reduction not in REDUCTIONS:
-        raise ValueError(f"unknown reduction {reduction!r}; expected one of {REDUCTIONS}")
+    options.check("reduction", reduction)
     n = mesh.devices.size
 
     def local(scene, total, seed, q, kv):

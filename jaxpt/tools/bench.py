@@ -29,8 +29,9 @@ from ..build import build_scene
 from ..bundled import bundled_scene
 from ..converge import first_below
 from ..integrator.passes import default_pool_size, device_kind
+from .. import options
+from ..options import DEFAULT_RNG
 from ..render import RenderSession
-from ..integrator.wavefront import DEFAULT_RNG
 from ..io.scene_file import load_scene
 
 
@@ -223,9 +224,15 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.workers is not None and a.workers < 1:
         p.error(f"--workers {a.workers}: expected at least 1")
-    for f in a.fences.split(","):
-        if f not in _FENCES:
-            p.error(f"--fences {f!r}: expected auto, on or off")
+    lists = [("variant", "--variants", a.variants, None), ("nee", "--nee", a.nee, ("on", "off")),
+             ("rng", "--rng", a.rng, None), ("light_sampling", "--light-sampling", a.light_sampling, None),
+             ("fences", "--fences", a.fences, tuple(_FENCES))]
+    for name, flag, text, allowed in lists:  # every value before the first run
+        for v in text.split(","):
+            try:
+                options.check(name, v, allowed)
+            except ValueError as e:
+                p.error(f"{flag}: {e}")
 
     from ..parallel import distributed
     from . import peer_mitsuba

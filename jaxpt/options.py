@@ -1,0 +1,98 @@
+"""The renderer's string options: their allowed values, their defaults and the one check.
+
+Every entry point (:class:`jaxpt.RenderSession`, :func:`jaxpt.render`, the gradient functions,
+:func:`jaxpt.converge.convergence`, the pass configuration, the command line's ``choices=``)
+takes its allowed values from here and rejects a bad one with :func:`check`, so a bad value
+gives the same message wherever it is passed::
+
+    unknown variant 'nope'; expected one of 'regen', 'mask', 'compact', 'sort'
+
+Plain Python (no JAX, no numpy): the command line builds its arguments from this module
+without starting JAX.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+# Options of the public API (render, RenderSession, the gradient functions, the command line).
+Variant = Literal["regen", "mask", "compact", "sort"]
+# regen: free lanes get fresh samples every iteration (default). mask: the pool is refilled
+# only when every lane is done. compact: as mask, plus a stable partition that moves live lanes
+# to the front each iteration. sort: as regen, plus lanes sorted by ray-direction octant each
+# iteration. All four give the same image bit for bit (keys follow samples).
+Rng = Literal["sobol", "hash", "threefry"]
+# sobol: Owen-scrambled Sobol points (docs/PERF.md: 16% fewer samples to equal error on the
+# seed scene); hash: independent uniforms from a counter hash; threefry: JAX's generator.
+Filter = Literal["box", "tent", "gaussian"]
+LightSampling = Literal["area", "solid_angle"]
+Gradient = Literal["exact", "naive"]  # how camera derivatives are formed (render's gradient=)
+Loop = Literal["while", "scan"]
+Reduction = Literal["psum", "ordered"]  # how the devices' images are summed each pass
+Wrt = Literal["focus_distance", "fovy", "focal"]  # camera_gradient's parameter; focal: focus_distance
+# Options of the pass configuration only (jaxpt.integrator.wavefront.PassConfig).
+CameraGradient = Literal["none", "exact", "naive"]
+Dropped = Literal["zero", "nan"]  # what a sample the film guard drops writes
+Lens = Literal["disk", "rim"]  # camera rays' lens points: the disk, or its rim (aperture derivative)
+# Switches read from the environment (JAXPT_EMBREE, JAXPT_PALLAS_BVH) and the benchmarks' on/off.
+Switch = Literal["auto", "on", "off"]
+
+CHOICES: dict[str, tuple[str, ...]] = {
+    "variant": get_args(Variant),
+    "rng": get_args(Rng),
+    "filter": get_args(Filter),
+    "light_sampling": get_args(LightSampling),
+    "gradient": get_args(Gradient),
+    "method": get_args(Gradient),  # camera_gradient's name for render's gradient=
+    "loop": get_args(Loop),
+    "reduction": get_args(Reduction),
+    "wrt": get_args(Wrt),
+    "camera_gradient": get_args(CameraGradient),
+    "dropped": get_args(Dropped),
+    "lens": get_args(Lens),
+    "switch": get_args(Switch),
+}
+
+DEFAULTS: dict[str, str] = {
+    "variant": "regen",
+    "rng": "sobol",
+    "filter": "box",  # the seed program's; the gradient functions default to "tent"
+    "light_sampling": "area",
+    "gradient": "exact",
+    "method": "exact",
+    "loop": "while",
+    "reduction": "psum",
+    "camera_gradient": "none",
+    "dropped": "zero",
+    "lens": "disk",
+    "switch": "auto",
+}
+
+DEFAULT_VARIANT = DEFAULTS["variant"]
+DEFAULT_RNG = DEFAULTS["rng"]
+DEFAULT_FILTER = DEFAULTS["filter"]
+DEFAULT_LIGHT_SAMPLING = DEFAULTS["light_sampling"]
+DEFAULT_GRADIENT = DEFAULTS["gradient"]
+DEFAULT_LOOP = DEFAULTS["loop"]
+DEFAULT_REDUCTION = DEFAULTS["reduction"]
+
+# Other spellings a switch accepts (an environment variable's 1, 0, true, ...).
+_SWITCH_ALIASES = {"1": "on", "true": "on", "yes": "on", "0": "off", "false": "off", "no": "off"}
+
+
+def check(name: str, value, choices: tuple[str, ...] | None = None) -> str:
+    """``value`` if it is one of option ``name``'s allowed values (``choices``, default
+    ``CHOICES[name]``), else ``ValueError`` naming the option, the value and the allowed ones."""
+    allowed = CHOICES[name] if choices is None else choices
+    if not isinstance(value, str) or value not in allowed:
+        raise ValueError(f"unknown {name} {value!r}; expected one of {', '.join(map(repr, allowed))}")
+    return value
+
+
+def switch(name: str, value: str, aliases: dict[str, str] | None = None) -> str:
+    """An on/off/auto switch (an environment variable ``name``, say) as ``"auto"``, ``"on"`` or
+    ``"off"``: case and spaces ignored, 1/true/yes for on, 0/false/no for off, and ``aliases``
+    for more; anything else is a ``ValueError`` from :func:`check` naming ``name``."""
+    v = str(value).strip().lower()
+    v = {**_SWITCH_ALIASES, **(aliases or {})}.get(v, v)
+    return check(name, v, CHOICES["switch"])
