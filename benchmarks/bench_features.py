@@ -68,7 +68,7 @@ def main():
         t0 = s.render_seconds
         for _ in s.passes():
             pass
-        rate = a.resolution**2 * (s.spp_done - s.cfg.k) / (s.render_seconds - t0)
+        rate = a.resolution**2 * (s.spp_done - s.cfg.spp_per_pass) / (s.render_seconds - t0)
         print(f"{'full' if full else 'diffuse':8s} features={','.join(sc.features.names())}")
         print(f"         lowered_chars={len(text)} lines={text.count(chr(10))} compile_s={c:.2f} "
               f"samples_per_s={rate:.4g} mean={np.asarray(s.image()).mean():.4f}")

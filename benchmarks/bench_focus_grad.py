@@ -58,10 +58,10 @@ def main() -> None:
         jax.block_until_ready(render(sc, **kw))
 
     def exact():
-        camera_gradient(sc, "focal", method="exact", **kw)
+        camera_gradient(sc, "focus_distance", method="exact", **kw)
 
     def naive():
-        camera_gradient(sc, "focal", method="naive", **kw)
+        camera_gradient(sc, "focus_distance", method="naive", **kw)
 
     print(f"device {device_kind()}, {args.resolution}x{args.resolution}, {args.spp} spp, "
           f"scenes/dof.txt (depth {sc.depth}), tent filter, median of {args.repeats} after compilation")

@@ -35,7 +35,7 @@ def main() -> None:
                 pass
             wall = time.perf_counter() - t
             est = f"  estimated relMSE {s.noise.relmse()}" if noise else ""
-            print(f"round {r} noise={noise!s:5}  passes {s._pass_index} of {s.cfg.k} spp  "
+            print(f"round {r} noise={noise!s:5}  passes {s._pass_index} of {s.cfg.spp_per_pass} spp  "
                   f"wall {wall:.3f} s  in the pass programs {s.render_seconds:.3f} s{est}", flush=True)
 
 

@@ -44,7 +44,7 @@ TARGET_FOCAL = 13.0
 
 def scene(res: int = 48, aperture: float = 0.8, depth: int = 3):
     desc = load_scene(ROOT / "scenes" / "dof.txt")
-    cam = dataclasses.replace(desc.camera, width=res, height=res, focal=TARGET_FOCAL,
+    cam = dataclasses.replace(desc.camera, width=res, height=res, focus_distance=TARGET_FOCAL,
                               aperture=aperture, depth=depth)
     return build_scene(dataclasses.replace(desc, camera=cam).validate())
 

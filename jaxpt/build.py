@@ -235,7 +235,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
     camera = Camera(eye=arr(cf.eye), forward=arr(fwd), right=arr(right), up=arr(up),
-                    fovy=arr(cam.fovy), focus_distance=arr(cam.focal), aperture=arr(cam.aperture),
+                    fovy=arr(cam.fovy), focus_distance=arr(cam.focus_distance), aperture=arr(cam.aperture),
                     width=cam.width, height=cam.height)
     kinds = [k for k in ("cube", "sphere") if shapes[k] is not None]
     if meshes is not None:
@@ -243,7 +243,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
     features = Features(
         kinds=tuple(kinds),
         lobes=tuple(sorted(lobes)), emitters=tuple(emit_kinds),
-        thin_lens=cam.aperture > 0 and cam.focal > 0, media=has_media,
+        thin_lens=cam.aperture > 0 and cam.focus_distance > 0, media=has_media,
     )
     media = None
     if has_media:

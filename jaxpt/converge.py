@@ -246,7 +246,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
         ref_spp = int(reference_factor) * pts[-1]
         ref_seed = reference_seed(seed)
         # The same pass size as the measured session: one compiled program serves both.
-        rs = RenderSession(built, spp=ref_spp, key=ref_seed, spp_per_pass=session.cfg.k, **session_kw)
+        rs = RenderSession(built, spp=ref_spp, key=ref_seed, spp_per_pass=session.cfg.spp_per_pass,
+                           **session_kw)
         for _ in rs.passes():
             pass
         ref = rs.image().astype(np.float64)
@@ -299,8 +300,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
         "variant": variant,
         "rng": session.cfg.rng,
         "filter": filter,
-        "spp_per_pass": session.cfg.k,
-        "pool_size": session.cfg.pool,
+        "spp_per_pass": session.cfg.spp_per_pass,
+        "pool_size": session.cfg.pool_size,
         "reference_seed": ref_seed,
         "reference_spp": ref_spp,
         "reference_seconds": ref_seconds,

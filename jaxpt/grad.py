@@ -22,7 +22,6 @@ from . import options
 from .render import render
 from .scene import Scene
 
-WRT = {"focal": "focus_distance", "focus_distance": "focus_distance", "fovy": "fovy"}
 
 
 def with_camera(scene: Scene, **values) -> Scene:
@@ -37,13 +36,17 @@ def camera_gradient(scene: Scene, wrt: options.Wrt, *, spp: int, key=0, filter: 
     """(image, d image / d wrt) as float32 numpy arrays (H, W, 3).
 
     Args:
-      wrt: 'focal' (= 'focus_distance') or 'fovy' (degrees).
+      wrt: 'focus_distance' or 'fovy' (degrees); 'focal' (the file's FOCAL) is a deprecated
+        name of 'focus_distance'.
       method: 'exact' (film reparametrisation; needs filter 'tent' or 'gaussian') or 'naive'.
       render_kw: passed to :func:`jaxpt.render` (depth, nee, ...).
     """
     options.check("wrt", wrt)
     options.check("method", method)
-    field = WRT[wrt]
+    if wrt == "focal":
+        warnings.warn("camera_gradient: wrt='focal' is deprecated; use wrt='focus_distance'",
+                      DeprecationWarning, stacklevel=2)
+    field = "focus_distance" if wrt == "focal" else wrt
     if field == "focus_distance" and not scene.features.thin_lens:
         warnings.warn("the scene is a pinhole camera (APERTURE 0 or FOCAL 0): the image does not depend "
                       "on the focus distance, so its derivative is exactly 0", stacklevel=3)
@@ -60,7 +63,8 @@ def camera_gradient(scene: Scene, wrt: options.Wrt, *, spp: int, key=0, filter: 
 def focus_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",
                    method: options.Gradient = "exact", **render_kw):
     """(image, d image / d focus_distance); see :func:`camera_gradient`."""
-    return camera_gradient(scene, "focal", spp=spp, key=key, filter=filter, method=method, **render_kw)
+    return camera_gradient(scene, "focus_distance", spp=spp, key=key, filter=filter, method=method,
+                           **render_kw)
 
 
 def fovy_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",

@@ -80,8 +80,8 @@ def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
     uint32, possibly traced)."""
     cam = scene.camera
     total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
-    for pi in range(math.ceil(spp / cfg.k)):
-        kv = min(cfg.k, spp - pi * cfg.k)
+    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
+        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
         total, _, _ = pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
     return total / spp
 
@@ -220,8 +220,8 @@ def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct):
     rcfg = replay_config(cfg)
     ct = ct / spp
     grads = None
-    for pi in range(math.ceil(spp / cfg.k)):
-        kv = min(cfg.k, spp - pi * cfg.k)
+    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
+        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
         g = _replay_step(scene, names, rcfg, seed, np.int32(pi), np.int32(kv), ct)
         grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
     return tuple(grads)
@@ -269,7 +269,7 @@ class RenderSession:
       filter: 'box' (the seed's), 'tent' or 'gaussian'.
       nee: next-event estimation with MIS (False: plain path tracing).
       pool_size: lanes in the path pool (default per device), at most the samples of a pass,
-        rounded up to a multiple of ``LANE_BLOCK`` (32) lanes (``cfg.pool`` holds the size used).
+        rounded up to a multiple of ``LANE_BLOCK`` (32) lanes (``cfg.pool_size`` holds the size used).
       variant: 'regen' (path regeneration, default) or 'mask' (refill only when all are done).
       spp_per_pass: samples per cell per pass (default from the image size; with ``devices``,
         per device, chosen so the last pass leaves few devices idle).
@@ -336,7 +336,7 @@ class RenderSession:
         self.seed = seed_from_key(key)
         self._platform = (device_list or jax.devices())[0].platform  # where the pass runs
         fences = self._platform == "cpu" if fences is None else bool(fences)
-        self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
+        self.cfg = PassConfig(layout=layout, spp_per_pass=int(k), depth=depth, nee=bool(nee), pool_size=pool,
                               variant=variant, rng=rng, light_sampling=light_sampling, fences=fences)
         self.spp_done = 0
         self.nonfinite_samples = 0
@@ -380,7 +380,7 @@ class RenderSession:
         _check_spp(value)
         self._spp = value
         if self._sharded is not None:
-            self._sharded.replan(self._pass_index, value - self.spp_done, self.cfg.k)
+            self._sharded.replan(self._pass_index, value - self.spp_done, self.cfg.spp_per_pass)
 
     @property
     def n_devices(self) -> int:
@@ -421,8 +421,8 @@ class RenderSession:
 
             fn, name, static, devices, salt = self._program()
             self._compiled, self.program_loaded = program_cache.compile_program(
-                fn, name, self._args(self.cfg.k), static, compiler_options(self._platform), devices,
-                salt)
+                fn, name, self._args(self.cfg.spp_per_pass), static, compiler_options(self._platform),
+                devices, salt)
             self.compile_seconds = time.perf_counter() - t0
         return self.compile_seconds
 
@@ -446,7 +446,7 @@ class RenderSession:
             return False
         t0 = time.perf_counter()
         fn, _, static, _, _ = self._program()
-        self._compiled = fn.lower(*self._args(self.cfg.k), **static).compile(
+        self._compiled = fn.lower(*self._args(self.cfg.spp_per_pass), **static).compile(
             compiler_options(self._platform))
         self.program_loaded = False
         self.compile_seconds = (self.compile_seconds or 0.0) + time.perf_counter() - t0
@@ -459,7 +459,7 @@ class RenderSession:
         if self._sharded is not None:
             k_valid = sum(kv for _, kv in self._sharded.plan[self._pass_index])
         else:
-            k_valid = min(self.cfg.k, self.spp - self.spp_done)
+            k_valid = min(self.cfg.spp_per_pass, self.spp - self.spp_done)
         info = self._run(self._pass_index, k_valid)
         self._pass_index += 1
         return info

@@ -43,7 +43,7 @@ def _while_eqns(jaxpr):
 def _carried_lane_bytes(scene, pool, rng):
     """Bytes per lane of the while loop's carry, read from the traced program itself."""
     s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng)
-    assert s.cfg.pool == pool
+    assert s.cfg.pool_size == pool
     jaxpr = jax.make_jaxpr(lambda *a: pass_body(*a, cfg=s.cfg))(*s._args(4))
     loops = list(_while_eqns(jaxpr.jaxpr))
     assert len(loops) == 1

@@ -52,7 +52,7 @@ od, _ = run(spp=13, spp_per_pass=2, devices=4, reduction="ordered")
 ref, ref_nf, ref_seg = partitioned_reference(sc, spp=13, n_devices=4, spp_per_pass=2, key=3)
 # Default k with 4 devices and spp 5 (not divisible by 4).
 uneven, uneven_seen = run(spp=5, devices=4)
-uneven_plain, _ = run(spp=5, spp_per_pass=uneven.cfg.k)
+uneven_plain, _ = run(spp=5, spp_per_pass=uneven.cfg.spp_per_pass)
 # Zero-variance furnace (no NEE, depth 1): any miscount of samples shows in the image.
 fur_desc = parse_scene(box_scene(res=(12, 12), spp=8, depth=1, wall_rgb="0.5 0.5 0.5", wall_emit=1.0,
                                  light=False, eye="0 5 8"))
@@ -91,7 +91,8 @@ out["cache"] = dict(recompiles=len(compiles), again_equal=bool(np.array_equal(ag
 for name, s in (("plain", plain), ("one", one), ("psum", ps), ("ordered", od), ("uneven", uneven),
                 ("uneven_plain", uneven_plain), ("furnace", f4)):
     out[name] = dict(image=s.image().tolist(), spp_done=s.spp_done, device_spp=s.device_spp,
-                     segments=s.segments, nonfinite=s.nonfinite_samples, k=s.cfg.k, devices=s.n_devices)
+                     segments=s.segments, nonfinite=s.nonfinite_samples, k=s.cfg.spp_per_pass,
+                     devices=s.n_devices)
 out["seen"] = dict(plain=plain_seen, psum=ps_seen, uneven=uneven_seen)
 out["ref"] = dict(image=ref.tolist(), segments=ref_seg, nonfinite=ref_nf)
 out["stat"] = dict(a=np.array(stat_a).tolist(), b=np.array(stat_b).tolist(),

@@ -64,8 +64,8 @@ K = 4  # replicates of every estimator
 @pytest.fixture(scope="module")
 def focus_case():
     sc = dof_scene()
-    exact = [camera_gradient(sc, "focal", spp=64, key=s)[1] for s in range(K)]
-    naive = [camera_gradient(sc, "focal", spp=64, key=s, method="naive")[1] for s in range(K)]
+    exact = [camera_gradient(sc, "focus_distance", spp=64, key=s)[1] for s in range(K)]
+    naive = [camera_gradient(sc, "focus_distance", spp=64, key=s, method="naive")[1] for s in range(K)]
     fd_crn = [finite_difference(sc, "focus_distance", 6.0, 0.05, (100 + s, 100 + s)) for s in range(K)]
     fd_ind = [finite_difference(sc, "focus_distance", 6.0, 0.1, (100 + 2 * s, 101 + 2 * s))
               for s in range(K)]
@@ -113,6 +113,9 @@ def test_box_filter_has_no_exact_derivative():
     sc = dof_scene()
     with pytest.raises(ValueError, match="filter='tent'"):
         focus_gradient(sc, spp=1, filter="box")
+    with pytest.warns(DeprecationWarning, match="wrt='focal' is deprecated"):  # the former name
+        with pytest.raises(ValueError, match="filter='tent'"):
+            camera_gradient(sc, "focal", spp=1, filter="box")
 
 
 def test_pinhole_focus_derivative_is_exactly_zero():
@@ -136,5 +139,5 @@ def test_naive_derivative_is_finite_with_grazing_light_samples():
 
     desc = load_scene(bundled_scene("dof.txt"))
     desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=96, height=96))
-    img, d = camera_gradient(build_scene(desc), "focal", spp=8, key=1, method="naive")  # had 27 NaN
+    img, d = camera_gradient(build_scene(desc), "focus_distance", spp=8, key=1, method="naive")  # had 27 NaN
     assert np.all(np.isfinite(d)) and np.all(np.isfinite(img))

@@ -87,8 +87,8 @@ def test_noise_sessions_run_passes_enough_to_estimate_from():
     at most 16 (a small image would render its spp in a few long passes otherwise, and meet a
     target only after 8 of them); a given spp_per_pass is kept."""
     sc = build_scene(parse_scene(box_scene(res=(16, 16), spp=64)))
-    assert RenderSession(sc, spp=64).cfg.k == 64
-    assert RenderSession(sc, spp=64, noise=True).cfg.k == 2
-    assert RenderSession(sc, spp=16, noise=True).cfg.k == 1
-    assert RenderSession(sc, spp=100000, noise=True).cfg.k == 16
-    assert RenderSession(sc, spp=64, noise=True, spp_per_pass=16).cfg.k == 16
+    assert RenderSession(sc, spp=64).cfg.spp_per_pass == 64
+    assert RenderSession(sc, spp=64, noise=True).cfg.spp_per_pass == 2
+    assert RenderSession(sc, spp=16, noise=True).cfg.spp_per_pass == 1
+    assert RenderSession(sc, spp=100000, noise=True).cfg.spp_per_pass == 16
+    assert RenderSession(sc, spp=64, noise=True, spp_per_pass=16).cfg.spp_per_pass == 16

@@ -142,8 +142,9 @@ def test_determinism_pool_size_and_variant():
     rounded up to whole blocks of lanes: before that, 333 and 328 lanes gave pixels one ulp off
     on an AMD EPYC with 512-bit vectors, from the samples the loops' scalar remainder traced.)"""
     sc = scene_of(box_scene(res=(16, 12), spp=6))
-    assert [RenderSession(sc, spp=6, pool_size=n).cfg.pool for n in (1, 32, 33, 333)] == [32, 32, 64, 352]
-    assert RenderSession(sc, spp=6, pool_size=4096, spp_per_pass=1).cfg.pool == 192  # a pass: 16x12 cells
+    pools = [RenderSession(sc, spp=6, pool_size=n).cfg.pool_size for n in (1, 32, 33, 333)]
+    assert pools == [32, 32, 64, 352]
+    assert RenderSession(sc, spp=6, pool_size=4096, spp_per_pass=1).cfg.pool_size == 192  # 16x12 cells
     a = render(sc, spp=6, key=7, pool_size=4096)
     b = render(sc, spp=6, key=7, pool_size=333)
     assert np.array_equal(a, render(sc, spp=6, key=7, pool_size=328))
@@ -337,8 +338,8 @@ def test_a_bad_option_gives_one_message_at_every_entry_point():
     layout = FilmLayout(4, 4, "box")
     for name in ("variant", "loop", "rng", "light_sampling", "dropped", "lens"):
         with pytest.raises(ValueError, match=message(name, "nope")):
-            PassConfig(layout=layout, k=1, depth=1, nee=True, pool=32, **{name: "nope"})
+            PassConfig(layout=layout, spp_per_pass=1, depth=1, nee=True, pool_size=32, **{name: "nope"})
     with pytest.raises(ValueError, match=re.escape("unknown gradient 'nope'; expected one of 'none'")):
-        PassConfig(layout=layout, k=1, depth=1, nee=True, pool=32, gradient="nope")
+        PassConfig(layout=layout, spp_per_pass=1, depth=1, nee=True, pool_size=32, gradient="nope")
     with pytest.raises(ValueError, match=message("rng", None)):
         RenderSession(scene, spp=1, rng=None)

@@ -71,8 +71,8 @@ def test_seed_file_loads():
     d = load_scene(SEED)
     assert len(d.materials) == 10 and len(d.objects) == 9
     c = d.camera
-    assert (c.width, c.height, c.fovy, c.iterations, c.file) == (800, 800, 25.0, 5000, "test.bmp")
-    assert (c.depth, c.focal, c.aperture) == (8, 0.0, 0.0)
+    assert (c.width, c.height, c.fovy, c.spp, c.file) == (800, 800, 25.0, 5000, "test.bmp")
+    assert (c.depth, c.focus_distance, c.aperture) == (8, 0.0, 0.0)
     f = c.frame(0)
     assert f.eye == (0.0, 4.5, 12.0) and f.view == (0.0, 0.0, -1.0) and f.up == (0.0, 1.0, 0.0)
     assert d.num_frames == 1
@@ -115,7 +115,7 @@ def test_every_bundled_scene_parses(path):
 def test_bundled_scene_features():
     assert load_scene(SCENES / "frames.txt").num_frames == 3
     dof = load_scene(SCENES / "dof.txt").camera
-    assert dof.focal > 0 and dof.aperture > 0
+    assert dof.focus_distance > 0 and dof.aperture > 0
     glass = load_scene(SCENES / "glass.txt")
     assert any(m.refr == 1 and m.ior == 1.5 for m in glass.materials)
     glossy = load_scene(SCENES / "glossy.txt")
@@ -129,8 +129,8 @@ def test_defaults():
     m = d.materials[0]
     assert m.rgb == (1.0, 1.0, 1.0) and m.specex == 0 and m.specrgb == (1.0, 1.0, 1.0)
     assert (m.refl, m.refr, m.ior, m.scatter, m.emittance) == (0, 0, 1.0, 0, 0)
-    assert d.camera.depth == 8 and d.camera.focal == 0 and d.camera.aperture == 0
-    assert isinstance(d.camera.width, int) and isinstance(d.camera.iterations, int)
+    assert d.camera.depth == 8 and d.camera.focus_distance == 0 and d.camera.aperture == 0
+    assert isinstance(d.camera.width, int) and isinstance(d.camera.spp, int)
     assert d.source == "<string>"
 
 
@@ -152,7 +152,7 @@ def test_comment_only_line_does_not_end_block_and_bom():
 def test_extensions_and_specx_spellings():
     text = good().replace("FILE out.png", "FILE out.png\nDEPTH 3\nFOCAL 4.5\nAPERTURE .25")
     c = parse_scene(text).camera
-    assert (c.depth, c.focal, c.aperture) == (3, 4.5, 0.25)
+    assert (c.depth, c.focus_distance, c.aperture) == (3, 4.5, 0.25)
     for kw in ("SPECX", "SPECEX"):
         assert parse_scene(good().replace("RGB 1 1 1", f"{kw} 12")).materials[0].specex == 12
 
@@ -312,7 +312,7 @@ def test_extreme_but_representable_values_still_parse():
         "SCALE 1 1 1", "SCALE 1e-9 1e14 -1e-9").replace("TRANS 0 0 0", "TRANS -1e14 0 1e-40").replace(
         "FOVY 30", "FOVY 30\nFOCAL 1e14\nAPERTURE 1e-30")
     desc = parse_scene(text, source="scene.txt")
-    assert desc.materials[0].emittance == 1e29 and desc.camera.focal == 1e14
+    assert desc.materials[0].emittance == 1e29 and desc.camera.focus_distance == 1e14
 
 
 @pytest.mark.parametrize("old_new, needle, words", [c[1:] for c in BAD_LINE_CASES],
@@ -485,3 +485,22 @@ def test_docs_example_parses():
     example = re.search(r"```\n(// A white sphere.*?)```", doc.read_text(), re.S).group(1)
     d = parse_scene(example)
     assert len(d.materials) == 2 and len(d.objects) == 3
+
+
+def test_former_camera_names_still_work_with_a_warning():
+    """``CameraDesc.iterations`` and ``.focal`` (the file's ITERATIONS and FOCAL) are now
+    ``spp`` and ``focus_distance``; the former names still construct, replace and read, each
+    with a DeprecationWarning."""
+    import dataclasses
+
+    c = load_scene(SEED).camera
+    with pytest.warns(DeprecationWarning, match="iterations= is deprecated; use spp="):
+        c2 = dataclasses.replace(c, iterations=7)
+    with pytest.warns(DeprecationWarning, match="focal= is deprecated; use focus_distance="):
+        c3 = type(c)(c.width, c.height, c.fovy, 3, c.file, c.frames, focal=2.5)
+    with pytest.warns(DeprecationWarning, match="CameraDesc.focal is deprecated"):
+        assert (c2.spp, c3.spp, c3.focus_distance, c3.focal) == (7, 3, 2.5, 2.5)
+    with pytest.warns(DeprecationWarning, match="CameraDesc.iterations is deprecated"):
+        assert c2.iterations == 7
+    with pytest.warns(DeprecationWarning, match="with_camera: iterations="):
+        assert load_scene(SEED).with_camera(iterations=9).camera.spp == 9

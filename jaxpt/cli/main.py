@@ -11,7 +11,7 @@
                    [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
                    [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry] [--depth D]
                    [--filter box|tent|gaussian] [--devices N|all]
-    jaxpt grad [SCENE] --wrt focal|fovy [--spp N] [--seed S] [--method exact|naive]
+    jaxpt grad [SCENE] --wrt focal|focus_distance|fovy [--spp N] [--seed S] [--method exact|naive]
                [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
     jaxpt bench ...     (delegates to jaxpt.tools.bench; see ``jaxpt bench --help``)
     jaxpt check ...     (delegates to jaxpt.tools.check; see ``jaxpt check --help``)
@@ -328,8 +328,9 @@ def _parser() -> argparse.ArgumentParser:
                     "changes at silhouettes; it needs a smooth filter (tent or gaussian). The naive "
                     "method differentiates each ray and misses them. See docs/GRADIENTS.md.")
     g.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
-    g.add_argument("--wrt", **_option("wrt", ("focal", "fovy")), required=True,
-                   help="the camera parameter: focal (focus distance) or fovy (degrees)")
+    g.add_argument("--wrt", **_option("wrt", ("focal", "focus_distance", "fovy")), required=True,
+                   help="the camera parameter: focal (FOCAL, the focus distance; also written "
+                        "focus_distance) or fovy (degrees)")
     g.add_argument("--spp", type=_spp_count, metavar="N",
                    help="samples per pixel (replaces ITERATIONS)")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
@@ -412,7 +413,7 @@ def _with_overrides(desc: SceneDesc, args) -> SceneDesc:
     if args.resolution is not None:
         changes["width"], changes["height"] = args.resolution
     if args.spp is not None:
-        changes["iterations"] = args.spp
+        changes["spp"] = args.spp
     if args.depth is not None:
         changes["depth"] = args.depth
     if args.out is not None:
@@ -563,10 +564,10 @@ def _render_frames(args, worker_pool) -> int:
         if args.workers is not None:
             from ..parallel.workers import WorkerSession
 
-            session = WorkerSession(scene, spp=cam.iterations, workers=args.workers, pool=worker_pool,
+            session = WorkerSession(scene, spp=cam.spp, workers=args.workers, pool=worker_pool,
                                     **options)
         else:
-            session = RenderSession(scene, spp=cam.iterations, devices=device_list, reduction=args.reduction,
+            session = RenderSession(scene, spp=cam.spp, devices=device_list, reduction=args.reduction,
                                     noise=args.target_relmse is not None, **options)
         estimate, reached, cached, compile_from = None, False, None, None
         with _StopAfterPass() as stop:
@@ -626,8 +627,9 @@ def _render_frames(args, worker_pool) -> int:
         runs.append(dict(frame=f, output=str(written), spp=session.spp_done,
                          compile_seconds=session.compile_seconds or 0.0,
                          render_seconds=session.render_seconds, nonfinite_samples=session.nonfinite_samples,
-                         segments=session.segments, features=session.features, pool_size=session.cfg.pool,
-                         spp_per_pass=getattr(session.cfg, "k", None),
+                         segments=session.segments, features=session.features,
+                         pool_size=session.cfg.pool_size,
+                         spp_per_pass=getattr(session.cfg, "spp_per_pass", None),
                          spp_per_device=list(getattr(session, "device_spp", [session.spp_done])),
                          estimated_relmse=estimate, reached_target=reached, compile_cached=cached,
                          compile_from=compile_from))
@@ -654,7 +656,7 @@ def _render_frames(args, worker_pool) -> int:
             "width": cam.width,
             "height": cam.height,
             "spp": runs[0]["spp"] if one else min(r["spp"] for r in runs),
-            "spp_requested": cam.iterations,
+            "spp_requested": cam.spp,
             "depth": cam.depth,
             "seed": args.seed,
             "frame": runs[0]["frame"] if one else [r["frame"] for r in runs],
@@ -762,7 +764,7 @@ def _info(args) -> int:
         "scene": str(scene_path),
         "width": cam.width,
         "height": cam.height,
-        "spp": cam.iterations,
+        "spp": cam.spp,
         "depth": cam.depth,
         "frames": desc.num_frames,
         "file": cam.file,
@@ -771,7 +773,7 @@ def _info(args) -> int:
         "objects": len(desc.objects),
         "objects_by_kind": dict(sorted(kinds.items())),
         "lights": lights,
-        "thin_lens": cam.aperture > 0 and cam.focal > 0,
+        "thin_lens": cam.aperture > 0 and cam.focus_distance > 0,
         "features": list(features),
     }
     if args.json:
@@ -781,7 +783,7 @@ def _info(args) -> int:
     rows = [
         ("scene", report["scene"]),
         ("resolution", f"{cam.width}x{cam.height}"),
-        ("spp", cam.iterations),
+        ("spp", cam.spp),
         ("depth", cam.depth),
         ("frames", desc.num_frames),
         ("output", cam.file if not warning else f"{cam.file} -> {out} (only .exr and .png are written)"),
@@ -1045,7 +1047,8 @@ def _grad(args) -> int:
     cam = desc.camera
     out, primal_out = _grad_outputs(args, cam)
     scene = build_scene(desc, frame=0)
-    if args.wrt == "focal" and not scene.features.thin_lens:
+    wrt = "focus_distance" if args.wrt == "focal" else args.wrt  # the library's name
+    if wrt == "focus_distance" and not scene.features.thin_lens:
         _note("warning: the camera has no thin lens (APERTURE or FOCAL is 0): the derivative "
               "with respect to focal is zero")
     t_render = time.perf_counter()
@@ -1053,7 +1056,7 @@ def _grad(args) -> int:
         try:
             with warnings.catch_warnings():  # the CLI has said so in its own words above
                 warnings.filterwarnings("ignore", message="the scene is a pinhole camera")
-                img, d_img = camera_gradient(scene, args.wrt, spp=cam.iterations, key=args.seed,
+                img, d_img = camera_gradient(scene, wrt, spp=cam.spp, key=args.seed,
                                              filter=args.filter, method=args.method, depth=cam.depth)
         except ValueError as e:
             if isinstance(e, SceneError):
@@ -1070,7 +1073,7 @@ def _grad(args) -> int:
             "wrt": args.wrt,
             "method": args.method,
             "filter": args.filter,
-            "spp": cam.iterations,
+            "spp": cam.spp,
             "width": cam.width,
             "height": cam.height,
             "depth": cam.depth,
@@ -1091,7 +1094,7 @@ def _grad(args) -> int:
         unit = "per degree" if args.wrt == "fovy" else "per unit of focus distance"
         print(f"wrote {written} (d image / d {args.wrt}, {args.method}, {unit}; mean "
               f"{np.mean(d_img):.4g}, mean |d| {np.mean(np.abs(d_img)):.4g}) and {written_primal} "
-              f"({cam.width}x{cam.height}, {cam.iterations} spp, {total_render:.2f} s)", flush=True)
+              f"({cam.width}x{cam.height}, {cam.spp} spp, {total_render:.2f} s)", flush=True)
     return EXIT_OK
 
 

@@ -64,7 +64,7 @@ def pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
     """One pass traced and resolved into the running sum ``total`` (H, W, 3)."""
     lay = cfg.layout
     seed = jnp.asarray(seed, jnp.uint32)
-    sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
+    sid = jnp.arange(cfg.spp_per_pass * lay.n_cells, dtype=jnp.int32)
     cell, s = cell_sample_index(cfg, sid, pass_index)
     dt = scene.camera.eye.dtype
     jit, u_lens = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss, cfg.rng))(cell, s)
@@ -80,11 +80,11 @@ def pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
         ray_scene = dataclasses.replace(scene, camera=ray_cam)
         jit, weight = jax.vmap(lambda c, j, u: exact_film_positions(
             cam, lay, c, j, u, scene.features.thin_lens))(cell, jit, u_lens)
-        weight = weight.reshape(cfg.k, lay.cells_h, lay.cells_w)
+        weight = weight.reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w)
     buf, nonfinite, segments = run_pass(ray_scene, cfg, seed, pass_index, k_valid)
     if weight is not None:
         buf = buf * weight[..., None]
-    jit = jit.reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
+    jit = jit.reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w, 2)
     return total + resolve(lay, buf, jit, k_valid), nonfinite, segments
 
 

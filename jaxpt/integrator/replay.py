@@ -58,11 +58,11 @@ def _sample_cotangents(scene, cfg: PassConfig, seed, pass_index, k_valid, ct_ima
     """(k * n_cells, 3): the cotangent of each sample slot's radiance, from the pass's filter."""
     lay = cfg.layout
     dt = scene.camera.eye.dtype
-    sid = jnp.arange(cfg.k * lay.n_cells, dtype=jnp.int32)
+    sid = jnp.arange(cfg.spp_per_pass * lay.n_cells, dtype=jnp.int32)
     cell, s = cell_sample_index(cfg, sid, pass_index)
     jit, _ = jax.vmap(lambda c, ss: camera_uniforms(seed, c, ss, cfg.rng))(cell, s)
-    jit = jit.astype(dt).reshape(cfg.k, lay.cells_h, lay.cells_w, 2)
-    zero = jnp.zeros((cfg.k, lay.cells_h, lay.cells_w, 3), dt)
+    jit = jit.astype(dt).reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w, 2)
+    zero = jnp.zeros((cfg.spp_per_pass, lay.cells_h, lay.cells_w, 3), dt)
     _, vjp = jax.vjp(lambda b: resolve(lay, b, jit, k_valid), zero)
     return vjp(ct_image)[0].reshape(-1, 3)
 

@@ -9,6 +9,7 @@ Random numbers are keyed by (cell, sample index, bounce, purpose), never by lane
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -41,10 +42,10 @@ class PassConfig:
     """Static configuration of one compiled pass."""
 
     layout: FilmLayout
-    k: int  # samples per cell per pass (buffer slots)
+    spp_per_pass: int  # samples per cell per pass (buffer slots)
     depth: int  # longest path in segments
     nee: bool
-    pool: int
+    pool_size: int  # lanes in the path pool
     variant: options.Variant = "regen"  # the pool's strategy (jaxpt.options)
     rr_start: int = 3  # Russian roulette from this many segments on
     loop: options.Loop = "while"  # "while" (regeneration) or "scan" (bounded, no regeneration)
@@ -69,6 +70,18 @@ class PassConfig:
                             ("lens", self.lens)):
             options.check(name, value)
         options.check("gradient", self.gradient, options.CHOICES["camera_gradient"])
+
+    @property
+    def k(self) -> int:
+        """Deprecated: ``spp_per_pass``."""
+        warnings.warn("PassConfig.k is deprecated; use .spp_per_pass", DeprecationWarning, stacklevel=2)
+        return self.spp_per_pass
+
+    @property
+    def pool(self) -> int:
+        """Deprecated: ``pool_size``."""
+        warnings.warn("PassConfig.pool is deprecated; use .pool_size", DeprecationWarning, stacklevel=2)
+        return self.pool_size
 
 
 class PoolState(NamedTuple):
@@ -125,7 +138,7 @@ def cell_sample_index(cfg: PassConfig, sid, pass_index):
     n_cells = cfg.layout.n_cells
     j = sid // n_cells
     cell = sid % n_cells
-    return cell, pass_index * cfg.k + j
+    return cell, pass_index * cfg.spp_per_pass + j
 
 
 def lane_hash(seed, cell, s, bounce, rng: str = "hash"):
@@ -250,9 +263,9 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
     (``run_pass`` runs them; path replay re-runs ``vertex`` on a scene of other values)."""
     feats = scene.features
     lay = cfg.layout
-    n_buf = cfg.k * lay.n_cells
+    n_buf = cfg.spp_per_pass * lay.n_cells
     scan = cfg.loop == "scan"
-    P = n_buf if scan else cfg.pool
+    P = n_buf if scan else cfg.pool_size
     n_total = k_valid * lay.n_cells
     dt = scene.camera.eye.dtype
     mats = scene.materials
@@ -563,7 +576,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     Returns (buffer (k, cells_h, cells_w, 3), nonfinite count, segments traced)."""
     lay = cfg.layout
     scan = cfg.loop == "scan"
-    P = cfg.k * lay.n_cells if scan else cfg.pool
+    P = cfg.spp_per_pass * lay.n_cells if scan else cfg.pool_size
     n_total = k_valid * lay.n_cells
     dt = scene.camera.eye.dtype
     prog = pass_program(scene, cfg, seed, pass_index, k_valid)
@@ -577,7 +590,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             final = jax.lax.while_loop(prog.cond, prog.body, prog.init)
     if scan:
         ok = jnp.all(jnp.isfinite(final.L), axis=-1) & (jnp.arange(P, dtype=jnp.int32) < n_total)
-        buf = jnp.where(ok[:, None], final.L, 0.0).reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
+        buf = jnp.where(ok[:, None], final.L, 0.0).reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w, 3)
     else:
-        buf = final.buffer.reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
+        buf = final.buffer.reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w, 3)
     return buf, final.nonfinite, final.segments

@@ -8,7 +8,9 @@ rules; the parser calls it, and so does ``build_scene``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,19 +58,58 @@ class CameraFrame:
     line: int | None = None
 
 
+# Former names of CameraDesc fields: accepted as keywords and readable as attributes, with a
+# DeprecationWarning (the file's keywords keep their names: ITERATIONS, FOCAL).
+CAMERA_RENAMED = {"iterations": "spp", "focal": "focus_distance"}
+
+
+def _renamed_keywords(kw: dict, renamed: dict, what: str, stacklevel: int) -> dict:
+    """``kw`` with the former names in ``renamed`` replaced by the current ones, each with a
+    DeprecationWarning; a former name wins over the current one (``dataclasses.replace`` passes
+    every current field along with the caller's former name)."""
+    for old, new in renamed.items():
+        if old in kw:
+            warnings.warn(f"{what}: {old}= is deprecated; use {new}=", DeprecationWarning,
+                          stacklevel=stacklevel + 1)
+            kw[new] = kw.pop(old)
+    return kw
+
+
+def _accepts_renamed(cls):
+    """Let ``cls(...)`` (and so ``dataclasses.replace``) take the former field names, and read
+    them as attributes."""
+    init = cls.__init__
+
+    @functools.wraps(init)
+    def __init__(self, *args, **kw):
+        init(self, *args, **_renamed_keywords(kw, CAMERA_RENAMED, cls.__name__, 2))
+
+    cls.__init__ = __init__
+    for old, new in CAMERA_RENAMED.items():
+        def former(self, old=old, new=new):
+            warnings.warn(f"{cls.__name__}.{old} is deprecated; use .{new}", DeprecationWarning,
+                          stacklevel=2)
+            return getattr(self, new)
+        setattr(cls, old, property(former, doc=f"Deprecated: ``{new}``."))
+    return cls
+
+
+@_accepts_renamed
 @dataclass(frozen=True)
 class CameraDesc:
-    """The ``CAMERA`` block."""
+    """The ``CAMERA`` block, in the library's names: ``spp`` is the file's ITERATIONS,
+    ``focus_distance`` its FOCAL, ``width`` and ``height`` its RES (``iterations`` and
+    ``focal``, the former names, still work with a DeprecationWarning)."""
 
     width: int
     height: int
-    fovy: float  # vertical half-angle, degrees
-    iterations: int
+    fovy: float  # vertical half-angle, degrees (FOVY)
+    spp: int  # samples per pixel (ITERATIONS)
     file: str
     frames: tuple[CameraFrame, ...]
-    depth: int = 8
-    focal: float = 0.0
-    aperture: float = 0.0
+    depth: int = 8  # longest path in segments (DEPTH)
+    focus_distance: float = 0.0  # FOCAL: the thin lens's focus distance (0: a pinhole)
+    aperture: float = 0.0  # APERTURE: the lens's radius (0: a pinhole)
     line: int | None = None
 
     def frame(self, n: int) -> CameraFrame:
@@ -120,9 +161,10 @@ class SceneDesc:
 
     def with_camera(self, **changes) -> "SceneDesc":
         """This scene with the named camera fields replaced (``width=``, ``height=``,
-        ``depth=``, ``iterations=``, ...), validated; the scene itself when none are given."""
+        ``depth=``, ``spp=``, ...), validated; the scene itself when none are given."""
         if not changes:
             return self
+        changes = _renamed_keywords(dict(changes), CAMERA_RENAMED, "with_camera", 2)
         return dataclasses.replace(self, camera=dataclasses.replace(self.camera, **changes)).validate()
 
     @property
@@ -166,15 +208,15 @@ class SceneDesc:
         c = self.camera
         if not (isinstance(c.width, int) and isinstance(c.height, int)) or c.width <= 0 or c.height <= 0:
             err(f"CAMERA: RES must be two positive integers, found {c.width} {c.height}", c.line)
-        finite((c.fovy, c.focal, c.aperture), "CAMERA", c.line)
+        finite((c.fovy, c.focus_distance, c.aperture), "CAMERA", c.line)
         if not 0 < c.fovy < 90:
             err(f"CAMERA: FOVY must lie in (0, 90) degrees, found {c.fovy}", c.line)
-        if c.iterations < 1:
-            err(f"CAMERA: ITERATIONS must be >= 1, found {c.iterations}", c.line)
+        if c.spp < 1:
+            err(f"CAMERA: ITERATIONS must be >= 1, found {c.spp}", c.line)
         if c.depth < 0:
             err(f"CAMERA: DEPTH must be >= 0, found {c.depth}", c.line)
-        if c.focal < 0:
-            err(f"CAMERA: FOCAL must be >= 0, found {c.focal}", c.line)
+        if c.focus_distance < 0:
+            err(f"CAMERA: FOCAL must be >= 0, found {c.focus_distance}", c.line)
         if c.aperture < 0:
             err(f"CAMERA: APERTURE must be >= 0, found {c.aperture}", c.line)
         if not c.frames:

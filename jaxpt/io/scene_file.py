@@ -439,11 +439,11 @@ class _Parser:
             width=w,
             height=h,
             fovy=vals["FOVY"][0],
-            iterations=vals["ITERATIONS"][0],
+            spp=vals["ITERATIONS"][0],
             file=vals["FILE"],
             frames=tuple(cam_frames),
             depth=vals["DEPTH"][0] if "DEPTH" in vals else 8,
-            focal=vals["FOCAL"][0] if "FOCAL" in vals else 0.0,
+            focus_distance=vals["FOCAL"][0] if "FOCAL" in vals else 0.0,
             aperture=vals["APERTURE"][0] if "APERTURE" in vals else 0.0,
             line=head.no,
         )

@@ -373,7 +373,8 @@ def sharded_state(scene, cfg, seed: int, spp: int, devices: list, reduction: str
     rep = NamedSharding(mesh, PartitionSpec())
     return ShardedState(devices=devices, mesh=mesh, reduction=reduction,
                         step_fn=make_step(cfg, mesh, reduction), scene=replicate(scene, mesh),
-                        seed=global_array(np.uint32(seed), rep), plan=plan(spp, cfg.k, len(devices)),
+                        seed=global_array(np.uint32(seed), rep),
+                        plan=plan(spp, cfg.spp_per_pass, len(devices)),
                         device_spp=[0] * len(devices))
 
 

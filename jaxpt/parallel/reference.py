@@ -26,7 +26,7 @@ def partitioned_reference(scene, *, spp: int, n_devices: int, spp_per_pass: int,
     step = pass_step_traced.lower(scene, total, np.uint32(s.seed), np.int32(0), np.int32(0),
                                   cfg=s.cfg).compile(compiler_options(jax.devices()[0].platform))
     nonfinite = segments = 0
-    for entries in plan(spp, s.cfg.k, n_devices):
+    for entries in plan(spp, s.cfg.spp_per_pass, n_devices):
         acc = None
         for q, kv in entries:
             part, nf, seg = step(scene, jnp.zeros_like(total), np.uint32(s.seed), np.int32(q), np.int32(kv))

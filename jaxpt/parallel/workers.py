@@ -207,7 +207,7 @@ class WorkerSession:
         # Every option is validated here, before anything starts (this compiles nothing).
         probe = RenderSession(scene, spp=spp, key=key, spp_per_pass=spp_per_pass or 1, **session_kw)
         k = spp_per_pass or distributed.balanced_spp_per_pass(probe.cfg.layout.n_cells, spp, n)
-        if k != probe.cfg.k:  # the workers' own configuration (its pool size is reported)
+        if k != probe.cfg.spp_per_pass:  # the workers' own configuration (its pool size is reported)
             probe = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, **session_kw)
         self.spp, self.n_workers, self.cfg, self.features = int(spp), n, probe.cfg, probe.features
         self._plan = [_SubPasses(w, n, int(spp), int(k)) for w in range(n)]
@@ -456,8 +456,9 @@ def render_workers(scene, *, spp: int, workers: int | None = None, key=0, spp_pe
     return WorkersResult(
         image=image, spp_done=s.spp_done, worker_spp=list(s.device_spp),
         nonfinite_samples=s.nonfinite_samples, segments=s.segments, compile_seconds=s.compile_seconds,
-        render_seconds=s.render_seconds, seconds=time.perf_counter() - t_start, spp_per_pass=s.cfg.k,
-        stopped=s.stopped, cpus=s.cpus, features=s.features, pool_size=s.cfg.pool)
+        render_seconds=s.render_seconds, seconds=time.perf_counter() - t_start,
+        spp_per_pass=s.cfg.spp_per_pass, stopped=s.stopped, cpus=s.cpus, features=s.features,
+        pool_size=s.cfg.pool_size)
 
 
 def _start_blocking_sigint(procs) -> None:

@@ -109,7 +109,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     compile_s = s.compile()
     if workers:
         warm = warm_spp = 0
-        step_spp = s.cfg.k * s.n_workers  # one sub-pass per worker: a devices= pass
+        step_spp = s.cfg.spp_per_pass * s.n_workers  # one sub-pass per worker: a devices= pass
     else:
         s.step()  # warm-up pass: first execution pays allocation
         warm, warm_spp = s.render_seconds, s.spp_done
@@ -122,10 +122,10 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     timed_spp = s.spp_done - warm_spp if more else s.spp_done
     secs = s.render_seconds - warm if more else s.render_seconds
     return {
-        "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
+        "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool_size,
         "devices": s.n_workers if workers else s.n_devices, "workers": workers, "rng": rng,
         "light_sampling": light_sampling, "fences": s.cfg.fences,
-        "spp_per_pass": s.cfg.k, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
+        "spp_per_pass": s.cfg.spp_per_pass, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
         "segments_per_sample": s.segments / (n_pix * s.spp_done),

@@ -58,11 +58,11 @@ def _v(x) -> str:
 
 
 def scene_text(mats, objs, *, res=(16, 16), spp=4, depth=8, fovy=30.0, eye=(0, 5, 9.5),
-               view=(0, 0, -1), up=(0, 1, 0), focal=0.0, aperture=0.0) -> str:
+               view=(0, 0, -1), up=(0, 1, 0), focus_distance=0.0, aperture=0.0) -> str:
     """Scene text from material bodies and (kind, material, trans, scale) objects."""
     out = [f"MATERIAL {i}\n{body}\n" for i, body in enumerate(mats)]
     out.append(f"CAMERA\nRES {res[0]} {res[1]}\nFOVY {float(fovy)!r}\nITERATIONS {spp}\nFILE out.exr\n"
-               f"DEPTH {depth}\nFOCAL {float(focal)!r}\nAPERTURE {float(aperture)!r}\nframe 0\n"
+               f"DEPTH {depth}\nFOCAL {float(focus_distance)!r}\nAPERTURE {float(aperture)!r}\nframe 0\n"
                f"EYE {_v(eye)}\nVIEW {_v(view)}\nUP {_v(up)}\n")
     for i, (kind, m, t, s) in enumerate(objs):
         out.append(f"OBJECT {i}\n{kind}\nmaterial {m}\nframe 0\nTRANS {_v(t)}\nROTAT 0 0 0\nSCALE {_v(s)}\n")
@@ -104,7 +104,7 @@ def scale_desc(desc, s: float):
                                                                           scale=mul(f.scale))
                                                      for f in o.frames)) for o in desc.objects)
     c = desc.camera
-    cam = dataclasses.replace(c, focal=c.focal * s, aperture=c.aperture * s,
+    cam = dataclasses.replace(c, focus_distance=c.focus_distance * s, aperture=c.aperture * s,
                               frames=tuple(dataclasses.replace(f, eye=mul(f.eye)) for f in c.frames))
     return dataclasses.replace(desc, objects=objs, camera=cam)
 
@@ -364,7 +364,7 @@ def _scale_scene():
     mats = ["RGB 0 0 0\nREFR 1\nREFRIOR 1.5", "RGB 0.2 0.2 0.8\nREFL 0.5\nSPECX 30"]
     objs = [("sphere", 4, (-2, 2, 0), (3, 3, 3)), ("sphere", 5, (2.2, 1.8, -1.5), (3, 3, 3)),
             ("cube", 0, (0, 1, -3.5), (2, 2, 1))]
-    return parse(lit_box(mats, objs, res=(16, 16), spp=16, depth=6, focal=9.0, aperture=0.05))
+    return parse(lit_box(mats, objs, res=(16, 16), spp=16, depth=6, focus_distance=9.0, aperture=0.05))
 
 
 def _scale_case(s):
@@ -833,7 +833,7 @@ def _lens_vs_pinhole(**lens):
 
 
 def _aperture_big_furnace():
-    return with_camera(scale_desc(_cam_furnace(), 10.0), focal=50.0, aperture=10.0)
+    return with_camera(scale_desc(_cam_furnace(), 10.0), focus_distance=50.0, aperture=10.0)
 
 
 def _one_pixel(probe):
@@ -1127,20 +1127,20 @@ def _cases() -> list[Case]:
           f64=_spec(lambda: _cam_box(fovy=89.9), 16)),
         C("focal_1e-3", "camera", "focus plane at the lens: extreme ray tilts",
           "zero-variance furnace exact; lit box finite",
-          _exact_and_finite(lambda: fur(focal=1e-3, aperture=0.05),
-                            lambda: _cam_box(focal=1e-3, aperture=0.05)),
-          f64=_spec(lambda: _cam_box(focal=1e-3, aperture=0.05), 16)),
+          _exact_and_finite(lambda: fur(focus_distance=1e-3, aperture=0.05),
+                            lambda: _cam_box(focus_distance=1e-3, aperture=0.05)),
+          f64=_spec(lambda: _cam_box(focus_distance=1e-3, aperture=0.05), 16)),
         C("focal_1e6", "camera", "focus point at 1e6: cancellation in focus - origin",
           "FOCAL 1e6 APERTURE 0.05 = pinhole (blur << 1 px; block T)",
-          _lens_vs_pinhole(focal=1e6, aperture=0.05),
-          f64=_spec(lambda: _cam_box(focal=1e6, aperture=0.05), 16)),
+          _lens_vs_pinhole(focus_distance=1e6, aperture=0.05),
+          f64=_spec(lambda: _cam_box(focus_distance=1e6, aperture=0.05), 16)),
         C("aperture_1e-6", "camera", "a lens radius far below the scene scale",
-          "APERTURE 1e-6 FOCAL 10 = pinhole (block T)", _lens_vs_pinhole(focal=10.0, aperture=1e-6),
-          f64=_spec(lambda: _cam_box(focal=10.0, aperture=1e-6), 16)),
+          "APERTURE 1e-6 FOCAL 10 = pinhole (block T)", _lens_vs_pinhole(focus_distance=10.0, aperture=1e-6),
+          f64=_spec(lambda: _cam_box(focus_distance=10.0, aperture=1e-6), 16)),
         C("aperture_10", "camera", "a lens as large as the room",
           "furnace x10 with APERTURE 10: exact; lit box (lens outside the walls) finite",
-          _exact_and_finite(_aperture_big_furnace, lambda: _cam_box(focal=5.0, aperture=10.0)),
-          f64=_spec(lambda: _cam_box(focal=5.0, aperture=10.0), 16)),
+          _exact_and_finite(_aperture_big_furnace, lambda: _cam_box(focus_distance=5.0, aperture=10.0)),
+          f64=_spec(lambda: _cam_box(focus_distance=5.0, aperture=10.0), 16)),
         C("image_1x1", "camera", "a one-pixel film (the pixel integrates the whole view)",
           "1x1 pixel = mean of the 16x16 image (5 SE)", _one_pixel,
           f64=_spec(lambda: _cam_box(res=(1, 1), spp=256), 256)),

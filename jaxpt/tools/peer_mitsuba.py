@@ -183,8 +183,9 @@ def scene_dict(desc: SceneDesc, frame: int = 0, *, tmpdir: str | None = None,
               "to_world": {"type": "look_at_placeholder", "origin": eye.tolist(), "target": target.tolist(),
                            "up": list(cf.up)},
               "film": film, "sampler": {"type": sampler, "sample_count": 1}}
-    if cam.aperture > 0 and cam.focal > 0:
-        sensor.update(type="thinlens", aperture_radius=float(cam.aperture), focus_distance=float(cam.focal))
+    if cam.aperture > 0 and cam.focus_distance > 0:
+        sensor.update(type="thinlens", aperture_radius=float(cam.aperture),
+                      focus_distance=float(cam.focus_distance))
     has_media = any(desc.materials[o.material].scatter == 1.0 for o in desc.objects)
     integrator = "volpath" if has_media else "path"
     d = {"type": "scene", "integrator": {"type": integrator, "max_depth": int(cam.depth)}, "sensor": sensor}
