@@ -78,10 +78,10 @@ def test_frames_share_one_compilation_and_differ():
     # ... and gives frame 1's image, not frame 0's (the running sum is donated: fresh sessions).
     s1 = RenderSession(f1, spp=1, key=3)
     s1.step()
-    np.testing.assert_array_equal(np.asarray(img1), np.asarray(s1._total))
+    np.testing.assert_array_equal(np.asarray(img1), s1.running_sum())
     s0 = RenderSession(f0, spp=1, key=3)
     s0.step()
-    assert not np.array_equal(np.asarray(s0._total), np.asarray(s1._total))
+    assert not np.array_equal(s0.running_sum(), s1.running_sum())
 
 
 def test_features_name_what_the_scene_uses():

@@ -168,7 +168,9 @@ def test_replaces_existing_file_and_permissions(tmp_path):
     write_image(t, np.ones((2, 2, 3)))
     np.testing.assert_allclose(read_image(t), 1.0)
     # a new file gets the usual 0o666 & ~umask (not mkstemp's 0o600); a replaced one keeps its mode
-    assert t.stat().st_mode & 0o777 == 0o666 & ~image._umask()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert t.stat().st_mode & 0o777 == 0o666 & ~umask
     os.chmod(t, 0o640)
     write_image(t, np.zeros((2, 2, 3)))
     assert t.stat().st_mode & 0o777 == 0o640
