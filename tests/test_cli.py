@@ -246,7 +246,7 @@ class _FakeSession:
         self.compile_seconds, self.render_seconds = 0.0, 0.0
         self.nonfinite_samples, self.segments = 0, 0
         self.features = ("shape:cube",)
-        self.cfg = SimpleNamespace(pool=1)
+        self.cfg = SimpleNamespace(pool_size=1)
         self.shape = (scene.camera.height, scene.camera.width, 3)
 
     def compile(self):
