@@ -21,12 +21,13 @@ import types as _types
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerly
-    from . import bundled, metrics
+    from . import bundled, metrics, options
     from .bundled import bundled_scene
     from .build import build_scene
     from .io.description import CameraDesc, CameraFrame, MaterialDesc, ObjectDesc, SceneDesc, TransformDesc
     from .errors import SceneError
     from .grad import camera_gradient, focus_gradient, fovy_gradient
+    from .options import Execution
     from .io.image import read_image, write_image
     from .params import parameters, replace_parameters
     from .render import RenderSession, render
@@ -44,6 +45,7 @@ _LAZY = {
     "SceneDesc": ".io.description",
     "TransformDesc": ".io.description",
     "SceneError": ".errors",
+    "Execution": ".options",
     "build_scene": ".build",
     "camera_gradient": ".grad",
     "focus_gradient": ".grad",
@@ -59,6 +61,7 @@ _LAZY = {
     "load_scene": ".io.scene_file",
     "parse_scene": ".io.scene_file",
     "metrics": "",  # jaxpt.metrics: relmse, rmse, mean_delta_e, block_mean_error
+    "options": "",  # jaxpt.options: the string options' allowed values and defaults
     "bundled": "",  # jaxpt.bundled: the scenes shipped with jaxpt
     "bundled_scene": ".bundled",
 }
@@ -66,6 +69,7 @@ _LAZY = {
 __all__ = [
     "CameraDesc",
     "CameraFrame",
+    "Execution",
     "Features",
     "MaterialDesc",
     "ObjectDesc",
@@ -83,6 +87,7 @@ __all__ = [
     "fovy_gradient",
     "metrics",
     "load_scene",
+    "options",
     "parameters",
     "parse_scene",
     "read_image",

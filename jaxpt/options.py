@@ -1,5 +1,7 @@
 """The renderer's string options: their allowed values, their defaults and the one check.
 
+:class:`Execution` groups the options of how a render runs (pool, passes, devices).
+
 Every entry point (:class:`jaxpt.RenderSession`, :func:`jaxpt.render`, the gradient functions,
 :func:`jaxpt.converge.convergence`, the pass configuration, the command line's ``choices=``)
 takes its allowed values from here and rejects a bad one with :func:`check`, so a bad value
@@ -13,6 +15,7 @@ without starting JAX.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields, replace
 from typing import Literal, get_args
 
 # Options of the public API (render, RenderSession, the gradient functions, the command line).
@@ -96,3 +99,60 @@ def switch(name: str, value: str, aliases: dict[str, str] | None = None) -> str:
     v = str(value).strip().lower()
     v = {**_SWITCH_ALIASES, **(aliases or {})}.get(v, v)
     return check(name, v, CHOICES["switch"])
+
+
+@dataclass(frozen=True)
+class Execution:
+    """How a render runs, as opposed to what it estimates: one value for
+    :class:`jaxpt.RenderSession` and :func:`jaxpt.render` (``execution=``), whose fields may
+    also be given to them one by one as keywords (``pool_size=4096``). None of them changes the
+    estimator: ``pool_size`` and ``variant`` give the same image bit for bit, ``fences`` the
+    same up to float rounding, and ``spp_per_pass``, ``devices`` and ``reduction`` the same
+    samples and random numbers, summed in another order.
+
+    Args:
+      spp_per_pass: samples per cell per pass (default from the image size; with ``devices``,
+        per device, chosen so the last pass leaves few devices idle).
+      pool_size: lanes in the path pool (default per device), at most the samples of a pass,
+        rounded up to a multiple of ``jaxpt.render.LANE_BLOCK`` (32) lanes (the session's
+        ``cfg.pool_size`` holds the size used).
+      variant: the pool's strategy: ``"regen"`` (path regeneration, default), ``"mask"``
+        (refill only when all lanes are done), ``"compact"`` or ``"sort"``.
+      devices: ``None`` (one device, the default path), ``"all"``, a count (the first N of
+        ``jax.devices()``) or a sequence of devices: each pass runs one sub-pass of
+        ``spp_per_pass`` samples per cell on every device and sums the images once (the same
+        samples and random numbers as one device; see ``jaxpt.parallel.distributed``).
+      reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
+        then add in device order: bit-identical to ``parallel.reference.partitioned_reference``).
+      fences: fusion fences (:mod:`jaxpt.kernels.fusion`): each stage's outputs computed once and
+        stored instead of recomputed inside every consumer. ``None`` (default): on when the
+        pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md),
+        off on an accelerator. The image is the same up to float rounding (bit for bit in most
+        configurations measured).
+    """
+
+    spp_per_pass: int | None = None
+    pool_size: int | None = None
+    variant: Variant = "regen"
+    devices: object = None
+    reduction: Reduction = "psum"
+    fences: bool | None = None
+
+    def __post_init__(self):
+        check("variant", self.variant)
+        check("reduction", self.reduction)
+
+
+EXECUTION_FIELDS = tuple(f.name for f in fields(Execution))
+
+
+def execution(given: Execution | None, keywords: dict, where: str) -> Execution:
+    """``given`` (default ``Execution()``) with the fields in ``keywords`` replaced; a keyword
+    that is no field of :class:`Execution` is a ``TypeError``, as for any function."""
+    unknown = sorted(set(keywords) - set(EXECUTION_FIELDS))
+    if unknown:
+        raise TypeError(f"{where}() got an unexpected keyword argument {unknown[0]!r}")
+    if given is not None and not isinstance(given, Execution):
+        raise TypeError(f"{where}(): execution must be a jaxpt.Execution, got {type(given).__name__}")
+    base = Execution() if given is None else given
+    return replace(base, **keywords) if keywords else base

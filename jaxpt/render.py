@@ -268,30 +268,18 @@ class RenderSession:
       depth: longest path in segments (default: the scene's DEPTH).
       filter: 'box' (the seed's), 'tent' or 'gaussian'.
       nee: next-event estimation with MIS (False: plain path tracing).
-      pool_size: lanes in the path pool (default per device), at most the samples of a pass,
-        rounded up to a multiple of ``LANE_BLOCK`` (32) lanes (``cfg.pool_size`` holds the size used).
-      variant: 'regen' (path regeneration, default) or 'mask' (refill only when all are done).
-      spp_per_pass: samples per cell per pass (default from the image size; with ``devices``,
-        per device, chosen so the last pass leaves few devices idle).
-      devices: ``None`` (one device, the default path), ``"all"``, a count (the first N of
-        ``jax.devices()``) or a sequence of devices: each pass runs one sub-pass of
-        ``spp_per_pass`` samples per cell on every device and sums the images once (the same
-        samples and random numbers as one device; see ``jaxpt.parallel.distributed``).
       rng: the sampler: ``"sobol"`` (default: Owen-scrambled Sobol points, a pixel's samples
         stratified in every pair of dimensions of a vertex; Burley 2020), ``"hash"``
         (independent uniforms from a counter hash) or ``"threefry"`` (JAX's generator, for
         comparison). Each keys its numbers by (seed, pixel, sample index, bounce, purpose).
-      reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
-        then add in device order: bit-identical to ``parallel.reference.partitioned_reference``).
       light_sampling: how next-event estimation picks a point on a cube light: ``"area"``
         (default: uniform on the faces the shading point can see) or ``"solid_angle"`` (faces
         near the point uniform in solid angle, Urena et al. 2013: about 25% fewer samples to an
         error on the seed scene, but 1.5-1.7x the time per sample on the CPU; docs/PERF.md).
-      fences: fusion fences (:mod:`jaxpt.kernels.fusion`): each stage's outputs computed once and
-        stored instead of recomputed inside every consumer. ``None`` (default): on when the
-        pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md),
-        off on an accelerator. The image is the same up to float rounding (bit
-        for bit in most configurations measured).
+      execution: how the passes run, a :class:`jaxpt.Execution` (``spp_per_pass``,
+        ``pool_size``, ``variant``, ``devices``, ``reduction``, ``fences``); its fields may also
+        be given as keywords (``RenderSession(scene, spp=64, devices="all")``), which replace
+        those of ``execution``. ``self.execution`` holds the one used.
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then updates its statistics on the device (four more film-sized arrays), so it
@@ -301,15 +289,14 @@ class RenderSession:
     """
 
     def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None,
-                 filter: options.Filter = "box", nee: bool = True, pool_size: int | None = None,
-                 variant: options.Variant = "regen", spp_per_pass: int | None = None, devices=None,
-                 reduction: options.Reduction = "psum", rng: options.Rng = DEFAULT_RNG,
-                 light_sampling: options.LightSampling = "area", fences: bool | None = None,
-                 noise: bool = False):
+                 filter: options.Filter = "box", nee: bool = True, rng: options.Rng = DEFAULT_RNG,
+                 light_sampling: options.LightSampling = "area", noise: bool = False,
+                 execution: options.Execution | None = None, **execution_kw):
         _check_spp(spp)
-        for name, value in (("filter", filter), ("variant", variant), ("reduction", reduction),
-                            ("rng", rng), ("light_sampling", light_sampling)):
+        for name, value in (("filter", filter), ("rng", rng), ("light_sampling", light_sampling)):
             options.check(name, value)
+        ex = options.execution(execution, execution_kw, "RenderSession")
+        spp_per_pass, pool_size, devices = ex.spp_per_pass, ex.pool_size, ex.devices
         cam = scene.camera
         layout = FilmLayout(cam.width, cam.height, filter)
         device_list = None
@@ -335,9 +322,11 @@ class RenderSession:
         self._spp = int(spp)
         self.seed = seed_from_key(key)
         self._platform = (device_list or jax.devices())[0].platform  # where the pass runs
-        fences = self._platform == "cpu" if fences is None else bool(fences)
-        self.cfg = PassConfig(layout=layout, spp_per_pass=int(k), depth=depth, nee=bool(nee), pool_size=pool,
-                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences)
+        fences = self._platform == "cpu" if ex.fences is None else bool(ex.fences)
+        self.execution = ex
+        self.cfg = PassConfig(layout=layout, spp_per_pass=int(k), depth=depth, nee=bool(nee),
+                              pool_size=pool, variant=ex.variant, rng=rng, light_sampling=light_sampling,
+                              fences=fences)
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0
@@ -351,7 +340,7 @@ class RenderSession:
         self._pass_index = 0
         self._compiled = None
         self.device_list = device_list
-        self.reduction = reduction
+        self.reduction = ex.reduction
         self.noise = PassNoise(min_passes=NOISE_MIN_PASSES) if noise else None
         self._sharded = None
         if device_list is None:
@@ -360,7 +349,7 @@ class RenderSession:
             from .parallel import distributed
 
             self._sharded = distributed.sharded_state(scene, self.cfg, self.seed, self._spp, device_list,
-                                                      reduction)
+                                                      ex.reduction)
             self._total = distributed.zeros_replicated((cam.height, cam.width, 3),
                                                        np.dtype(scene.camera.eye.dtype),
                                                        self._sharded.mesh)
@@ -529,11 +518,9 @@ class RenderSession:
 
 
 def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: options.Filter = "box",
-           pool_size: int | None = None, nee: bool = True, variant: options.Variant = "regen",
-           spp_per_pass: int | None = None, gradient: options.Gradient = "exact",
-           loop: options.Loop = "while", devices=None, reduction: options.Reduction = "psum",
+           nee: bool = True, gradient: options.Gradient = "exact", loop: options.Loop = "while",
            rng: options.Rng = DEFAULT_RNG, light_sampling: options.LightSampling = "area",
-           fences: bool | None = None):
+           execution: options.Execution | None = None, **execution_kw):
     """Render one built frame. Returns (H, W, 3) float32 linear radiance.
 
     See :class:`RenderSession` for most arguments. Differentiable: when ``scene`` holds
@@ -548,27 +535,25 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: o
       loop: ``"while"`` (path regeneration, the default) or ``"scan"`` (a bounded ``lax.scan``
         over DEPTH without regeneration, one pool per pass; for comparison). Both are
         differentiable in forward and reverse mode (docs/GRADIENTS.md).
-      devices: ``None`` (one device), ``"all"``, a count or a sequence of devices: samples split
-        across them, one image reduction per pass (primal renders with ``loop="while"`` only).
-      reduction: with ``devices``, ``"psum"`` or ``"ordered"`` (see :class:`RenderSession`).
+      execution: as for :class:`RenderSession` (its fields also as keywords); ``devices``
+        renders the primal image with ``loop="while"`` only.
     """
     options.check("gradient", gradient)
     options.check("loop", loop)
+    ex = options.execution(execution, execution_kw, "render")
     traced = _is_traced(scene) or isinstance(key, jax.core.Tracer)
-    if devices is not None and (traced or loop != "while"):
+    if ex.devices is not None and (traced or loop != "while"):
         raise ValueError("devices= renders the primal image with loop='while' only; differentiate "
                          "a single-device render (devices=None)")
     if not traced and loop == "while":
-        s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
-                          pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass,
-                          devices=devices, reduction=reduction, rng=rng, light_sampling=light_sampling,
-                          fences=fences)
+        s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee, rng=rng,
+                          light_sampling=light_sampling, execution=ex)
         for _ in s.passes():
             pass
         return s.image()
-    base = RenderSession(scene, spp=spp, key=0, depth=depth, filter=filter, nee=nee,
-                         pool_size=pool_size, variant=variant, rng=rng, light_sampling=light_sampling,
-                         fences=fences, spp_per_pass=spp_per_pass or (1 if loop == "scan" else None))
+    base = RenderSession(scene, spp=spp, key=0, depth=depth, filter=filter, nee=nee, rng=rng,
+                         light_sampling=light_sampling, execution=ex,
+                         spp_per_pass=ex.spp_per_pass or (1 if loop == "scan" else None))
     cfg = dataclasses.replace(base.cfg, loop=loop, gradient="none")
     if isinstance(key, jax.core.Tracer) and jnp.issubdtype(key.dtype, jnp.integer):
         seed = key.astype(jnp.uint32)  # a traced integer key (e.g. under jax.jit): the same bits

@@ -343,3 +343,24 @@ def test_a_bad_option_gives_one_message_at_every_entry_point():
         PassConfig(layout=layout, spp_per_pass=1, depth=1, nee=True, pool_size=32, gradient="nope")
     with pytest.raises(ValueError, match=message("rng", None)):
         RenderSession(scene, spp=1, rng=None)
+
+
+def test_execution_groups_how_a_render_runs():
+    """``jaxpt.Execution`` and its fields given as keywords configure the same session, the
+    keywords replacing the Execution's fields; a keyword that is no option is a TypeError; the
+    image is the same either way."""
+    from jaxpt import Execution
+
+    sc = scene_of(box_scene(res=(8, 8), spp=2))
+    ex = Execution(pool_size=64, spp_per_pass=1, variant="mask")
+    a = RenderSession(sc, spp=2, execution=ex)
+    b = RenderSession(sc, spp=2, pool_size=64, spp_per_pass=1, variant="mask")
+    assert a.cfg == b.cfg and a.execution == b.execution == ex
+    assert RenderSession(sc, spp=2, execution=ex, pool_size=32).cfg.pool_size == 32  # (64 at most here)
+    for call in (RenderSession, render):
+        with pytest.raises(TypeError, match="unexpected keyword argument 'pool'"):
+            call(sc, spp=2, pool=64)
+    with pytest.raises(ValueError, match="unknown variant 'nope'"):
+        Execution(variant="nope")
+    np.testing.assert_array_equal(render(sc, spp=2, key=1, execution=ex),
+                                  render(sc, spp=2, key=1, **dataclasses.asdict(ex)))

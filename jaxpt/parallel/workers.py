@@ -197,8 +197,10 @@ class WorkerSession:
         from . import distributed
         from ..render import RenderSession
 
-        if "devices" in session_kw:
+        if "devices" in session_kw or getattr(session_kw.get("execution"), "devices", None) is not None:
             raise ValueError("CPU workers render on one CPU device each; devices= is not allowed")
+        if spp_per_pass is None and session_kw.get("execution") is not None:
+            spp_per_pass = session_kw["execution"].spp_per_pass
         if pool is not None and workers is not None and int(workers) != pool.n_workers:
             raise ValueError(f"workers={workers} but the pool has {pool.n_workers}")
         self._own_pool = pool is None
