@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import options
 from .render import render
 from .scene import Scene
 
-WRT = {"focal": "focus_distance", "focus_distance": "focus_distance", "fovy": "fovy"}
 
 
 def with_camera(scene: Scene, **values) -> Scene:
@@ -31,18 +31,22 @@ def with_camera(scene: Scene, **values) -> Scene:
     return dataclasses.replace(scene, camera=dataclasses.replace(cam, **vals))
 
 
-def camera_gradient(scene: Scene, wrt: str, *, spp: int, key=0, filter: str = "tent",
-                    method: str = "exact", **render_kw):
+def camera_gradient(scene: Scene, wrt: options.Wrt, *, spp: int, key=0, filter: options.Filter = "tent",
+                    method: options.Gradient = "exact", **render_kw):
     """(image, d image / d wrt) as float32 numpy arrays (H, W, 3).
 
     Args:
-      wrt: 'focal' (= 'focus_distance') or 'fovy' (degrees).
+      wrt: 'focus_distance' or 'fovy' (degrees); 'focal' (the file's FOCAL) is a deprecated
+        name of 'focus_distance'.
       method: 'exact' (film reparametrisation; needs filter 'tent' or 'gaussian') or 'naive'.
       render_kw: passed to :func:`jaxpt.render` (depth, nee, ...).
     """
-    if wrt not in WRT:
-        raise ValueError(f"unknown parameter {wrt!r}; expected one of {sorted(WRT)}")
-    field = WRT[wrt]
+    options.check("wrt", wrt)
+    options.check("method", method)
+    if wrt == "focal":
+        warnings.warn("camera_gradient: wrt='focal' is deprecated; use wrt='focus_distance'",
+                      DeprecationWarning, stacklevel=2)
+    field = "focus_distance" if wrt == "focal" else wrt
     if field == "focus_distance" and not scene.features.thin_lens:
         warnings.warn("the scene is a pinhole camera (APERTURE 0 or FOCAL 0): the image does not depend "
                       "on the focus distance, so its derivative is exactly 0", stacklevel=3)
@@ -56,13 +60,14 @@ def camera_gradient(scene: Scene, wrt: str, *, spp: int, key=0, filter: str = "t
     return np.asarray(img, np.float32), np.asarray(d_img, np.float32)
 
 
-def focus_gradient(scene: Scene, *, spp: int, key=0, filter: str = "tent", method: str = "exact",
-                   **render_kw):
+def focus_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",
+                   method: options.Gradient = "exact", **render_kw):
     """(image, d image / d focus_distance); see :func:`camera_gradient`."""
-    return camera_gradient(scene, "focal", spp=spp, key=key, filter=filter, method=method, **render_kw)
+    return camera_gradient(scene, "focus_distance", spp=spp, key=key, filter=filter, method=method,
+                           **render_kw)
 
 
-def fovy_gradient(scene: Scene, *, spp: int, key=0, filter: str = "tent", method: str = "exact",
-                  **render_kw):
+def fovy_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",
+                  method: options.Gradient = "exact", **render_kw):
     """(image, d image / d fovy in degrees); see :func:`camera_gradient`."""
     return camera_gradient(scene, "fovy", spp=spp, key=key, filter=filter, method=method, **render_kw)

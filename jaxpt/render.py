@@ -19,14 +19,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import sampling
-from .kernels.film import FilmLayout, check_filter
+from . import options
+from .kernels.film import FilmLayout
 from .io.description import MAX_SPP
 from .metrics import PassNoise
 from .scene import Scene
 from .kernels.vecmath import round_up
 from .integrator.passes import (compiler_options, default_pool_size, default_spp_per_pass, pass_step,
                                 pass_step_traced)
-from .integrator.wavefront import DEFAULT_RNG, LIGHT_SAMPLINGS, RNGS, VARIANTS, PassConfig
+from .integrator.wavefront import PassConfig
+from .options import DEFAULT_RNG
 
 
 # Pool sizes are rounded up to a multiple of this many lanes. On a CPU every loop over the pool's
@@ -58,8 +60,6 @@ def seed_from_key(key) -> int:
     return h
 
 
-GRADIENTS = ("exact", "naive")
-
 # The leaves of a Scene that derivatives are taken with respect to: material, medium and camera
 # lens values (jaxpt.params names them). Sampling probabilities and geometry are not among them.
 DIFFERENTIABLE_LEAVES = (
@@ -80,8 +80,8 @@ def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
     uint32, possibly traced)."""
     cam = scene.camera
     total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
-    for pi in range(math.ceil(spp / cfg.k)):
-        kv = min(cfg.k, spp - pi * cfg.k)
+    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
+        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
         total, _, _ = pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
     return total / spp
 
@@ -220,8 +220,8 @@ def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct):
     rcfg = replay_config(cfg)
     ct = ct / spp
     grads = None
-    for pi in range(math.ceil(spp / cfg.k)):
-        kv = min(cfg.k, spp - pi * cfg.k)
+    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
+        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
         g = _replay_step(scene, names, rcfg, seed, np.int32(pi), np.int32(kv), ct)
         grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
     return tuple(grads)
@@ -268,30 +268,18 @@ class RenderSession:
       depth: longest path in segments (default: the scene's DEPTH).
       filter: 'box' (the seed's), 'tent' or 'gaussian'.
       nee: next-event estimation with MIS (False: plain path tracing).
-      pool_size: lanes in the path pool (default per device), at most the samples of a pass,
-        rounded up to a multiple of ``LANE_BLOCK`` (32) lanes (``cfg.pool`` holds the size used).
-      variant: 'regen' (path regeneration, default) or 'mask' (refill only when all are done).
-      spp_per_pass: samples per cell per pass (default from the image size; with ``devices``,
-        per device, chosen so the last pass leaves few devices idle).
-      devices: ``None`` (one device, the default path), ``"all"``, a count (the first N of
-        ``jax.devices()``) or a sequence of devices: each pass runs one sub-pass of
-        ``spp_per_pass`` samples per cell on every device and sums the images once (the same
-        samples and random numbers as one device; see ``jaxpt.parallel.distributed``).
       rng: the sampler: ``"sobol"`` (default: Owen-scrambled Sobol points, a pixel's samples
         stratified in every pair of dimensions of a vertex; Burley 2020), ``"hash"``
         (independent uniforms from a counter hash) or ``"threefry"`` (JAX's generator, for
         comparison). Each keys its numbers by (seed, pixel, sample index, bounce, purpose).
-      reduction: with ``devices``, ``"psum"`` (all-reduce, default) or ``"ordered"`` (gather,
-        then add in device order: bit-identical to ``parallel.reference.partitioned_reference``).
       light_sampling: how next-event estimation picks a point on a cube light: ``"area"``
         (default: uniform on the faces the shading point can see) or ``"solid_angle"`` (faces
         near the point uniform in solid angle, Urena et al. 2013: about 25% fewer samples to an
         error on the seed scene, but 1.5-1.7x the time per sample on the CPU; docs/PERF.md).
-      fences: fusion fences (:mod:`jaxpt.kernels.fusion`): each stage's outputs computed once and
-        stored instead of recomputed inside every consumer. ``None`` (default): on when the
-        pass runs on a CPU (+52-55% samples/s on one core of the test machine, docs/PERF.md),
-        off on an accelerator. The image is the same up to float rounding (bit
-        for bit in most configurations measured).
+      execution: how the passes run, a :class:`jaxpt.Execution` (``spp_per_pass``,
+        ``pool_size``, ``variant``, ``devices``, ``reduction``, ``fences``); its fields may also
+        be given as keywords (``RenderSession(scene, spp=64, devices="all")``), which replace
+        those of ``execution``. ``self.execution`` holds the one used.
       noise: estimate the image's error from its passes as they run (``self.noise``, a
         :class:`jaxpt.metrics.PassNoise`; ``self.noise.relmse()`` needs no reference). Each
         pass then updates its statistics on the device (four more film-sized arrays), so it
@@ -300,26 +288,21 @@ class RenderSession:
         target is seen soon after it is met.
     """
 
-    def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
-                 nee: bool = True, pool_size: int | None = None, variant: str = "regen",
-                 spp_per_pass: int | None = None, devices=None, reduction: str = "psum",
-                 rng: str = DEFAULT_RNG, light_sampling: str = "area", fences: bool | None = None,
-                 noise: bool = False):
+    def __init__(self, scene: Scene, *, spp: int, key=0, depth: int | None = None,
+                 filter: options.Filter = "box", nee: bool = True, rng: options.Rng = DEFAULT_RNG,
+                 light_sampling: options.LightSampling = "area", noise: bool = False,
+                 execution: options.Execution | None = None, **execution_kw):
         _check_spp(spp)
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
-        if rng not in RNGS:
-            raise ValueError(f"unknown rng {rng!r}; expected one of {RNGS}")
-        if light_sampling not in LIGHT_SAMPLINGS:
-            raise ValueError(f"unknown light_sampling {light_sampling!r}; expected one of {LIGHT_SAMPLINGS}")
+        for name, value in (("filter", filter), ("rng", rng), ("light_sampling", light_sampling)):
+            options.check(name, value)
+        ex = options.execution(execution, execution_kw, "RenderSession")
+        spp_per_pass, pool_size, devices = ex.spp_per_pass, ex.pool_size, ex.devices
         cam = scene.camera
-        layout = FilmLayout(cam.width, cam.height, check_filter(filter))
+        layout = FilmLayout(cam.width, cam.height, filter)
         device_list = None
         if devices is not None:
             from .parallel import distributed
 
-            if reduction not in distributed.REDUCTIONS:
-                raise ValueError(f"unknown reduction {reduction!r}; expected one of {distributed.REDUCTIONS}")
             device_list = distributed.resolve_devices(devices)
             k = spp_per_pass or distributed.balanced_spp_per_pass(layout.n_cells, spp, len(device_list))
         else:
@@ -339,9 +322,11 @@ class RenderSession:
         self._spp = int(spp)
         self.seed = seed_from_key(key)
         self._platform = (device_list or jax.devices())[0].platform  # where the pass runs
-        fences = self._platform == "cpu" if fences is None else bool(fences)
-        self.cfg = PassConfig(layout=layout, k=int(k), depth=depth, nee=bool(nee), pool=pool,
-                              variant=variant, rng=rng, light_sampling=light_sampling, fences=fences)
+        fences = self._platform == "cpu" if ex.fences is None else bool(ex.fences)
+        self.execution = ex
+        self.cfg = PassConfig(layout=layout, spp_per_pass=int(k), depth=depth, nee=bool(nee),
+                              pool_size=pool, variant=ex.variant, rng=rng, light_sampling=light_sampling,
+                              fences=fences)
         self.spp_done = 0
         self.nonfinite_samples = 0
         self.segments = 0
@@ -355,7 +340,7 @@ class RenderSession:
         self._pass_index = 0
         self._compiled = None
         self.device_list = device_list
-        self.reduction = reduction
+        self.reduction = ex.reduction
         self.noise = PassNoise(min_passes=NOISE_MIN_PASSES) if noise else None
         self._sharded = None
         if device_list is None:
@@ -364,7 +349,7 @@ class RenderSession:
             from .parallel import distributed
 
             self._sharded = distributed.sharded_state(scene, self.cfg, self.seed, self._spp, device_list,
-                                                      reduction)
+                                                      ex.reduction)
             self._total = distributed.zeros_replicated((cam.height, cam.width, 3),
                                                        np.dtype(scene.camera.eye.dtype),
                                                        self._sharded.mesh)
@@ -384,7 +369,7 @@ class RenderSession:
         _check_spp(value)
         self._spp = value
         if self._sharded is not None:
-            self._sharded.replan(self._pass_index, value - self.spp_done, self.cfg.k)
+            self._sharded.replan(self._pass_index, value - self.spp_done, self.cfg.spp_per_pass)
 
     @property
     def n_devices(self) -> int:
@@ -425,8 +410,8 @@ class RenderSession:
 
             fn, name, static, devices, salt = self._program()
             self._compiled, self.program_loaded = program_cache.compile_program(
-                fn, name, self._args(self.cfg.k), static, compiler_options(self._platform), devices,
-                salt)
+                fn, name, self._args(self.cfg.spp_per_pass), static, compiler_options(self._platform),
+                devices, salt)
             self.compile_seconds = time.perf_counter() - t0
         return self.compile_seconds
 
@@ -450,7 +435,7 @@ class RenderSession:
             return False
         t0 = time.perf_counter()
         fn, _, static, _, _ = self._program()
-        self._compiled = fn.lower(*self._args(self.cfg.k), **static).compile(
+        self._compiled = fn.lower(*self._args(self.cfg.spp_per_pass), **static).compile(
             compiler_options(self._platform))
         self.program_loaded = False
         self.compile_seconds = (self.compile_seconds or 0.0) + time.perf_counter() - t0
@@ -463,7 +448,7 @@ class RenderSession:
         if self._sharded is not None:
             k_valid = sum(kv for _, kv in self._sharded.plan[self._pass_index])
         else:
-            k_valid = min(self.cfg.k, self.spp - self.spp_done)
+            k_valid = min(self.cfg.spp_per_pass, self.spp - self.spp_done)
         info = self._run(self._pass_index, k_valid)
         self._pass_index += 1
         return info
@@ -532,11 +517,10 @@ class RenderSession:
         return np.asarray(self._host_total() / self.spp_done, np.float32)
 
 
-def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: str = "box",
-           pool_size: int | None = None, nee: bool = True, variant: str = "regen",
-           spp_per_pass: int | None = None, gradient: str = "exact", loop: str = "while",
-           devices=None, reduction: str = "psum", rng: str = DEFAULT_RNG,
-           light_sampling: str = "area", fences: bool | None = None):
+def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: options.Filter = "box",
+           nee: bool = True, gradient: options.Gradient = "exact", loop: options.Loop = "while",
+           rng: options.Rng = DEFAULT_RNG, light_sampling: options.LightSampling = "area",
+           execution: options.Execution | None = None, **execution_kw):
     """Render one built frame. Returns (H, W, 3) float32 linear radiance.
 
     See :class:`RenderSession` for most arguments. Differentiable: when ``scene`` holds
@@ -551,29 +535,25 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: s
       loop: ``"while"`` (path regeneration, the default) or ``"scan"`` (a bounded ``lax.scan``
         over DEPTH without regeneration, one pool per pass; for comparison). Both are
         differentiable in forward and reverse mode (docs/GRADIENTS.md).
-      devices: ``None`` (one device), ``"all"``, a count or a sequence of devices: samples split
-        across them, one image reduction per pass (primal renders with ``loop="while"`` only).
-      reduction: with ``devices``, ``"psum"`` or ``"ordered"`` (see :class:`RenderSession`).
+      execution: as for :class:`RenderSession` (its fields also as keywords); ``devices``
+        renders the primal image with ``loop="while"`` only.
     """
-    if gradient not in GRADIENTS:
-        raise ValueError(f"unknown gradient {gradient!r}; expected one of {GRADIENTS}")
-    if loop not in ("while", "scan"):
-        raise ValueError(f"unknown loop {loop!r}; expected 'while' or 'scan'")
+    options.check("gradient", gradient)
+    options.check("loop", loop)
+    ex = options.execution(execution, execution_kw, "render")
     traced = _is_traced(scene) or isinstance(key, jax.core.Tracer)
-    if devices is not None and (traced or loop != "while"):
+    if ex.devices is not None and (traced or loop != "while"):
         raise ValueError("devices= renders the primal image with loop='while' only; differentiate "
                          "a single-device render (devices=None)")
     if not traced and loop == "while":
-        s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee,
-                          pool_size=pool_size, variant=variant, spp_per_pass=spp_per_pass,
-                          devices=devices, reduction=reduction, rng=rng, light_sampling=light_sampling,
-                          fences=fences)
+        s = RenderSession(scene, spp=spp, key=key, depth=depth, filter=filter, nee=nee, rng=rng,
+                          light_sampling=light_sampling, execution=ex)
         for _ in s.passes():
             pass
         return s.image()
-    base = RenderSession(scene, spp=spp, key=0, depth=depth, filter=filter, nee=nee,
-                         pool_size=pool_size, variant=variant, rng=rng, light_sampling=light_sampling,
-                         fences=fences, spp_per_pass=spp_per_pass or (1 if loop == "scan" else None))
+    base = RenderSession(scene, spp=spp, key=0, depth=depth, filter=filter, nee=nee, rng=rng,
+                         light_sampling=light_sampling, execution=ex,
+                         spp_per_pass=ex.spp_per_pass or (1 if loop == "scan" else None))
     cfg = dataclasses.replace(base.cfg, loop=loop, gradient="none")
     if isinstance(key, jax.core.Tracer) and jnp.issubdtype(key.dtype, jnp.integer):
         seed = key.astype(jnp.uint32)  # a traced integer key (e.g. under jax.jit): the same bits

@@ -43,7 +43,7 @@ def _while_eqns(jaxpr):
 def _carried_lane_bytes(scene, pool, rng):
     """Bytes per lane of the while loop's carry, read from the traced program itself."""
     s = RenderSession(scene, spp=4, key=0, pool_size=pool, spp_per_pass=4, rng=rng)
-    assert s.cfg.pool == pool
+    assert s.cfg.pool_size == pool
     jaxpr = jax.make_jaxpr(lambda *a: pass_body(*a, cfg=s.cfg))(*s._args(4))
     loops = list(_while_eqns(jaxpr.jaxpr))
     assert len(loops) == 1
@@ -302,3 +302,16 @@ def test_every_bench_option_has_help():
     assert not bare, f"options without help text: {bare}"
     assert {"--resolution", "--variants", "--nee", "--target", "--max-seconds", "--json"} <= {
         a.option_strings[0] for a in actions}
+
+
+
+def test_bench_refuses_a_bad_list_value_before_running(capsys):
+    """Every value of the comma lists is checked before the first run (``--nee yes`` used to
+    run as ``off``), with the library's message (jaxpt.options.check)."""
+    for flag, value, name in (("--nee", "on,yes", "nee"), ("--variants", "regen,nope", "variant"),
+                              ("--rng", "sobol,nope", "rng"), ("--fences", "maybe", "fences")):
+        with pytest.raises(SystemExit):
+            bench.main(["--mitsuba", "off", flag, value])
+        err = capsys.readouterr().err
+        bad = value.split(",")[-1]
+        assert f"{flag}: unknown {name} {bad!r}; expected one of" in err, err

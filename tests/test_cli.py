@@ -205,7 +205,8 @@ def test_bad_arguments_exit_2(tmp_path, monkeypatch, capsys):
                        (["--spp", "0"], "--spp"),
                        (["--frame", "1", "--all-frames"], "--all-frames"),
                        (["--frame", "7"], "frame 7 does not exist"),
-                       (["--filter", "lanczos"], "--filter"),
+                       (["--filter", "lanczos"],
+                        "--filter: unknown filter 'lanczos'; expected one of 'box', 'tent', 'gaussian'"),
                        (["--light-sampling", "cone"], "--light-sampling")):
         assert cli.main(["render", "box.txt", *args]) == 2, args
         err = capsys.readouterr().err
@@ -245,7 +246,7 @@ class _FakeSession:
         self.compile_seconds, self.render_seconds = 0.0, 0.0
         self.nonfinite_samples, self.segments = 0, 0
         self.features = ("shape:cube",)
-        self.cfg = SimpleNamespace(pool=1)
+        self.cfg = SimpleNamespace(pool_size=1)
         self.shape = (scene.camera.height, scene.camera.width, 3)
 
     def compile(self):

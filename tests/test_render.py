@@ -142,8 +142,9 @@ def test_determinism_pool_size_and_variant():
     rounded up to whole blocks of lanes: before that, 333 and 328 lanes gave pixels one ulp off
     on an AMD EPYC with 512-bit vectors, from the samples the loops' scalar remainder traced.)"""
     sc = scene_of(box_scene(res=(16, 12), spp=6))
-    assert [RenderSession(sc, spp=6, pool_size=n).cfg.pool for n in (1, 32, 33, 333)] == [32, 32, 64, 352]
-    assert RenderSession(sc, spp=6, pool_size=4096, spp_per_pass=1).cfg.pool == 192  # a pass: 16x12 cells
+    pools = [RenderSession(sc, spp=6, pool_size=n).cfg.pool_size for n in (1, 32, 33, 333)]
+    assert pools == [32, 32, 64, 352]
+    assert RenderSession(sc, spp=6, pool_size=4096, spp_per_pass=1).cfg.pool_size == 192  # 16x12 cells
     a = render(sc, spp=6, key=7, pool_size=4096)
     b = render(sc, spp=6, key=7, pool_size=333)
     assert np.array_equal(a, render(sc, spp=6, key=7, pool_size=328))
@@ -297,3 +298,69 @@ def test_threefry_rng_renders_the_same_image_within_noise():
     assert abs(d.mean()) < 4 * se, (d.mean(), se)
     with pytest.raises(ValueError, match="unknown rng"):
         RenderSession(scene, spp=1, rng="mt19937")
+
+
+def test_a_bad_option_gives_one_message_at_every_entry_point():
+    """Every string option is checked by ``jaxpt.options.check``, before anything compiles:
+    the message names the option, the bad value and the allowed values, whichever entry point
+    it came through (``reduction`` too without ``devices``, where it used to pass unchecked)."""
+    import re
+
+    from jaxpt import options
+    from jaxpt.converge import convergence
+    from jaxpt.grad import camera_gradient
+    from jaxpt.integrator.wavefront import PassConfig
+    from jaxpt.kernels.film import FilmLayout
+
+    desc = parse_scene(box_scene(res=(4, 4), spp=1))
+    scene = build_scene(desc)
+
+    def message(name, value):
+        allowed = ", ".join(repr(v) for v in options.CHOICES[name])
+        return re.escape(f"unknown {name} {value!r}; expected one of {allowed}")
+
+    for name in ("filter", "variant", "reduction", "rng", "light_sampling"):
+        for call in (RenderSession, render):
+            with pytest.raises(ValueError, match=message(name, "nope")):
+                call(scene, spp=1, **{name: "nope"})
+    for name in ("gradient", "loop"):
+        with pytest.raises(ValueError, match=message(name, "nope")):
+            render(scene, spp=1, **{name: "nope"})
+    with pytest.raises(ValueError, match=message("method", "nope")):
+        camera_gradient(scene, "fovy", spp=1, method="nope")
+    with pytest.raises(ValueError, match=message("wrt", "zoom")):
+        camera_gradient(scene, "zoom", spp=1)
+    for name in ("filter", "variant", "rng"):
+        with pytest.raises(ValueError, match=message(name, "nope")):
+            convergence(desc, spp_points=[1], **{name: "nope"})
+    with pytest.raises(ValueError, match=message("filter", "nope")):
+        FilmLayout(4, 4, "nope")
+    layout = FilmLayout(4, 4, "box")
+    for name in ("variant", "loop", "rng", "light_sampling", "dropped", "lens"):
+        with pytest.raises(ValueError, match=message(name, "nope")):
+            PassConfig(layout=layout, spp_per_pass=1, depth=1, nee=True, pool_size=32, **{name: "nope"})
+    with pytest.raises(ValueError, match=re.escape("unknown gradient 'nope'; expected one of 'none'")):
+        PassConfig(layout=layout, spp_per_pass=1, depth=1, nee=True, pool_size=32, gradient="nope")
+    with pytest.raises(ValueError, match=message("rng", None)):
+        RenderSession(scene, spp=1, rng=None)
+
+
+def test_execution_groups_how_a_render_runs():
+    """``jaxpt.Execution`` and its fields given as keywords configure the same session, the
+    keywords replacing the Execution's fields; a keyword that is no option is a TypeError; the
+    image is the same either way."""
+    from jaxpt import Execution
+
+    sc = scene_of(box_scene(res=(8, 8), spp=2))
+    ex = Execution(pool_size=64, spp_per_pass=1, variant="mask")
+    a = RenderSession(sc, spp=2, execution=ex)
+    b = RenderSession(sc, spp=2, pool_size=64, spp_per_pass=1, variant="mask")
+    assert a.cfg == b.cfg and a.execution == b.execution == ex
+    assert RenderSession(sc, spp=2, execution=ex, pool_size=32).cfg.pool_size == 32  # (64 at most here)
+    for call in (RenderSession, render):
+        with pytest.raises(TypeError, match="unexpected keyword argument 'pool'"):
+            call(sc, spp=2, pool=64)
+    with pytest.raises(ValueError, match="unknown variant 'nope'"):
+        Execution(variant="nope")
+    np.testing.assert_array_equal(render(sc, spp=2, key=1, execution=ex),
+                                  render(sc, spp=2, key=1, **dataclasses.asdict(ex)))

@@ -11,7 +11,7 @@
                    [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
                    [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry] [--depth D]
                    [--filter box|tent|gaussian] [--devices N|all]
-    jaxpt grad [SCENE] --wrt focal|fovy [--spp N] [--seed S] [--method exact|naive]
+    jaxpt grad [SCENE] --wrt focal|focus_distance|fovy [--spp N] [--seed S] [--method exact|naive]
                [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
     jaxpt bench ...     (delegates to jaxpt.tools.bench; see ``jaxpt bench --help``)
     jaxpt check ...     (delegates to jaxpt.tools.check; see ``jaxpt check --help``)
@@ -72,6 +72,7 @@ if TYPE_CHECKING:  # imported on first use (``_api``): ``--help`` and bad argume
     from ..render import RenderSession
     from ..io.scene_file import load_scene
 
+from .. import options
 from ..errors import SceneError
 
 __all__ = ["main"]
@@ -80,12 +81,6 @@ PROG = "jaxpt"
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_ENVIRONMENT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 _COMMANDS = ("render", "info", "converge", "grad", "bench", "check")
 _DELEGATED = {"bench": "jaxpt.tools.bench", "check": "jaxpt.tools.check"}
-# The renderer's choices, spelt out here so that building the parser imports no JAX
-# (tests/test_first_use.py checks that they match jaxpt.integrator.wavefront's).
-RNGS = ("sobol", "hash", "threefry")
-DEFAULT_RNG = "sobol"
-LIGHT_SAMPLINGS = ("area", "solid_angle")
-VARIANTS = ("regen", "mask", "compact", "sort")
 EPILOG = ("Exit status: 0 done, 1 unexpected failure, 2 rejected scene or bad arguments, "
           "3 environment error (output not writable, disk full, out of memory), "
           "130 interrupted (the image so far is written). "
@@ -173,6 +168,21 @@ def _int_at_least(lo: int):
     return parse
 
 
+def _option(name: str, choices: tuple[str, ...] | None = None) -> dict:
+    """``add_argument`` keywords of a string option of the renderer (:mod:`jaxpt.options`): its
+    allowed values (``choices``: a subset) and a type whose error is the library's message."""
+    allowed = options.CHOICES[name] if choices is None else choices
+
+    def parse(text: str) -> str:
+        try:
+            return options.check(name, text, allowed)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    parse.__name__ = name
+    return {"type": parse, "choices": allowed}
+
+
 def _spp_count(text: str) -> int:
     """An argparse type: samples per pixel, 1 to MAX_SPP."""
     from ..io.description import MAX_SPP
@@ -213,18 +223,18 @@ def _parser() -> argparse.ArgumentParser:
                    help="also write the image so far after the first pass to end SECONDS or more after "
                         "the last write (each write replaces the whole file at once)")
     r.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
-    r.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
+    r.add_argument("--filter", **_option("filter"), default=options.DEFAULT_FILTER,
                    help="pixel reconstruction filter (default box)")
     r.add_argument("--no-nee", dest="nee", action="store_false",
                    help="no next-event estimation (plain path tracing)")
     r.add_argument("--pool-size", type=_int_at_least(1), metavar="N", help="lanes in the path pool "
                    "(default per device; rounded up to a multiple of 32)")
-    r.add_argument("--variant", choices=VARIANTS, default="regen",
+    r.add_argument("--variant", **_option("variant"), default=options.DEFAULT_VARIANT,
                    help="path pool strategy (default regen)")
-    r.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
+    r.add_argument("--rng", **_option("rng"), default=options.DEFAULT_RNG,
                    help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
                         "(independent uniforms), threefry (JAX's generator)")
-    r.add_argument("--light-sampling", choices=LIGHT_SAMPLINGS, default="area",
+    r.add_argument("--light-sampling", **_option("light_sampling"), default=options.DEFAULT_LIGHT_SAMPLING,
                    help="cube lights: area (default; the faces the point sees, by area) or solid_angle "
                         "(near faces uniformly in solid angle: fewer samples, dearer ones on a CPU)")
     r.add_argument("--target-relmse", type=_positive_relmse, metavar="X",
@@ -248,7 +258,7 @@ def _parser() -> argparse.ArgumentParser:
                            "their images summed once at the end (1.2x the samples/s of one process's "
                            "devices at 800x800 on a 2-core CPU; each worker compiles the pass program "
                            "itself, once for all frames of --all-frames; docs/DISTRIBUTED.md)")
-    dist.add_argument("--reduction", choices=("psum", "ordered"), default="psum",
+    dist.add_argument("--reduction", **_option("reduction"), default=options.DEFAULT_REDUCTION,
                       help="how the devices' images are summed each pass: psum (all-reduce, default) "
                            "or ordered (gathered and added in device order: bit-identical to one "
                            "device with the same --spp-per-pass)")
@@ -291,11 +301,11 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
     c.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
                    "(replaces DEPTH)")
-    c.add_argument("--filter", choices=("box", "tent", "gaussian"), default="box",
+    c.add_argument("--filter", **_option("filter"), default=options.DEFAULT_FILTER,
                    help="pixel reconstruction filter (default box)")
-    c.add_argument("--variant", choices=VARIANTS, default="regen",
+    c.add_argument("--variant", **_option("variant"), default=options.DEFAULT_VARIANT,
                    help="path pool strategy (default regen)")
-    c.add_argument("--rng", choices=RNGS, default=DEFAULT_RNG,
+    c.add_argument("--rng", **_option("rng"), default=options.DEFAULT_RNG,
                    help="sampler: sobol (default; Owen-scrambled Sobol, stratified per pixel), hash "
                         "(independent uniforms), threefry (JAX's generator)")
     c.add_argument("--spp-per-pass", type=_int_at_least(1), metavar="K",
@@ -318,14 +328,15 @@ def _parser() -> argparse.ArgumentParser:
                     "changes at silhouettes; it needs a smooth filter (tent or gaussian). The naive "
                     "method differentiates each ray and misses them. See docs/GRADIENTS.md.")
     g.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
-    g.add_argument("--wrt", choices=("focal", "fovy"), required=True,
-                   help="the camera parameter: focal (focus distance) or fovy (degrees)")
+    g.add_argument("--wrt", **_option("wrt", ("focal", "focus_distance", "fovy")), required=True,
+                   help="the camera parameter: focal (FOCAL, the focus distance; also written "
+                        "focus_distance) or fovy (degrees)")
     g.add_argument("--spp", type=_spp_count, metavar="N",
                    help="samples per pixel (replaces ITERATIONS)")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
-    g.add_argument("--method", choices=("exact", "naive"), default="exact",
+    g.add_argument("--method", **_option("method"), default=options.DEFAULT_GRADIENT,
                    help="exact (film reparametrisation, default) or naive (per-ray)")
-    g.add_argument("--filter", choices=("tent", "gaussian", "box"), default="tent",
+    g.add_argument("--filter", **_option("filter", ("tent", "gaussian", "box")), default="tent",
                    help="pixel reconstruction filter (default tent; box has no exact derivative)")
     g.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
     g.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
@@ -402,7 +413,7 @@ def _with_overrides(desc: SceneDesc, args) -> SceneDesc:
     if args.resolution is not None:
         changes["width"], changes["height"] = args.resolution
     if args.spp is not None:
-        changes["iterations"] = args.spp
+        changes["spp"] = args.spp
     if args.depth is not None:
         changes["depth"] = args.depth
     if args.out is not None:
@@ -553,10 +564,10 @@ def _render_frames(args, worker_pool) -> int:
         if args.workers is not None:
             from ..parallel.workers import WorkerSession
 
-            session = WorkerSession(scene, spp=cam.iterations, workers=args.workers, pool=worker_pool,
+            session = WorkerSession(scene, spp=cam.spp, workers=args.workers, pool=worker_pool,
                                     **options)
         else:
-            session = RenderSession(scene, spp=cam.iterations, devices=device_list, reduction=args.reduction,
+            session = RenderSession(scene, spp=cam.spp, devices=device_list, reduction=args.reduction,
                                     noise=args.target_relmse is not None, **options)
         estimate, reached, cached, compile_from = None, False, None, None
         with _StopAfterPass() as stop:
@@ -616,8 +627,9 @@ def _render_frames(args, worker_pool) -> int:
         runs.append(dict(frame=f, output=str(written), spp=session.spp_done,
                          compile_seconds=session.compile_seconds or 0.0,
                          render_seconds=session.render_seconds, nonfinite_samples=session.nonfinite_samples,
-                         segments=session.segments, features=session.features, pool_size=session.cfg.pool,
-                         spp_per_pass=getattr(session.cfg, "k", None),
+                         segments=session.segments, features=session.features,
+                         pool_size=session.cfg.pool_size,
+                         spp_per_pass=getattr(session.cfg, "spp_per_pass", None),
                          spp_per_device=list(getattr(session, "device_spp", [session.spp_done])),
                          estimated_relmse=estimate, reached_target=reached, compile_cached=cached,
                          compile_from=compile_from))
@@ -644,7 +656,7 @@ def _render_frames(args, worker_pool) -> int:
             "width": cam.width,
             "height": cam.height,
             "spp": runs[0]["spp"] if one else min(r["spp"] for r in runs),
-            "spp_requested": cam.iterations,
+            "spp_requested": cam.spp,
             "depth": cam.depth,
             "seed": args.seed,
             "frame": runs[0]["frame"] if one else [r["frame"] for r in runs],
@@ -752,7 +764,7 @@ def _info(args) -> int:
         "scene": str(scene_path),
         "width": cam.width,
         "height": cam.height,
-        "spp": cam.iterations,
+        "spp": cam.spp,
         "depth": cam.depth,
         "frames": desc.num_frames,
         "file": cam.file,
@@ -761,7 +773,7 @@ def _info(args) -> int:
         "objects": len(desc.objects),
         "objects_by_kind": dict(sorted(kinds.items())),
         "lights": lights,
-        "thin_lens": cam.aperture > 0 and cam.focal > 0,
+        "thin_lens": cam.aperture > 0 and cam.focus_distance > 0,
         "features": list(features),
     }
     if args.json:
@@ -771,7 +783,7 @@ def _info(args) -> int:
     rows = [
         ("scene", report["scene"]),
         ("resolution", f"{cam.width}x{cam.height}"),
-        ("spp", cam.iterations),
+        ("spp", cam.spp),
         ("depth", cam.depth),
         ("frames", desc.num_frames),
         ("output", cam.file if not warning else f"{cam.file} -> {out} (only .exr and .png are written)"),
@@ -1035,7 +1047,8 @@ def _grad(args) -> int:
     cam = desc.camera
     out, primal_out = _grad_outputs(args, cam)
     scene = build_scene(desc, frame=0)
-    if args.wrt == "focal" and not scene.features.thin_lens:
+    wrt = "focus_distance" if args.wrt == "focal" else args.wrt  # the library's name
+    if wrt == "focus_distance" and not scene.features.thin_lens:
         _note("warning: the camera has no thin lens (APERTURE or FOCAL is 0): the derivative "
               "with respect to focal is zero")
     t_render = time.perf_counter()
@@ -1043,7 +1056,7 @@ def _grad(args) -> int:
         try:
             with warnings.catch_warnings():  # the CLI has said so in its own words above
                 warnings.filterwarnings("ignore", message="the scene is a pinhole camera")
-                img, d_img = camera_gradient(scene, args.wrt, spp=cam.iterations, key=args.seed,
+                img, d_img = camera_gradient(scene, wrt, spp=cam.spp, key=args.seed,
                                              filter=args.filter, method=args.method, depth=cam.depth)
         except ValueError as e:
             if isinstance(e, SceneError):
@@ -1060,7 +1073,7 @@ def _grad(args) -> int:
             "wrt": args.wrt,
             "method": args.method,
             "filter": args.filter,
-            "spp": cam.iterations,
+            "spp": cam.spp,
             "width": cam.width,
             "height": cam.height,
             "depth": cam.depth,
@@ -1081,7 +1094,7 @@ def _grad(args) -> int:
         unit = "per degree" if args.wrt == "fovy" else "per unit of focus distance"
         print(f"wrote {written} (d image / d {args.wrt}, {args.method}, {unit}; mean "
               f"{np.mean(d_img):.4g}, mean |d| {np.mean(np.abs(d_img)):.4g}) and {written_primal} "
-              f"({cam.width}x{cam.height}, {cam.iterations} spp, {total_render:.2f} s)", flush=True)
+              f"({cam.width}x{cam.height}, {cam.spp} spp, {total_render:.2f} s)", flush=True)
     return EXIT_OK
 
 

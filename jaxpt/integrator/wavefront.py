@@ -9,6 +9,7 @@ Random numbers are keyed by (cell, sample index, bounce, purpose), never by lane
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -25,13 +26,9 @@ from ..kernels.lights import light_pdf, power_heuristic, power_heuristic_inv, sa
 from ..kernels.materials import eval_bsdf, has_continuous, sample_bsdf
 from ..kernels.shapes import Hit, SurfacePoint, nearest_hit_lanes, offset_origin, surface_point
 from ..kernels.vecmath import dot
+from .. import options
+from ..options import DEFAULT_RNG
 
-VARIANTS = ("regen", "mask", "compact", "sort")
-# regen: free lanes get fresh samples every iteration (default). mask: the pool is refilled
-# only when every lane is done. compact: as mask, plus a cumsum-based stable partition that
-# moves live lanes to the front each iteration (the seed's stream compaction; with fixed
-# shapes it only reorders). sort: as regen, plus lanes sorted by ray-direction octant each
-# iteration (coherence). All four give the same image bit for bit (keys follow samples).
 _LANE_FIELDS = ("sid", "key", "s_index", "o", "d", "beta", "L", "bounce", "pdf_prev", "delta_prev", "eta2",
                 "medium", "v_prev")
 
@@ -45,24 +42,46 @@ class PassConfig:
     """Static configuration of one compiled pass."""
 
     layout: FilmLayout
-    k: int  # samples per cell per pass (buffer slots)
+    spp_per_pass: int  # samples per cell per pass (buffer slots)
     depth: int  # longest path in segments
     nee: bool
-    pool: int
-    variant: str = "regen"
+    pool_size: int  # lanes in the path pool
+    variant: options.Variant = "regen"  # the pool's strategy (jaxpt.options)
     rr_start: int = 3  # Russian roulette from this many segments on
-    loop: str = "while"  # "while" (regeneration, forward-mode AD) or "scan" (bounded, reverse-mode AD)
-    gradient: str = "none"  # camera derivative: "none", "exact" (film reparametrisation), "naive"
-    rng: str = "sobol"  # "sobol" (Owen-scrambled Sobol, per-pixel dimension pairs; the default),
-    # "hash" (independent uniforms from the triple32 counter hash) or "threefry" (JAX's, for comparison)
-    light_sampling: str = "area"  # cube lights: "area" or "solid_angle" (spherical rectangles
-    # for near faces; fewer samples to an error, dearer per sample on the CPU: docs/PERF.md)
+    loop: options.Loop = "while"  # "while" (regeneration) or "scan" (bounded, no regeneration)
+    gradient: options.CameraGradient = "none"  # camera derivative: "none", "exact" (film
+    # reparametrisation) or "naive"
+    rng: options.Rng = DEFAULT_RNG  # "sobol" (Owen-scrambled Sobol, per-pixel dimension pairs;
+    # the default), "hash" (independent uniforms from the triple32 counter hash) or "threefry"
+    # (JAX's, for comparison)
+    light_sampling: options.LightSampling = "area"  # cube lights: "area" or "solid_angle"
+    # (spherical rectangles for near faces; fewer samples to an error, dearer per sample on the
+    # CPU: docs/PERF.md)
     fences: bool = False  # fusion fences (jaxpt.kernels.fusion): stage outputs computed once and
     # stored, not recomputed in each consumer; on by default on a CPU (docs/PERF.md)
-    dropped: str = "zero"  # what a sample the film guard drops (non-finite) writes: "zero"
+    dropped: options.Dropped = "zero"  # what a sample the film guard drops (non-finite) writes: "zero"
     # (images) or "nan" (path replay: the sample is then left out of the derivative)
-    lens: str = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
+    lens: options.Lens = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
     # lens's edge: the boundary term of the aperture derivative)
+
+    def __post_init__(self):
+        for name, value in (("variant", self.variant), ("loop", self.loop), ("rng", self.rng),
+                            ("light_sampling", self.light_sampling), ("dropped", self.dropped),
+                            ("lens", self.lens)):
+            options.check(name, value)
+        options.check("gradient", self.gradient, options.CHOICES["camera_gradient"])
+
+    @property
+    def k(self) -> int:
+        """Deprecated: ``spp_per_pass``."""
+        warnings.warn("PassConfig.k is deprecated; use .spp_per_pass", DeprecationWarning, stacklevel=2)
+        return self.spp_per_pass
+
+    @property
+    def pool(self) -> int:
+        """Deprecated: ``pool_size``."""
+        warnings.warn("PassConfig.pool is deprecated; use .pool_size", DeprecationWarning, stacklevel=2)
+        return self.pool_size
 
 
 class PoolState(NamedTuple):
@@ -119,12 +138,7 @@ def cell_sample_index(cfg: PassConfig, sid, pass_index):
     n_cells = cfg.layout.n_cells
     j = sid // n_cells
     cell = sid % n_cells
-    return cell, pass_index * cfg.k + j
-
-
-RNGS = ("sobol", "hash", "threefry")
-LIGHT_SAMPLINGS = ("area", "solid_angle")
-DEFAULT_RNG = "sobol"  # docs/PERF.md: 16% fewer samples to equal error on the seed scene
+    return cell, pass_index * cfg.spp_per_pass + j
 
 
 def lane_hash(seed, cell, s, bounce, rng: str = "hash"):
@@ -249,9 +263,9 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
     (``run_pass`` runs them; path replay re-runs ``vertex`` on a scene of other values)."""
     feats = scene.features
     lay = cfg.layout
-    n_buf = cfg.k * lay.n_cells
+    n_buf = cfg.spp_per_pass * lay.n_cells
     scan = cfg.loop == "scan"
-    P = n_buf if scan else cfg.pool
+    P = n_buf if scan else cfg.pool_size
     n_total = k_valid * lay.n_cells
     dt = scene.camera.eye.dtype
     mats = scene.materials
@@ -562,7 +576,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
     Returns (buffer (k, cells_h, cells_w, 3), nonfinite count, segments traced)."""
     lay = cfg.layout
     scan = cfg.loop == "scan"
-    P = cfg.k * lay.n_cells if scan else cfg.pool
+    P = cfg.spp_per_pass * lay.n_cells if scan else cfg.pool_size
     n_total = k_valid * lay.n_cells
     dt = scene.camera.eye.dtype
     prog = pass_program(scene, cfg, seed, pass_index, k_valid)
@@ -576,7 +590,7 @@ def run_pass(scene, cfg: PassConfig, seed, pass_index, k_valid):
             final = jax.lax.while_loop(prog.cond, prog.body, prog.init)
     if scan:
         ok = jnp.all(jnp.isfinite(final.L), axis=-1) & (jnp.arange(P, dtype=jnp.int32) < n_total)
-        buf = jnp.where(ok[:, None], final.L, 0.0).reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
+        buf = jnp.where(ok[:, None], final.L, 0.0).reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w, 3)
     else:
-        buf = final.buffer.reshape(cfg.k, lay.cells_h, lay.cells_w, 3)
+        buf = final.buffer.reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w, 3)
     return buf, final.nonfinite, final.segments

@@ -29,8 +29,9 @@ from ..build import build_scene
 from ..bundled import bundled_scene
 from ..converge import first_below
 from ..integrator.passes import default_pool_size, device_kind
+from .. import options
+from ..options import DEFAULT_RNG
 from ..render import RenderSession
-from ..integrator.wavefront import DEFAULT_RNG
 from ..io.scene_file import load_scene
 
 
@@ -145,7 +146,7 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     compile_s = s.compile()
     if workers:
         warm = warm_spp = 0
-        step_spp = s.cfg.k * s.n_workers  # one sub-pass per worker: a devices= pass
+        step_spp = s.cfg.spp_per_pass * s.n_workers  # one sub-pass per worker: a devices= pass
     else:
         s.step()  # warm-up pass: first execution pays allocation
         warm, warm_spp = s.render_seconds, s.spp_done
@@ -158,10 +159,10 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
     timed_spp = s.spp_done - warm_spp if more else s.spp_done
     secs = s.render_seconds - warm if more else s.render_seconds
     return {
-        "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool,
+        "variant": variant, "nee": nee, "spp": s.spp_done, "pool_size": s.cfg.pool_size,
         "devices": s.n_workers if workers else s.n_devices, "workers": workers, "rng": rng,
         "light_sampling": light_sampling, "fences": s.cfg.fences,
-        "spp_per_pass": s.cfg.k, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
+        "spp_per_pass": s.cfg.spp_per_pass, "spp_per_step": step_spp, "compile_seconds": round(compile_s, 3),
         "render_seconds": round(s.render_seconds, 3),
         "samples_per_second": n_pix * timed_spp / secs,
         "segments_per_sample": s.segments / (n_pix * s.spp_done),
@@ -260,9 +261,15 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.workers is not None and a.workers < 1:
         p.error(f"--workers {a.workers}: expected at least 1")
-    for f in a.fences.split(","):
-        if f not in _FENCES:
-            p.error(f"--fences {f!r}: expected auto, on or off")
+    lists = [("variant", "--variants", a.variants, None), ("nee", "--nee", a.nee, ("on", "off")),
+             ("rng", "--rng", a.rng, None), ("light_sampling", "--light-sampling", a.light_sampling, None),
+             ("fences", "--fences", a.fences, tuple(_FENCES))]
+    for name, flag, text, allowed in lists:  # every value before the first run
+        for v in text.split(","):
+            try:
+                options.check(name, v, allowed)
+            except ValueError as e:
+                p.error(f"{flag}: {e}")
 
     from ..parallel import distributed
     from . import peer_mitsuba
