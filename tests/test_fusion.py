@@ -37,12 +37,11 @@ def test_fence_is_the_identity_outside_fences():
 
 
 def test_fence_keeps_every_value_bit_for_bit():
-    """Floats (signed zeros, infinities, NaN, the largest finite), int32 and uint32 over their
-    whole range, booleans: the same bits back. Subnormals flush to a signed zero, as every
-    XLA CPU arithmetic op does with them (checked against a multiply by a traced 1)."""
+    """Floats (signed zeros, subnormals, infinities, NaN, the largest finite), int32 and uint32
+    over their whole range, booleans: the same bits back (nothing is computed on them)."""
     rng = np.random.default_rng(0)
     normal = np.array([0.0, -0.0, 1.17549435e-38, -2.5e-30, 1.5, -7.0, 3.4028235e38, np.inf, -np.inf,
-                       np.nan], np.float32)
+                       np.nan, 1e-45, -1e-40], np.float32)
     i32 = np.concatenate([np.array([np.iinfo(np.int32).min, -65537, -65536, -1, 0, 1, 65535, 65536,
                                     np.iinfo(np.int32).max], np.int32),
                           rng.integers(np.iinfo(np.int32).min, np.iinfo(np.int32).max, 4096, dtype=np.int32)])
@@ -56,19 +55,16 @@ def test_fence_keeps_every_value_bit_for_bit():
     assert np.asarray(out["b"]).dtype == np.bool_ and np.array_equal(np.asarray(out["b"]), flags)
     # (float64 arrays are float32 unless x64 is on; either way the values survive)
     assert np.array_equal(np.asarray(out["f64"]).astype(np.float32).view(np.uint32), normal.view(np.uint32))
-    sub = np.array([1e-45, -1e-40, 1.0e-39], np.float32)
-    mul = jax.jit(lambda a, k: a * k)(sub, np.float32(1.0))
-    assert np.array_equal(np.asarray(_fenced(sub)).view(np.uint32), np.asarray(mul).view(np.uint32))
 
 
 def test_traced_one_is_not_a_constant():
-    """The fence's divisor must stay a runtime value: a folded 1.0 would let XLA drop the
-    division, and with it the fence."""
+    """The fence's predicate must stay a runtime value: a folded one would let XLA drop the
+    conditional, and with it the fence."""
     def f(a, k):
         with fences(traced_one(k, jnp.float32)):
             return fence(a) * 2.0
     hlo = jax.jit(f).lower(jnp.ones(8), np.int32(1)).compile().as_text()
-    assert "divide" in hlo
+    assert " conditional(" in hlo
 
 
 _SPHERES = ("\nMATERIAL 2\nREFR 1\nREFRIOR 1.5\n\nMATERIAL 3\nREFL 1\nRGB 0.9 0.9 0.9\n",
@@ -121,12 +117,10 @@ def test_compiler_options(monkeypatch):
     assert compiler_options("cpu") is None  # the user's choice stands
 
 
-def test_most_fences_survive_in_the_pass_program():
-    """XLA's simplifier may turn a division by a broadcast scalar into a multiply by its
-    reciprocal, and a multiply is cheap again, so that fence is gone. In the seed-like pass
-    program most fences stay divisions (measured 67 array divisions with fences against 27
-    without, and 4 scalar reciprocals: rewritten fences). A future XLA that rewrote them all
-    would make fences a no-op: this test says so."""
+def test_fences_survive_in_the_pass_program():
+    """Each fence is a conditional XLA could drop only by folding its predicate; in the
+    seed-like pass program they stay (23 with fences, none without). A future XLA
+    that folded them would make fences a no-op: this test says so."""
     import re
 
     sc = build_scene(parse_scene(box_scene(res=(8, 8), spp=1, extra_materials=_SPHERES[0],
@@ -136,5 +130,5 @@ def test_most_fences_survive_in_the_pass_program():
         s = RenderSession(sc, spp=1, fences=on)
         s.compile()  # with the session's compiler options, as a render compiles it
         txt = s._compiled.as_text()
-        counts.append(len(re.findall(r"= \w+\[[\d,]+\]\S* divide\(", txt)))
-    assert counts[1] >= counts[0] + 25, counts
+        counts.append(len(re.findall(r" conditional\(", txt)))
+    assert counts[0] == 0 and counts[1] >= 20, counts

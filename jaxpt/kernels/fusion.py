@@ -6,17 +6,17 @@ light, the compare chain of a nearest hit) that feeds a vector op of shape (P, 3
 evaluated once per component, and again in every fusion that reads it. On this project's
 2-core CPU that was a third of a pass (docs/PERF.md).
 
-``fence(x)`` divides floating values by a traced 1.0. That is exact (x / 1 == x for every
-float, infinities and NaNs included; subnormals flush to zero, as in every XLA CPU
-arithmetic op), XLA cannot fold it (the 1.0 is not a constant), and XLA's fusion counts a
-division as expensive, so it neither duplicates it into several consumers nor into one that
-broadcasts it: the value is stored once. It is a heuristic, not a guarantee: XLA's
-simplifier sometimes turns a division by a broadcast scalar into a multiply by the
-reciprocal, and that fence is then gone (in the seed scene's pass, most stay divisions:
-``tests/test_fusion.py`` counts them). Integers pass through float as two 16-bit halves,
-booleans as 0.0 / 1.0, so they come back bit for bit. Images agree to float rounding: moving
-fusion boundaries moves where LLVM contracts multiply-adds (bit for bit in most
-configurations measured, an ulp apart in a few pixels in others).
+``fence(x)`` passes its values through a conditional on a traced predicate that is always
+true (``one > 0``; the false branch returns zeros and never runs). XLA cannot fuse across a
+conditional, and cannot fold it (the predicate is not a constant), so the values are computed
+once, in fusions that end at the fence, and stored; consumers read them back. Every dtype comes
+back bit for bit (nothing is computed on them). Fences also keep XLA's CPU loops vectorized: a
+fusion that had pulled in a per-lane chain with gathers, scalar loads or index arithmetic was
+often left scalar by LLVM (most of the pass's time in the seed scene), and fenced stages are
+small loops that vectorize. An earlier form divided by a traced 1.0, which XLA still fused into a
+single consumer; the conditional measured 1.1-1.25x the samples/s of that on the 2-core CPU
+(docs/PERF.md). Moving fusion boundaries moves where LLVM contracts multiply-adds, so images
+agree with fences off to float rounding (bit for bit in most configurations measured).
 
 Outside ``fences(one)``, or inside ``fences(None)``, ``fence`` is the identity: kernels can
 call it unconditionally, and only the integrator's loop (on the CPU) turns fences on.
@@ -29,15 +29,14 @@ import contextvars
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 _ONE: contextvars.ContextVar = contextvars.ContextVar("jaxpt_fence_one", default=None)
 
 
 @contextlib.contextmanager
 def fences(one):
-    """Within this context, ``fence`` divides by ``one`` (a traced floating 1.0; ``None``:
-    fences off)."""
+    """Within this context, ``fence`` stores its values behind a conditional on ``one > 0``
+    (``one``: a traced floating 1.0; ``None``: fences off)."""
     token = _ONE.set(one)
     try:
         yield
@@ -47,22 +46,8 @@ def fences(one):
 
 def traced_one(x, dtype):
     """A floating 1.0 XLA cannot see through, from any traced integer ``x`` (1.0 for x >= 0,
-    2.0 otherwise: callers pass a count)."""
+    2.0 otherwise: callers pass a count); ``fence`` branches on ``one > 0``."""
     return jnp.where(jnp.asarray(x) >= 0, 1.0, 2.0).astype(dtype)
-
-
-def _fence1(one, a):
-    a = jnp.asarray(a)
-    if jnp.issubdtype(a.dtype, jnp.floating):
-        return a / one.astype(a.dtype)
-    if a.dtype == jnp.bool_:
-        return (a.astype(one.dtype) / one) > 0
-    if jnp.issubdtype(a.dtype, jnp.integer) and a.dtype.itemsize <= 4:
-        sh = np.array(16, a.dtype)
-        hi = ((a >> sh).astype(one.dtype) / one).astype(a.dtype)
-        lo = ((a & np.array(0xFFFF, a.dtype)).astype(one.dtype) / one).astype(a.dtype)
-        return (hi << sh) | lo
-    return a
 
 
 def fence(tree):
@@ -71,4 +56,9 @@ def fence(tree):
     one = _ONE.get()
     if one is None:
         return tree
-    return jax.tree_util.tree_map(lambda a: _fence1(one, a), tree)
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    if not leaves:
+        return tree
+    leaves = [jnp.asarray(a) for a in leaves]
+    out = jax.lax.cond(one > 0, lambda *a: list(a), lambda *a: [jnp.zeros_like(x) for x in a], *leaves)
+    return jax.tree_util.tree_unflatten(treedef, out)
