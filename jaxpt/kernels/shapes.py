@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .fusion import fence
 from .vecmath import apply_affine, apply_linear, dot, finite_tangent, matvec, normalize, safe_div
 
 KIND_CUBE, KIND_SPHERE, KIND_MESH = 0, 1, 2
@@ -247,9 +248,17 @@ def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool 
         z = jnp.zeros(o.shape[:1], d.dtype)
         return Hit(t=jnp.full(o.shape[:1], jnp.inf, d.dtype), kind=jnp.full(o.shape[:1], -1, jnp.int32),
                    prim=jnp.full(o.shape[:1], -1, jnp.int32), b1=z, b2=z)
-    T = jax.lax.optimization_barrier(jnp.concatenate(rows, axis=0))
+    T = fence(jax.lax.optimization_barrier(jnp.concatenate(rows, axis=0)))
     n = T.shape[0]
-    t = finite_tangent(jnp.min(T, axis=0))
+    if n <= _UNROLL:
+        # a chain of minimums over the rows: elementwise, it joins the fusion that reads it
+        # (a reduce over the rows was a separate, slow library call on the CPU)
+        t = T[0]
+        for j in range(1, n):
+            t = jnp.minimum(t, T[j])
+        t = finite_tangent(t)
+    else:
+        t = finite_tangent(jnp.min(T, axis=0))
     if n <= _UNROLL:  # the first row holding the minimum, as argmin picks it
         i = jnp.full(t.shape, n - 1, jnp.int32)
         for j in range(n - 2, -1, -1):
