@@ -105,6 +105,22 @@ def _permute_lanes(st: PoolState, variant: str) -> PoolState:
     return st._replace(**moved)
 
 
+def _running_count(flags):
+    """Inclusive prefix count of a (P,) boolean, as int32: ``cumsum(flags)``, bit for bit. For
+    pools of a multiple of 128 lanes the count within each row of 128 is a product with a
+    triangular matrix of ones (exact: integers below 2^24), and only the 128-times shorter
+    column of row totals is a prefix sum; XLA's CPU prefix sum over the whole pool (a
+    reduce-window) took about 3% of the seed scene's pass."""
+    n = flags.shape[0]
+    if n % 128:
+        return jnp.cumsum(flags, dtype=jnp.int32)
+    x = flags.reshape(n // 128, 128).astype(jnp.float32)
+    tri = jnp.triu(jnp.ones((128, 128), jnp.float32))
+    in_row = jnp.dot(x, tri, precision=jax.lax.Precision.HIGHEST).astype(jnp.int32)
+    total = in_row[:, -1]
+    return (in_row + (jnp.cumsum(total) - total)[:, None]).reshape(n)
+
+
 def _scoped(name: str, fn):
     """``fn`` run under ``jax.named_scope(name)``: the stages carry their names into the
     compiled program, so a profile attributes time to them."""
@@ -262,7 +278,7 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
     media = scene.media
     seed = jnp.asarray(seed, jnp.uint32)
 
-    cam_fn = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))
+    cam_fn = jax.vmap(lambda i, seed_, pass_: camera_sample(scene, cfg, seed_, pass_, i))
     def nearest(o, d, mesh_tmax=None, mesh_any_hit=False):
         return nearest_hit_lanes(scene, o, d, mesh_tmax=mesh_tmax, mesh_any_hit=mesh_any_hit)
     if scene.meshes is None:
@@ -291,12 +307,17 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
         (masking). Returns the state and the lanes that hold a path."""
         free = st.sid < 0
         want = free if regen else free & jnp.all(free)
-        rank = jnp.cumsum(want, dtype=jnp.int32) - 1
+        rank = _running_count(want) - 1
         new_id = st.next_id + rank
         give = want & (new_id < n_total)
         next_id = jnp.minimum(st.next_id + jnp.sum(want, dtype=jnp.int32), n_total)
         with jax.named_scope("camera"):
-            co, cd, ckey, cs = cam_fn(jnp.where(give, new_id, 0))
+            # The seed and pass index as per-lane arrays, stored with the ids: a scalar of the
+            # loop's state read in a per-lane fusion is loaded again for every lane, and LLVM then
+            # leaves the loop unvectorized (the camera was a tenth of the seed scene's pass).
+            ids, seeds, passes = fence((jnp.where(give, new_id, 0), jnp.full((P,), seed),
+                                        jnp.full((P,), pass_index)))
+            co, cd, ckey, cs = cam_fn(ids, seeds, passes)
             co, cd = fence((co, cd))
         g3 = give[:, None]
         st = st._replace(
@@ -306,11 +327,13 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
             L=jnp.where(g3, 0.0, st.L), bounce=jnp.where(give, 0, st.bounce),
             pdf_prev=jnp.where(give, 0.0, st.pdf_prev), delta_prev=jnp.where(give, True, st.delta_prev),
             eta2=jnp.where(give, 1.0, st.eta2))
-        active = st.sid >= 0
         if med:  # a new path starts in the camera's medium, its last scattering vertex on the lens
             st = st._replace(medium=jnp.where(give, media.camera, st.medium),
                              v_prev=jnp.where(g3, co, st.v_prev))
-        return st, active
+        # The lanes' state once: unfenced, every later stage recomputed the selects (and the
+        # prefix sum behind them) in its fusions, which LLVM then left unvectorized.
+        st = st._replace(**fence({f: getattr(st, f) for f in _LANE_FIELDS if getattr(st, f) is not None}))
+        return st, st.sid >= 0
 
     def intersect(st: PoolState, active):
         """Nearest hit and surface point of every lane's ray; the paths' bounce counts advance."""
