@@ -124,6 +124,12 @@ def _permute_lanes(st: PoolState, variant: str) -> PoolState:
     return st._replace(**moved)
 
 
+def _on_cpu() -> bool:
+    """Whether the program is traced for XLA's CPU backend: the layouts chosen for its loop
+    vectorizer (per-lane copies of scalars, the prefix count below) are not used elsewhere."""
+    return jax.default_backend() == "cpu"
+
+
 def _running_count(flags):
     """Inclusive prefix count of a (P,) boolean, as int32: ``cumsum(flags)``, bit for bit. For
     pools of a multiple of 128 lanes the count within each row of 128 is a product with a
@@ -131,7 +137,7 @@ def _running_count(flags):
     column of row totals is a prefix sum; XLA's CPU prefix sum over the whole pool (a
     reduce-window) took about 3% of the seed scene's pass."""
     n = flags.shape[0]
-    if n % 128:
+    if n % 128 or not _on_cpu():  # (on a GPU the product made the pass take 2.5x longer to compile)
         return jnp.cumsum(flags, dtype=jnp.int32)
     x = flags.reshape(n // 128, 128).astype(jnp.float32)
     tri = jnp.triu(jnp.ones((128, 128), jnp.float32))
@@ -329,9 +335,12 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
             # The seed and pass index as per-lane arrays, stored with the ids: a scalar of the
             # loop's state read in a per-lane fusion is loaded again for every lane, and LLVM then
             # leaves the loop unvectorized (the camera was a tenth of the seed scene's pass).
-            ids, seeds, passes = fence((jnp.where(give, new_id, 0), jnp.full((P,), seed),
-                                        jnp.full((P,), pass_index)))
-            co, cd, ckey, cs = cam_fn(ids, seeds, passes)
+            ids = jnp.where(give, new_id, 0)
+            if _on_cpu():
+                ids, seeds, passes = fence((ids, jnp.full((P,), seed), jnp.full((P,), pass_index)))
+                co, cd, ckey, cs = cam_fn(ids, seeds, passes)
+            else:
+                co, cd, ckey, cs = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))(ids)
             co, cd = fence((co, cd))
         g3 = give[:, None]
         st = st._replace(
