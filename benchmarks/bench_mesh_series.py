@@ -61,7 +61,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_scenes import _LLVM, ROOT, _load, _rel, cpu_model, reference, summarise  # noqa: E402
+from bench_scenes import (_LLVM, ROOT, _load, _rel, comparison_arguments, cpu_model, reference,  # noqa: E402
+                          remake_table, summarise)
 
 SCENE = ROOT / "scenes" / "mesh.txt"
 MESH_NAME = "icosphere.obj"
@@ -289,22 +290,13 @@ def main(argv=None) -> int:
     p.add_argument("--displaced", default="7", help="subdivision of the displaced mesh, or off")
     p.add_argument("--resolution", type=int, default=400, help="film width and height")
     p.add_argument("--spp", type=int, default=64)
-    p.add_argument("--rounds", type=int, default=2)
-    p.add_argument("--ref-spp", type=int, default=1024)
-    p.add_argument("--ref-chunk", type=int, default=64, help="spp per Mitsuba call of the reference")
-    p.add_argument("--ref-dir", default=str(ROOT / "benchmarks/results/refs"))
+    comparison_arguments(p, rounds=2, ref_spp=1024, ref_chunk=64, out="mesh_series_cpu")
     p.add_argument("--budget", type=float, default=None, metavar="SECONDS",
                    help="skip the sizes that would not fit in this many seconds")
     p.add_argument("--mi-variant", default=None, help="Mitsuba variant (default: by JAX's backend)")
-    p.add_argument("--out", default=str(ROOT / "benchmarks/results/mesh_series_cpu"),
-                   help="writes OUT.json and OUT.md")
-    p.add_argument("--table", metavar="JSON", help="only remake the Markdown table of a result JSON")
     a = p.parse_args(argv)
     if a.table:
-        res = json.loads(Path(a.table).read_text())
-        Path(a.table).with_suffix(".md").write_text(table(res))
-        print(table(res))
-        return 0
+        return remake_table(a.table, table)
     if Path(_LLVM).is_file():
         os.environ.setdefault("DRJIT_LIBLLVM_PATH", _LLVM)
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # Mitsuba shares the GPU

@@ -236,24 +236,34 @@ def table(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def comparison_arguments(p, *, rounds, ref_spp, ref_chunk, out):
+    """The options every jaxpt-against-Mitsuba benchmark takes: rounds, the reference's spp,
+    chunk and cache directory, the output stem (under benchmarks/results) and ``--table``."""
+    p.add_argument("--rounds", type=int, default=rounds)
+    p.add_argument("--ref-spp", type=int, default=ref_spp)
+    p.add_argument("--ref-chunk", type=int, default=ref_chunk, help="spp per Mitsuba call of the reference")
+    p.add_argument("--ref-dir", default=str(ROOT / "benchmarks/results/refs"))
+    p.add_argument("--out", default=str(ROOT / "benchmarks/results" / out), help="writes OUT.json and OUT.md")
+    p.add_argument("--table", metavar="JSON", help="only remake the Markdown table of a result JSON")
+
+
+def remake_table(path, table) -> int:
+    """Writes and prints the Markdown table (``table(result)``) of the result JSON ``path``."""
+    res = json.loads(Path(path).read_text())
+    Path(path).with_suffix(".md").write_text(table(res))
+    print(table(res))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--resolution", default="128x128")
     p.add_argument("--spp", type=int, default=256)
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--ref-spp", type=int, default=4096)
-    p.add_argument("--ref-chunk", type=int, default=256, help="spp per Mitsuba call of the reference")
-    p.add_argument("--ref-dir", default=str(ROOT / "benchmarks/results/refs"))
+    comparison_arguments(p, rounds=3, ref_spp=4096, ref_chunk=256, out="scenes_cpu")
     p.add_argument("--scenes", default=",".join(BUNDLED + OWN))
-    p.add_argument("--out", default=str(ROOT / "benchmarks/results/scenes_cpu"),
-                   help="writes OUT.json and OUT.md")
-    p.add_argument("--table", metavar="JSON", help="only remake the Markdown table of a result JSON")
     a = p.parse_args(argv)
     if a.table:
-        res = json.loads(Path(a.table).read_text())
-        Path(a.table).with_suffix(".md").write_text(table(res))
-        print(table(res))
-        return 0
+        return remake_table(a.table, table)
     if Path(_LLVM).is_file():
         os.environ.setdefault("DRJIT_LIBLLVM_PATH", _LLVM)
     from jaxpt.cli.main import _compilation_cache
