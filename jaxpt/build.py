@@ -128,19 +128,22 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
     # Transforms and emitter power per object, grouped by kind.
     groups: dict[str, list] = {"cube": [], "sphere": []}
     mesh_parts = []
-    solids = []  # every object as a closed solid, for medium containment
+    has_media = any(mats[o.material].scatter == 1.0 for o in desc.objects)
+    solids = []  # with media: every object as a closed solid, for medium containment
     for i, o in enumerate(desc.objects):
         if o.kind == "mesh":
             mp = _mesh_part(desc, i, o, frame)
             mesh_parts.append(mp)
-            solids.append(_mesh_solid(i, o, mp["tris"]))
+            if has_media:
+                solids.append(_mesh_solid(i, o, mp["tris"]))
             continue
         m = object_to_world(o.frame(frame))
         lin = m[:, :3]
         if abs(np.linalg.det(lin)) < 1e-300:
             raise SceneError(f"OBJECT {i}: transform is singular", desc.source, o.frame(frame).line)
         mat = mats[o.material]
-        solids.append(_prim_solid(i, o, m))
+        if has_media:
+            solids.append(_prim_solid(i, o, m))
         if o.kind == "cube":
             faces = _cube_face_areas(lin)
             area = float(faces.sum())
@@ -180,11 +183,10 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
             axis_aligned=tuple(g["aligned"] for g in items),
         )
 
-    has_media = any(mats[o.material].scatter == 1.0 for o in desc.objects)
     outer = _outer_media(desc, solids) if has_media else {}
-    for mp, so in zip(mesh_parts, [x for x in solids if x["kind"] == "mesh"], strict=True):
-        mp["outer"] = outer.get(so["index"], -1)
-    meshes, mesh_rows, mesh_outer = _build_meshes(mesh_parts, total_power, arr)
+    for mp in mesh_parts:
+        mp["outer"] = outer.get(mp["index"], -1)
+    meshes, mesh_rows, mesh_outer = _build_meshes(mesh_parts, total_power, arr, fdt)
     emitters = None
     emit_kinds = []
     rows = []
@@ -348,7 +350,8 @@ _MESH_CACHE: dict = {}
 
 def _load_mesh(desc: SceneDesc, index: int, o):
     """Load (and cache by path and mtime) the .obj of OBJECT ``index``; errors name the
-    scene's FILE:LINE and the .obj."""
+    scene's FILE:LINE and the .obj. Returns (MeshData, whether its shading normals are its
+    vertex normals at the faces' corners, bit for bit)."""
     import os
 
     from .io.obj import MeshError, load_obj
@@ -361,35 +364,42 @@ def _load_mesh(desc: SceneDesc, index: int, o):
                          o.mesh_line or o.line) from None
     if key not in _MESH_CACHE:
         try:
-            _MESH_CACHE[key] = load_obj(path)
+            mesh = load_obj(path)
         except MeshError as e:
             raise SceneError(f"OBJECT {index}: bad mesh {path}: {e}", desc.source,
                              o.mesh_line or o.line) from None
+        per_vertex = mesh.normals is not None and (
+            mesh.corner_normals is None
+            or np.array_equal(mesh.corner_normals.view(np.uint64), mesh.normals[mesh.faces].view(np.uint64)))
+        _MESH_CACHE[key] = mesh, per_vertex
     return _MESH_CACHE[key]
 
 
 def _mesh_part(desc: SceneDesc, index: int, o, frame: int) -> dict:
-    """World-space triangles (float64) of one mesh object, with normals, material, power."""
-    mesh = _load_mesh(desc, index, o)
+    """World-space triangles (float64) of one mesh object, with normals, material, power.
+    Vertices (and vertex normals) are transformed before they are gathered into corners: the
+    same numbers as transforming every corner, at a third of the work or less."""
+    mesh, per_vertex = _load_mesh(desc, index, o)
     m = object_to_world(o.frame(frame))
     lin, tr = m[:, :3], m[:, 3]
-    tris = mesh.triangles @ lin.T + tr
-    if np.linalg.det(lin) < 0:  # a mirroring transform flips the winding: keep fronts outside
-        tris = tris[:, [0, 2, 1]]
-    normals = mesh.shading_normals
+    # a mirroring transform flips the winding: keep fronts outside
+    corners = mesh.faces[:, [0, 2, 1]] if np.linalg.det(lin) < 0 else mesh.faces
+    tris = (mesh.vertices @ lin.T + tr)[corners]
+    normals = mesh.normals if per_vertex else mesh.shading_normals
     if normals is not None:
         nm = np.linalg.inv(lin).T
         normals = normals @ nm.T
         normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-300)
-        if np.linalg.det(lin) < 0:
-            normals = normals[:, [0, 2, 1]]
+        normals = normals[corners] if per_vertex else (
+            normals[:, [0, 2, 1]] if np.linalg.det(lin) < 0 else normals)
     area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=-1)
     mat = desc.materials[o.material]
     lum = mat.emittance * luminance(mat.rgb) if mat.is_emitter else 0.0
-    return dict(tris=tris, normals=normals, material=o.material, area=area, power=lum * area)
+    return dict(index=index, tris=tris, normals=normals, material=o.material, area=area,
+                power=lum * area)
 
 
-def _build_meshes(parts, total_power, arr):
+def _build_meshes(parts, total_power, arr, fdt):
     """One BVH over every mesh triangle of the frame. Returns (Meshes | None, emitter rows
     (triangle index in BVH order, power) | None, outer medium per triangle in BVH order)."""
     if not parts:
@@ -404,25 +414,29 @@ def _build_meshes(parts, total_power, arr):
                       power=p["power"][p["area"] > 0], outer=p.get("outer", -1),
                       normals=None if p["normals"] is None else p["normals"][p["area"] > 0])
                  for p in parts]
-    tris = np.concatenate([p["tris"] for p in parts])
+    tris = np.concatenate([p["tris"].astype(np.float32) for p in parts])
     material = np.concatenate([np.full(len(p["tris"]), p["material"], np.int32) for p in parts])
     area = np.concatenate([p["area"] for p in parts])
     power = np.concatenate([p["power"] for p in parts])
     has_normals = any(p["normals"] is not None for p in parts)
-    if has_normals:
-        geo = [np.repeat(_unit_normals(p["tris"])[:, None, :], 3, axis=1) for p in parts]
-        normals = np.concatenate([p["normals"] if p["normals"] is not None else g
-                                  for p, g in zip(parts, geo, strict=True)])
+    normals = None
+    if has_normals:  # parts without shading normals get their geometric normals
+        normals = np.concatenate([
+            (p["normals"] if p["normals"] is not None
+             else np.repeat(_unit_normals(p["tris"])[:, None, :], 3, axis=1)).astype(fdt)
+            for p in parts])
     nodes, dtris, order = mesh_accelerator(tris)
-    pmf = power[order] / total_power if total_power > 0 else np.zeros(len(order))
-    meshes = Meshes(nodes=nodes, tris=dtris,
-                    normals=arr(normals[order]) if has_normals else None,
-                    material=arr(material[order], np.int32), emit_pmf=arr(pmf),
-                    inv_area=arr(1.0 / area[order]))
-    emissive = np.nonzero(power[order] > 0)[0]
-    rows = (emissive.astype(np.int32), power[order][emissive]) if len(emissive) else None
+    del tris
     outer = np.concatenate([np.full(len(p["tris"]), p.get("outer", -1), np.int32) for p in parts])
-    return meshes, rows, outer[order]
+    if not np.array_equal(order, np.arange(len(order))):  # the BVH's order (Embree keeps the input's)
+        material, area, power, outer = material[order], area[order], power[order], outer[order]
+        normals = normals[order] if has_normals else None
+    pmf = power / total_power if total_power > 0 else np.zeros(len(order))
+    meshes = Meshes(nodes=nodes, tris=dtris, normals=None if normals is None else arr(normals),
+                    material=arr(material, np.int32), emit_pmf=arr(pmf), inv_area=arr(1.0 / area))
+    emissive = np.nonzero(power > 0)[0]
+    rows = (emissive.astype(np.int32), power[emissive]) if len(emissive) else None
+    return meshes, rows, outer
 
 
 def mesh_accelerator(tris):

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .obj_bulk import parse_bulk as _parse_bulk
+
 
 class MeshError(ValueError):
     """A mesh file (or array) that cannot be used: unreadable, empty, bad indices, NaNs."""
@@ -121,10 +123,23 @@ def load_obj(path: str | Path) -> MeshData:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        data = path.read_bytes()
     except OSError as e:
         raise MeshError(f"{path}: cannot read mesh file ({e.strerror or e})") from None
+    arrays = _parse_bulk(data)
+    if arrays is None:  # something the bulk parser leaves to this one: it also names errors
+        arrays = _parse_lines(_decode(data), str(path))
+    return _finish(*arrays, str(path))
 
+
+def _decode(data: bytes) -> str:
+    """The text ``Path.read_text(encoding="utf-8", errors="replace")`` gives (universal newlines)."""
+    return data.decode("utf-8", errors="replace").replace("\r\n", "\n").replace("\r", "\n")
+
+
+def _parse_lines(text: str, name: str):
+    """The line-by-line parser: (vertices (V, 3), faces (F, 3), vn (N, 3), face_n (F, 3)) of
+    ``text``, errors naming ``name``:LINE."""
     verts: list[list[float]] = []
     vnorms: list[list[float]] = []
     n_vt = 0
@@ -135,7 +150,7 @@ def load_obj(path: str | Path) -> MeshData:
         if not parts:
             continue
         key, args = parts[0], parts[1:]
-        where = f"{path}:{lineno}"
+        where = f"{name}:{lineno}"
         if key == "v":
             verts.append(_parse_floats(args, 3, where))
         elif key == "vn":
@@ -162,36 +177,37 @@ def load_obj(path: str | Path) -> MeshData:
                 face_v.append((cv[0], cv[k], cv[k + 1]))
                 face_n.append((cn[0], cn[k], cn[k + 1]))
     if not face_v:
-        raise MeshError(f"{path}: mesh has no faces")
-    return _finish(
-        np.asarray(verts, np.float64).reshape(-1, 3),
-        np.asarray(face_v, np.int64),
-        np.asarray(vnorms, np.float64).reshape(-1, 3),
-        np.asarray(face_n, np.int64),
-        str(path),
-    )
+        raise MeshError(f"{name}: mesh has no faces")
+    return (np.asarray(verts, np.float64).reshape(-1, 3), np.asarray(face_v, np.int64),
+            np.asarray(vnorms, np.float64).reshape(-1, 3), np.asarray(face_n, np.int64))
 
 
 def _finish(vertices, faces, vn, face_n, name: str) -> MeshData:
-    tri = vertices[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    v0 = vertices[faces[:, 0]]
+    cross = np.cross(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+    del v0
     keep = np.any(cross != 0.0, axis=1) & np.all(np.isfinite(cross), axis=1)
     dropped = int(np.count_nonzero(~keep))
     if dropped:
         warnings.warn(f"{name}: dropped {dropped} zero-area triangle(s)", stacklevel=3)
-    faces, face_n, cross = faces[keep], face_n[keep], cross[keep]
+        faces, face_n, cross = faces[keep], face_n[keep], cross[keep]
     if len(faces) == 0:
         raise MeshError(f"{name}: mesh has no faces (all {dropped} triangles have zero area)")
 
     normals = corner = None
-    if len(vn) and np.any(face_n >= 0):
+    has = face_n >= 0
+    if len(vn) and np.any(has):
         unit_vn, ok_vn = _unit(vn)
-        geo, _ = _unit(cross)
-        has = face_n >= 0
-        corner = np.where(has[..., None], unit_vn[np.maximum(face_n, 0)], geo[:, None, :])
-        bad = has & ~ok_vn[np.maximum(face_n, 0)]  # zero-length vn: use the geometric normal
-        corner = np.where(bad[..., None], geo[:, None, :], corner)
-        if has.all() and not bad.any():
+        every = bool(has.all())
+        idx = face_n if every else np.maximum(face_n, 0)
+        corner = unit_vn[idx]
+        bad = ~ok_vn[idx]  # zero-length vn: use the geometric normal
+        if not every:
+            bad |= ~has
+        if bad.any():
+            geo, _ = _unit(cross)
+            corner = np.where(bad[..., None], geo[:, None, :], corner)
+        if every and not bad.any():
             v_to_n = np.full(len(vertices), -1, np.int64)
             v_to_n[faces.ravel()] = face_n.ravel()
             if np.array_equal(v_to_n[faces], face_n):  # each vertex always meets one vn
