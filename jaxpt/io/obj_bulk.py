@@ -269,7 +269,7 @@ def _corners(bp, s, e):
     fl = fe - fs
     if np.any(fl - sign < 1) or np.any(fl - sign > _WF - 1):
         raise _Slow
-    if np.count_nonzero(cls == 2) != np.count_nonzero(sign):
+    if np.count_nonzero(num & (cls == 2)) != np.count_nonzero(sign):
         raise _Slow  # a sign inside a field
     w = int(np.max(fl - sign))
     v = _digit_rows(bp, lo + fs + sign, lo + fe, w, _weights(w)).astype(np.int64)
