@@ -18,6 +18,9 @@ go through ``float`` one by one.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
@@ -35,32 +38,8 @@ _PAD = 32
 _COLS = np.arange(_PAD, dtype=np.uint8)
 _CHUNK = 1 << 23  # bytes per slice of the file (bounds the temporaries)
 _V, _VN, _VT, _F = 1, 2, 3, 4
+THREADS: int | None = None  # threads over the slices (None: the CPUs this process may use)
 _ABSENT = -(2**62)
-
-
-def _group_weights(width: int) -> list[np.ndarray]:
-    """float32 weight vectors over the columns of a right-aligned digit row: group g weighs
-    column k from the right by 10**(k - 6 g) for 6 g <= k < 6 g + 6 (a sum of six digits so
-    weighted is exact in float32, in any order)."""
-    out = []
-    for g in range((width + 5) // 6):
-        w = np.zeros(width, np.float32)
-        for j in range(width):
-            k = width - 1 - j
-            if k // 6 == g:
-                w[j] = 10.0 ** (k % 6)
-        out.append(w)
-    return out
-
-
-_GW = _group_weights(_W)
-_WEIGHTS: dict[int, list] = {}
-
-
-def _weights(width: int) -> list[np.ndarray]:
-    if width not in _WEIGHTS:
-        _WEIGHTS[width] = _group_weights(width)
-    return _WEIGHTS[width]
 
 
 _FIELD = np.zeros(256, np.uint8)  # face corner bytes: 1 digit, 2 sign, 3 slash, 0 other
@@ -85,16 +64,28 @@ def parse_bulk(data: bytes):
     if odd.translate(None, _HIGH) or (odd and any(x in data for x in _UNICODE_BREAKS)):
         return None  # some are line breaks or blanks of the text parser
     check = bool(odd) or b"\\" in data  # non-ASCII and '\' are only allowed in comments
-    counts = np.zeros(3, np.int64)  # v, vn and vt lines so far
+    spans, lo = [], 0
+    while lo < len(data):
+        hi = data.rfind(b"\n", lo, lo + _CHUNK) + 1
+        if hi <= lo:  # a line longer than a chunk
+            hi = data.index(b"\n", lo) + 1
+        spans.append((lo, hi))
+        lo = hi
     out: dict[str, list] = {"v": [], "vn": [], "f": [], "fn": []}
-    lo = 0
+    counts = np.zeros(3, np.int64)  # v, vn and vt lines before the slice
     try:
-        while lo < len(data):
-            hi = data.rfind(b"\n", lo, lo + _CHUNK) + 1
-            if hi <= lo:  # a line longer than a chunk
-                hi = data.index(b"\n", lo) + 1
-            _chunk(data, lo, hi, counts, out, check)
-            lo = hi
+        for part in _map(lambda span: _chunk(data, *span, check), spans):
+            v, vn, faces, n = part
+            out["v"].append(v)
+            out["vn"].append(vn)
+            if faces is not None:  # indices relative to the counts before the slice
+                vi, ti, ni, nv, nvn, nvt, tri = faces
+                vi = _resolve(vi, nv + counts[0])
+                _resolve(ti, nvt + counts[2])
+                ni = _resolve(ni, nvn + counts[1])
+                out["f"].append(vi[tri])
+                out["fn"].append(ni[tri])
+            counts += n
     except _Slow:
         return None
     if not sum(len(f) for f in out["f"]):
@@ -107,9 +98,21 @@ def parse_bulk(data: bytes):
             cat(out["fn"], np.int64))
 
 
-def _chunk(data: bytes, lo: int, hi: int, counts: np.ndarray, out: dict, check: bool) -> None:
-    """Parse the whole lines data[lo:hi] (ending with a newline) into ``out``; ``counts`` holds
-    the v, vn and vt lines before it and is advanced."""
+def _map(f, items):
+    """``map`` over the slices, on a few threads where there are several (numpy's loops
+    release the GIL)."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    workers = min(len(items), THREADS or cpus)
+    if workers <= 1:
+        return map(f, items)
+    with ThreadPoolExecutor(workers) as ex:
+        return list(ex.map(f, items))
+
+
+def _chunk(data: bytes, lo: int, hi: int, check: bool):
+    """Parse the whole lines data[lo:hi] (ending with a newline): (v values, vn values, faces or
+    None, (v, vn, vt) lines in it); faces = (v, vt, vn indices of the corners as written, the v,
+    vn and vt lines before each corner's line within the slice, (T, 3) corners of triangles)."""
     n = hi - lo
     bp = np.full(n + 2 * _PAD, 32, np.uint8)  # the chunk between blanks, for the windows
     bp[_PAD:_PAD + n] = np.frombuffer(data, np.uint8, count=n, offset=lo)
@@ -139,7 +142,7 @@ def _chunk(data: bytes, lo: int, hi: int, counts: np.ndarray, out: dict, check: 
         cut = np.concatenate([[0], cut])
     s, e = cut[0::2], cut[1::2]  # the chunk ends with a newline, so every run ends
     if not len(s):
-        return
+        return np.zeros(0), np.zeros(0), None, np.zeros(3, np.int64)
     first = np.zeros(len(s) + 1, bool)
     first[np.searchsorted(s, np.flatnonzero(b == ord("\n")))] = True
     first[0] = True
@@ -161,23 +164,21 @@ def _chunk(data: bytes, lo: int, hi: int, counts: np.ndarray, out: dict, check: 
 
     # v and vn: their first three numbers
     num = ((tok_key == _V) | (tok_key == _VN)) & (at >= 1) & (at <= 3)
+    v = vn = np.zeros(0)
     if np.any(num):
         vals = _floats(data, lo, bp, s[num], e[num])
         is_v = tok_key[num] == _V
-        out["v"].append(vals[is_v])
-        out["vn"].append(vals[~is_v])
+        v, vn = vals[is_v], vals[~is_v]
 
     # faces
-    before = counts[:, None] + np.stack([np.cumsum(key == k) for k in (_V, _VN, _VT)])
+    before = np.stack([np.cumsum(key == k) for k in (_V, _VN, _VT)])
     corner = (tok_key == _F) & (at >= 1)
+    faces = None
     if np.any(corner):
         fl = np.flatnonzero(key == _F)
-        nv, nvn, nvt = before[:, fl]
         per = n_tok[fl] - 1  # corners per face line
         vi, ti, ni = _corners(bp, s[corner], e[corner])
-        vi = _resolve(vi, np.repeat(nv, per))
-        _resolve(ti, np.repeat(nvt, per))
-        ni = _resolve(ni, np.repeat(nvn, per))
+        nv, nvn, nvt = (np.repeat(c, per) for c in before[:, fl])
         # fan of each polygon around its first corner
         if np.all(per == 3):
             tri = np.arange(len(vi)).reshape(-1, 3)
@@ -187,9 +188,8 @@ def _chunk(data: bytes, lo: int, hi: int, counts: np.ndarray, out: dict, check: 
             base = np.repeat(start, n_tri)
             k = np.arange(int(n_tri.sum())) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri) + 1
             tri = np.stack([base, base + k, base + k + 1], axis=1)
-        out["f"].append(vi[tri])
-        out["fn"].append(ni[tri])
-    counts[:] = before[:, -1]
+        faces = (vi, ti, ni, nv, nvn, nvt, tri)
+    return v, vn, faces, before[:, -1]
 
 
 def _resolve(idx, n):
@@ -207,20 +207,27 @@ def _rows(bp, at, width):
     return sliding_window_view(bp, width)[at + _PAD]
 
 
-def _digit_rows(bp, fs, fe, width, weights):
-    """Values (uint64) of the digit strings [fs, fe) (checked by the caller, at most
-    ``width`` long): their right-aligned rows times the grouped powers of ten."""
+def _digit_rows(bp, fs, fe, width):
+    """Values (uint64) of the digit strings [fs, fe) (checked by the caller, at most ``width``
+    long, ``width`` a multiple of 8): their right-aligned rows, read eight digits at a time."""
     r = _rows(bp, fe - width, width) - np.uint8(48)
     r *= _COLS[:width] >= (width - (fe - fs)).astype(np.uint8)[:, None]
-    return _grouped(r, weights)
+    return _swar(r)
 
 
-def _grouped(d, weights):
-    """sum_k d[:, -1 - k] 10**k as uint64, from float32 sums of six digits."""
-    f = d.astype(np.float32)
-    t = (f @ weights[0]).astype(np.uint64)
-    for g, w in enumerate(weights[1:], 1):
-        t += (f @ w).astype(np.uint64) * np.uint64(10 ** (6 * g))
+def _swar(d):
+    """sum_k d[:, -1 - k] 10**k (uint64) of rows of digit values (n, 8 j): each 8 bytes as one
+    little-endian word, its digits paired, the pairs paired and the fours paired by a multiply
+    and a shift (the classic eight-digit parse), then the words joined."""
+    x = np.ascontiguousarray(d).view("<u8")
+    x = (x * np.uint64(2561)) >> np.uint64(8)
+    x &= np.uint64(0x00FF00FF00FF00FF)
+    x = (x * np.uint64(6553601)) >> np.uint64(16)
+    x &= np.uint64(0x0000FFFF0000FFFF)
+    x = (x * np.uint64(42949672960001)) >> np.uint64(32)
+    t = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        t = t * np.uint64(10**8) + x[:, j]
     return t
 
 
@@ -271,8 +278,8 @@ def _corners(bp, s, e):
         raise _Slow
     if np.count_nonzero(num & (cls == 2)) != np.count_nonzero(sign):
         raise _Slow  # a sign inside a field
-    w = int(np.max(fl - sign))
-    v = _digit_rows(bp, lo + fs + sign, lo + fe, w, _weights(w)).astype(np.int64)
+    w = 8 if np.max(fl - sign) <= 8 else 16
+    v = _digit_rows(bp, lo + fs + sign, lo + fe, w).astype(np.int64)
     v = np.where(sign & (b[fs] == ord("-")), -v, v)
     out = np.full((3, n), _ABSENT, np.int64)
     out[slot, cid] = v
@@ -318,7 +325,7 @@ def _floats(data, lo, bp, s, e):
     fz = np.argmax(nz, axis=1)  # the first non-zero digit
     long |= nz[np.arange(n), fz] & (_W - fz > _SIG)
     d[long] = 0
-    t = _grouped(d, _GW)  # the digits as one integer, the dot as a 0 digit
+    t = _swar(d)  # the digits as one integer, the dot as a 0 digit
     q = np.where(has_d, _W - 1 - np.argmax(dot, axis=1), 0)  # digits after the dot
     right = t % _POW10U[np.minimum(q, 19)]
     m = ((t - right) // np.where(has_d, 10, 1).astype(np.uint64) + right).astype(np.int64)
@@ -337,7 +344,7 @@ def _floats(data, lo, bp, s, e):
         xr = _rows(bp, z - 8, 8) - np.uint8(48)
         if np.any((np.arange(8) >= (8 - np.minimum(xn, 7))[:, None]) & (xr >= 10)):
             raise _Slow
-        xv = _digit_rows(bp, np.maximum(a, z - 7), z, _WF, _weights(_WF)).astype(np.int64)
+        xv = _digit_rows(bp, np.maximum(a, z - 7), z, 8).astype(np.int64)
         x[at] = np.where(cx == ord("-"), -xv, xv)
     e10 = x - q
     slow = long | (np.abs(e10) > 22)
