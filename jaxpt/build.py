@@ -135,7 +135,7 @@ def build_scene(desc: SceneDesc, frame: int = 0, *, dtype=np.float32) -> Scene:
             mp = _mesh_part(desc, i, o, frame)
             mesh_parts.append(mp)
             if has_media:
-                solids.append(_mesh_solid(i, o, mp["tris"]))
+                solids.append(_mesh_solid(i, o, _part_tris(mp)))
             continue
         m = object_to_world(o.frame(frame))
         lin = m[:, :3]
@@ -327,7 +327,7 @@ def medium_layout(desc: SceneDesc, frame: int = 0) -> tuple[dict, int]:
     solids = []
     for i, o in enumerate(desc.objects):
         if o.kind == "mesh":
-            solids.append(_mesh_solid(i, o, _mesh_part(desc, i, o, frame)["tris"]))
+            solids.append(_mesh_solid(i, o, _part_tris(_mesh_part(desc, i, o, frame))))
         else:
             solids.append(_prim_solid(i, o, object_to_world(o.frame(frame))))
     eye = np.asarray(desc.camera.frame(frame).eye, np.float64)
@@ -370,33 +370,50 @@ def _load_mesh(desc: SceneDesc, index: int, o):
                              o.mesh_line or o.line) from None
         per_vertex = mesh.normals is not None and (
             mesh.corner_normals is None
-            or np.array_equal(mesh.corner_normals.view(np.uint64), mesh.normals[mesh.faces].view(np.uint64)))
+            or np.array_equal(mesh.corner_normals.view(np.uint64),
+                                                   np.take(mesh.normals, mesh.faces, axis=0).view(np.uint64)))
         _MESH_CACHE[key] = mesh, per_vertex
     return _MESH_CACHE[key]
 
 
 def _mesh_part(desc: SceneDesc, index: int, o, frame: int) -> dict:
-    """World-space triangles (float64) of one mesh object, with normals, material, power.
-    Vertices (and vertex normals) are transformed before they are gathered into corners: the
-    same numbers as transforming every corner, at a third of the work or less."""
+    """One mesh object in world space: its vertices ``wv`` (V, 3) float64 and the vertex indices
+    of its triangles' corners ``corners`` (F, 3) (:func:`_part_tris` gathers the two), unit
+    shading normals per vertex ``vn`` (V, 3) or per corner ``cn`` (F, 3, 3) (or neither),
+    material, area, power. Vertices and vertex normals are transformed before they are gathered
+    into corners: the numbers of transforming every corner, at a fraction of the work."""
     mesh, per_vertex = _load_mesh(desc, index, o)
     m = object_to_world(o.frame(frame))
     lin, tr = m[:, :3], m[:, 3]
-    # a mirroring transform flips the winding: keep fronts outside
-    corners = mesh.faces[:, [0, 2, 1]] if np.linalg.det(lin) < 0 else mesh.faces
-    tris = (mesh.vertices @ lin.T + tr)[corners]
+    flip = np.linalg.det(lin) < 0  # a mirroring transform flips the winding: keep fronts outside
+    corners = mesh.faces[:, [0, 2, 1]] if flip else mesh.faces
+    wv = mesh.vertices @ lin.T + tr
     normals = mesh.normals if per_vertex else mesh.shading_normals
     if normals is not None:
-        nm = np.linalg.inv(lin).T
+        nm = np.linalg.inv(lin).T  # normals transform by L^-T
         normals = normals @ nm.T
         normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-300)
-        normals = normals[corners] if per_vertex else (
-            normals[:, [0, 2, 1]] if np.linalg.det(lin) < 0 else normals)
-    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=-1)
+        if flip and not per_vertex:
+            normals = normals[:, [0, 2, 1]]
+    v0 = np.take(wv, corners[:, 0], axis=0)
+    cross = np.cross(np.take(wv, corners[:, 1], axis=0) - v0, np.take(wv, corners[:, 2], axis=0) - v0)
+    area = 0.5 * np.linalg.norm(cross, axis=-1)
     mat = desc.materials[o.material]
     lum = mat.emittance * luminance(mat.rgb) if mat.is_emitter else 0.0
-    return dict(index=index, tris=tris, normals=normals, material=o.material, area=area,
-                power=lum * area)
+    return dict(index=index, wv=wv, corners=corners, vn=normals if per_vertex else None,
+                cn=None if per_vertex else normals, material=o.material, area=area, power=lum * area)
+
+
+def _part_tris(part, dtype=np.float64) -> np.ndarray:
+    """(F, 3, 3) world-space corners of a :func:`_mesh_part` (in ``dtype``)."""
+    return np.take(part["wv"].astype(dtype, copy=False), part["corners"], axis=0)
+
+
+def _part_normals(part, dtype):
+    """(F, 3, 3) shading normals of a :func:`_mesh_part` in ``dtype``, or None."""
+    if part["vn"] is not None:
+        return np.take(part["vn"].astype(dtype), part["corners"], axis=0)
+    return None if part["cn"] is None else part["cn"].astype(dtype)
 
 
 def _build_meshes(parts, total_power, arr, fdt):
@@ -410,24 +427,25 @@ def _build_meshes(parts, total_power, arr, fdt):
 
         warnings.warn(f"{int((~keep).sum())} mesh triangles have zero area after transforming; dropped",
                       stacklevel=3)
-        parts = [dict(p, tris=p["tris"][p["area"] > 0], area=p["area"][p["area"] > 0],
+        parts = [dict(p, corners=p["corners"][p["area"] > 0], area=p["area"][p["area"] > 0],
                       power=p["power"][p["area"] > 0], outer=p.get("outer", -1),
-                      normals=None if p["normals"] is None else p["normals"][p["area"] > 0])
+                      cn=None if p["cn"] is None else p["cn"][p["area"] > 0])
                  for p in parts]
-    tris = np.concatenate([p["tris"].astype(np.float32) for p in parts])
-    material = np.concatenate([np.full(len(p["tris"]), p["material"], np.int32) for p in parts])
+    tris = np.concatenate([_part_tris(p, np.float32) for p in parts])
+    material = np.concatenate([np.full(len(p["area"]), p["material"], np.int32) for p in parts])
     area = np.concatenate([p["area"] for p in parts])
     power = np.concatenate([p["power"] for p in parts])
-    has_normals = any(p["normals"] is not None for p in parts)
-    normals = None
+    normals = [_part_normals(p, fdt) for p in parts]
+    has_normals = any(n is not None for n in normals)
     if has_normals:  # parts without shading normals get their geometric normals
         normals = np.concatenate([
-            (p["normals"] if p["normals"] is not None
-             else np.repeat(_unit_normals(p["tris"])[:, None, :], 3, axis=1)).astype(fdt)
-            for p in parts])
+            np.repeat(_unit_normals(_part_tris(p))[:, None, :], 3, axis=1).astype(fdt) if n is None else n
+            for p, n in zip(parts, normals, strict=True)])
+    else:
+        normals = None
     nodes, dtris, order = mesh_accelerator(tris)
     del tris
-    outer = np.concatenate([np.full(len(p["tris"]), p.get("outer", -1), np.int32) for p in parts])
+    outer = np.concatenate([np.full(len(p["area"]), p.get("outer", -1), np.int32) for p in parts])
     if not np.array_equal(order, np.arange(len(order))):  # the BVH's order (Embree keeps the input's)
         material, area, power, outer = material[order], area[order], power[order], outer[order]
         normals = normals[order] if has_normals else None

@@ -183,8 +183,8 @@ def _parse_lines(text: str, name: str):
 
 
 def _finish(vertices, faces, vn, face_n, name: str) -> MeshData:
-    v0 = vertices[faces[:, 0]]
-    cross = np.cross(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+    v0 = np.take(vertices, faces[:, 0], axis=0)
+    cross = np.cross(np.take(vertices, faces[:, 1], axis=0) - v0, np.take(vertices, faces[:, 2], axis=0) - v0)
     del v0
     keep = np.any(cross != 0.0, axis=1) & np.all(np.isfinite(cross), axis=1)
     dropped = int(np.count_nonzero(~keep))
@@ -200,8 +200,8 @@ def _finish(vertices, faces, vn, face_n, name: str) -> MeshData:
         unit_vn, ok_vn = _unit(vn)
         every = bool(has.all())
         idx = face_n if every else np.maximum(face_n, 0)
-        corner = unit_vn[idx]
-        bad = ~ok_vn[idx]  # zero-length vn: use the geometric normal
+        corner = np.take(unit_vn, idx, axis=0)
+        bad = ~np.take(ok_vn, idx)  # zero-length vn: use the geometric normal
         if not every:
             bad |= ~has
         if bad.any():
@@ -210,7 +210,7 @@ def _finish(vertices, faces, vn, face_n, name: str) -> MeshData:
         if every and not bad.any():
             v_to_n = np.full(len(vertices), -1, np.int64)
             v_to_n[faces.ravel()] = face_n.ravel()
-            if np.array_equal(v_to_n[faces], face_n):  # each vertex always meets one vn
+            if np.array_equal(np.take(v_to_n, faces), face_n):  # each vertex always meets one vn
                 normals = np.zeros_like(vertices)
                 used = v_to_n >= 0
                 normals[used] = unit_vn[v_to_n[used]]

@@ -83,8 +83,8 @@ def parse_bulk(data: bytes):
                 vi = _resolve(vi, nv + counts[0])
                 _resolve(ti, nvt + counts[2])
                 ni = _resolve(ni, nvn + counts[1])
-                out["f"].append(vi[tri])
-                out["fn"].append(ni[tri])
+                out["f"].append(vi.reshape(-1, 3) if tri is None else np.take(vi, tri))
+                out["fn"].append(ni.reshape(-1, 3) if tri is None else np.take(ni, tri))
             counts += n
     except _Slow:
         return None
@@ -112,7 +112,8 @@ def _map(f, items):
 def _chunk(data: bytes, lo: int, hi: int, check: bool):
     """Parse the whole lines data[lo:hi] (ending with a newline): (v values, vn values, faces or
     None, (v, vn, vt) lines in it); faces = (v, vt, vn indices of the corners as written, the v,
-    vn and vt lines before each corner's line within the slice, (T, 3) corners of triangles)."""
+    vn and vt lines before each corner's line within the slice, (T, 3) corners of the
+    triangles or None where every face is a triangle)."""
     n = hi - lo
     bp = np.full(n + 2 * _PAD, 32, np.uint8)  # the chunk between blanks, for the windows
     bp[_PAD:_PAD + n] = np.frombuffer(data, np.uint8, count=n, offset=lo)
@@ -180,9 +181,8 @@ def _chunk(data: bytes, lo: int, hi: int, check: bool):
         vi, ti, ni = _corners(bp, s[corner], e[corner])
         nv, nvn, nvt = (np.repeat(c, per) for c in before[:, fl])
         # fan of each polygon around its first corner
-        if np.all(per == 3):
-            tri = np.arange(len(vi)).reshape(-1, 3)
-        else:
+        tri = None  # triangles only: the corners in order
+        if not np.all(per == 3):
             start = np.cumsum(per) - per
             n_tri = per - 2
             base = np.repeat(start, n_tri)
