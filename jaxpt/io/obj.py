@@ -22,6 +22,13 @@ Supported statements: ``v x y z [w]`` (w ignored), ``vn``, ``vt`` (ignored), ``f
 ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn`` corners, negative (relative) indices, polygons
 (fan-triangulated around their first corner), ``#`` comments and ``\\`` line continuation.
 Other statements (``o g s usemtl mtllib l p`` ...) are ignored.
+
+Two parsers read them: the vectorised one of :mod:`jaxpt.io.obj_bulk` (whole-array numpy over
+slices of the file, on a few threads) reads the file first and gives the arrays; where it meets
+anything it leaves alone, an error among them, the line-by-line parser below reads the file
+instead and gives the same arrays or the error with its FILE:LINE. A 1.31 M-triangle icosphere
+(142 MB as ``write_obj`` writes it) loads in about 2.4 s on a 2-core machine, against 14-16 s
+line by line.
 """
 
 from __future__ import annotations

@@ -1,19 +1,23 @@
 """The vectorised OBJ parser behind ``obj.load_obj`` (numpy only).
 
 :func:`parse_bulk` reads the statements ``obj._parse_lines`` (the line-by-line parser) reads and
-gives the same arrays, bit for bit, in whole-array numpy operations over slices of the file: the
-bytes are classified through a table, tokens are runs of non-blank bytes, a line's first token is
-its keyword, and the numbers are converted by arithmetic on their digits. It returns None for
-anything it does not judge itself: every error (a bad number or corner, an index out of range, a
-line with too few numbers or corners, no faces), a ``\\`` line continuation, control characters,
-non-ASCII bytes outside comments, a corner of more than three fields; ``load_obj`` then runs the
-line-by-line parser, which gives the result or the error with its FILE:LINE.
+gives the same arrays, bit for bit, in whole-array numpy operations over slices of the file (8 MB
+of whole lines each, on a few threads: numpy's loops release the GIL): tokens are runs of
+non-blank bytes, a line's first token is its keyword, numbers and face indices are read from
+their digits. It returns None for anything it does not judge itself: every error (a bad number
+or corner, an index out of range, a line with too few numbers or corners, no faces), a ``\\``
+line continuation, control characters, non-ASCII bytes outside comments, a corner of more than
+three fields, an underscore in a number; ``load_obj`` then runs the line-by-line parser, which
+gives the result or the error with its FILE:LINE.
 
-Numbers: a token ``[+-]digits[.digits][(e|E)[+-]digits]`` of at most 18 mantissa digits and a
-decimal exponent within 22 is converted as ``m * 10**e10`` in double-double arithmetic and rounded
-to the nearest double, which is what ``float`` gives (correct rounding) wherever the estimate lies
-clear of a midpoint between two doubles; the rest (more digits, larger exponents, near-midpoints)
-go through ``float`` one by one.
+Digits are read eight at a time: the bytes of a digit string, right-aligned in a row of 8, 16 or
+24, are 64-bit words whose digits a multiply and a shift pair up (twice more for fours and eights).
+Numbers: a token ``[+-]digits[.digits][(e|E)[+-]digits]`` of at most 18 digits from its first
+non-zero one and a decimal exponent within 22 is ``m * 10**e10``: exact products or quotients of
+doubles where m < 2**53 (one rounding, as ``float`` rounds), and for larger m double-double
+arithmetic rounded to the nearest double wherever the estimate lies clear of a midpoint between
+two doubles; the rest (more digits, larger exponents, near-midpoints) go through ``float`` one by
+one.
 """
 
 from __future__ import annotations
@@ -31,10 +35,9 @@ _POW10U = 10 ** np.arange(20, dtype=np.uint64)
 _UNICODE_BREAKS = (b"\xc2\x85", b"\xe2\x80\xa8", b"\xe2\x80\xa9")
 _POW10 = np.array([float(10**k) for k in range(23)])  # exact doubles
 _W = 24  # window of a number's mantissa (its digits and dot, the sign left of it)
-_WF = 16  # window of a face index: sign and 15 digits
-_WC = 32  # window of a face corner
+_WF = 16  # characters of a face index: a sign and 15 digits
 _SIG = 18  # columns from a mantissa's first non-zero digit converted here (m < 1e18)
-_PAD = 32
+_PAD = 32  # blanks either side of a slice, for the rows read at its ends
 _COLS = np.arange(_PAD, dtype=np.uint8)
 _CHUNK = 1 << 23  # bytes per slice of the file (bounds the temporaries)
 _V, _VN, _VT, _F = 1, 2, 3, 4
