@@ -41,7 +41,7 @@ _PAD = 32  # blanks either side of a slice, for the rows read at its ends
 _COLS = np.arange(_PAD, dtype=np.uint8)
 _CHUNK = 1 << 23  # bytes per slice of the file (bounds the temporaries)
 _V, _VN, _VT, _F = 1, 2, 3, 4
-THREADS: int | None = None  # threads over the slices (None: the CPUs this process may use)
+THREADS: int | None = None  # threads over the slices (None: the CPUs this process may use, 8 at most)
 _ABSENT = -(2**62)
 
 
@@ -89,7 +89,7 @@ def parse_bulk(data: bytes):
                 out["f"].append(vi.reshape(-1, 3) if tri is None else np.take(vi, tri))
                 out["fn"].append(ni.reshape(-1, 3) if tri is None else np.take(ni, tri))
             counts += n
-    except _Slow:
+    except (_Slow, ValueError, IndexError):  # the line-by-line parser has the last word
         return None
     if not sum(len(f) for f in out["f"]):
         return None  # no faces: the error is the line-by-line parser's
@@ -105,7 +105,7 @@ def _map(f, items):
     """``map`` over the slices, on a few threads where there are several (numpy's loops
     release the GIL)."""
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    workers = min(len(items), THREADS or cpus)
+    workers = min(len(items), THREADS or min(cpus, 8))
     if workers <= 1:
         return map(f, items)
     with ThreadPoolExecutor(workers) as ex:
