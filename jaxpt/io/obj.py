@@ -22,6 +22,13 @@ Supported statements: ``v x y z [w]`` (w ignored), ``vn``, ``vt`` (ignored), ``f
 ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn`` corners, negative (relative) indices, polygons
 (fan-triangulated around their first corner), ``#`` comments and ``\\`` line continuation.
 Other statements (``o g s usemtl mtllib l p`` ...) are ignored.
+
+Two parsers read them: the vectorised one of :mod:`jaxpt.io.obj_bulk` (whole-array numpy over
+slices of the file, on a few threads) reads the file first and gives the arrays; where it meets
+anything it leaves alone, an error among them, the line-by-line parser below reads the file
+instead and gives the same arrays or the error with its FILE:LINE. A 1.31 M-triangle icosphere
+(142 MB as ``write_obj`` writes it) loads in about 2.4 s on a 2-core machine, against 14-16 s
+line by line.
 """
 
 from __future__ import annotations
@@ -32,6 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .obj_bulk import parse_bulk as _parse_bulk
 
 
 class MeshError(ValueError):
@@ -121,10 +130,23 @@ def load_obj(path: str | Path) -> MeshData:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        data = path.read_bytes()
     except OSError as e:
         raise MeshError(f"{path}: cannot read mesh file ({e.strerror or e})") from None
+    arrays = _parse_bulk(data)
+    if arrays is None:  # something the bulk parser leaves to this one: it also names errors
+        arrays = _parse_lines(_decode(data), str(path))
+    return _finish(*arrays, str(path))
 
+
+def _decode(data: bytes) -> str:
+    """The text ``Path.read_text(encoding="utf-8", errors="replace")`` gives (universal newlines)."""
+    return data.decode("utf-8", errors="replace").replace("\r\n", "\n").replace("\r", "\n")
+
+
+def _parse_lines(text: str, name: str):
+    """The line-by-line parser: (vertices (V, 3), faces (F, 3), vn (N, 3), face_n (F, 3)) of
+    ``text``, errors naming ``name``:LINE."""
     verts: list[list[float]] = []
     vnorms: list[list[float]] = []
     n_vt = 0
@@ -135,7 +157,7 @@ def load_obj(path: str | Path) -> MeshData:
         if not parts:
             continue
         key, args = parts[0], parts[1:]
-        where = f"{path}:{lineno}"
+        where = f"{name}:{lineno}"
         if key == "v":
             verts.append(_parse_floats(args, 3, where))
         elif key == "vn":
@@ -162,39 +184,40 @@ def load_obj(path: str | Path) -> MeshData:
                 face_v.append((cv[0], cv[k], cv[k + 1]))
                 face_n.append((cn[0], cn[k], cn[k + 1]))
     if not face_v:
-        raise MeshError(f"{path}: mesh has no faces")
-    return _finish(
-        np.asarray(verts, np.float64).reshape(-1, 3),
-        np.asarray(face_v, np.int64),
-        np.asarray(vnorms, np.float64).reshape(-1, 3),
-        np.asarray(face_n, np.int64),
-        str(path),
-    )
+        raise MeshError(f"{name}: mesh has no faces")
+    return (np.asarray(verts, np.float64).reshape(-1, 3), np.asarray(face_v, np.int64),
+            np.asarray(vnorms, np.float64).reshape(-1, 3), np.asarray(face_n, np.int64))
 
 
 def _finish(vertices, faces, vn, face_n, name: str) -> MeshData:
-    tri = vertices[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    v0 = np.take(vertices, faces[:, 0], axis=0)
+    cross = np.cross(np.take(vertices, faces[:, 1], axis=0) - v0, np.take(vertices, faces[:, 2], axis=0) - v0)
+    del v0
     keep = np.any(cross != 0.0, axis=1) & np.all(np.isfinite(cross), axis=1)
     dropped = int(np.count_nonzero(~keep))
     if dropped:
         warnings.warn(f"{name}: dropped {dropped} zero-area triangle(s)", stacklevel=3)
-    faces, face_n, cross = faces[keep], face_n[keep], cross[keep]
+        faces, face_n, cross = faces[keep], face_n[keep], cross[keep]
     if len(faces) == 0:
         raise MeshError(f"{name}: mesh has no faces (all {dropped} triangles have zero area)")
 
     normals = corner = None
-    if len(vn) and np.any(face_n >= 0):
+    has = face_n >= 0
+    if len(vn) and np.any(has):
         unit_vn, ok_vn = _unit(vn)
-        geo, _ = _unit(cross)
-        has = face_n >= 0
-        corner = np.where(has[..., None], unit_vn[np.maximum(face_n, 0)], geo[:, None, :])
-        bad = has & ~ok_vn[np.maximum(face_n, 0)]  # zero-length vn: use the geometric normal
-        corner = np.where(bad[..., None], geo[:, None, :], corner)
-        if has.all() and not bad.any():
+        every = bool(has.all())
+        idx = face_n if every else np.maximum(face_n, 0)
+        corner = np.take(unit_vn, idx, axis=0)
+        bad = ~np.take(ok_vn, idx)  # zero-length vn: use the geometric normal
+        if not every:
+            bad |= ~has
+        if bad.any():
+            geo, _ = _unit(cross)
+            corner = np.where(bad[..., None], geo[:, None, :], corner)
+        if every and not bad.any():
             v_to_n = np.full(len(vertices), -1, np.int64)
             v_to_n[faces.ravel()] = face_n.ravel()
-            if np.array_equal(v_to_n[faces], face_n):  # each vertex always meets one vn
+            if np.array_equal(np.take(v_to_n, faces), face_n):  # each vertex always meets one vn
                 normals = np.zeros_like(vertices)
                 used = v_to_n >= 0
                 normals[used] = unit_vn[v_to_n[used]]
