@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import math
 import os
 import sys
@@ -62,7 +61,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_scenes import (_LLVM, ROOT, _load, _rel, comparison_arguments, cpu_model, reference,  # noqa: E402
-                          remake_table, summarise)
+                          remake_table, summarise, write_results)
 
 SCENE = ROOT / "scenes" / "mesh.txt"
 MESH_NAME = "icosphere.obj"
@@ -348,14 +347,10 @@ def main(argv=None) -> int:
             last = (rec["wall_seconds"], tris)
             res["load_end"], res["wall_seconds"] = _load(), round(time.perf_counter() - t_start, 1)
             res["targets"] = targets(res)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+            write_results(out, res)
     res["load_end"], res["wall_seconds"] = _load(), round(time.perf_counter() - t_start, 1)
     res["targets"] = targets(res)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(table(res))
-    print(table(res))
+    write_results(out, res, table)
     return 0
 
 

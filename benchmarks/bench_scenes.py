@@ -247,6 +247,16 @@ def comparison_arguments(p, *, rounds, ref_spp, ref_chunk, out):
     p.add_argument("--table", metavar="JSON", help="only remake the Markdown table of a result JSON")
 
 
+def write_results(out: Path, res: dict, table=None) -> None:
+    """``res`` to ``out``.json (after every case, so an interrupted run keeps what it measured);
+    with ``table``, also its Markdown table to ``out``.md and stdout."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    if table is not None:
+        out.with_suffix(".md").write_text(table(res))
+        print(table(res))
+
+
 def remake_table(path, table) -> int:
     """Writes and prints the Markdown table (``table(result)``) of the result JSON ``path``."""
     res = json.loads(Path(path).read_text())
@@ -291,10 +301,8 @@ def main(argv=None) -> int:
         for name in a.scenes.split(","):
             res["scenes"].append(bench_scene(name, a, Path(a.ref_dir), devices, variant))
             res["load_end"], res["wall_seconds"] = _load(), round(time.perf_counter() - t0, 1)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(table(res))
-    print(table(res))
+            write_results(out, res)
+    write_results(out, res, table)
     return 0
 
 
