@@ -95,3 +95,18 @@ def _release_compiled_programs():
     process by gigabytes."""
     yield
     jax.clear_caches()
+
+
+# The test files in decreasing order of their time on the 2-core machine (most of it compiling),
+# so that pytest-xdist's per-file scheduling (--dist loadfile) hands out the long files first and
+# the two workers finish together instead of one idling while the other runs a long file last.
+# Only the order of files changes; the tests inside a file keep theirs.
+LONGEST_FIRST = ("test_render", "test_param_grad", "test_stability", "test_param_grad_lens_media",
+                 "test_mesh_render", "test_workers", "test_replay", "test_media", "test_cli",
+                 "test_distributed", "test_fusion", "test_grad", "test_embree", "test_first_use",
+                 "test_converge", "test_bvh", "test_bench", "test_codegen", "test_pallas_bvh")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
