@@ -37,7 +37,8 @@ from jaxpt.render import RenderSession  # noqa: E402
 from jaxpt.io.scene_file import parse_scene  # noqa: E402
 
 
-def _rays(n, seed=0):
+def probe_rays(n, seed=0):
+    """``n`` unit rays at the unit icosphere: half from inside, half from outside aimed at it."""
     rng = np.random.default_rng(seed)
     o = np.concatenate([rng.uniform(-0.25, 0.25, (n // 2, 3)), rng.normal(size=(n - n // 2, 3)) * 1.5])
     d = rng.uniform(-0.45, 0.45, (n, 3)) - o
@@ -56,7 +57,7 @@ def _best(fn, repeat):
 
 def ray_rates(tv, n_rays, repeat, xla_rays):
     """Rays/s of nearest and any hit on the triangles ``tv`` (F, 3, 3) float32."""
-    o, d = _rays(n_rays)
+    o, d = probe_rays(n_rays)
     tmin = np.zeros(n_rays, np.float32)
     tmax = np.full(n_rays, np.inf, np.float32)
     out = {}

@@ -38,14 +38,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 T0 = time.perf_counter()
 
 
-def _rays(n, seed=0):
-    rng = np.random.default_rng(seed)
-    o = np.concatenate([rng.uniform(-0.25, 0.25, (n // 2, 3)), rng.normal(size=(n - n // 2, 3)) * 1.5])
-    d = rng.uniform(-0.45, 0.45, (n, 3)) - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return o.astype(np.float32), d.astype(np.float32)
-
-
 def _err(e):
     tb = traceback.format_exc().strip().splitlines()
     return dict(error=f"{type(e).__name__}: {str(e)[:3000]}", traceback_tail=tb[-12:])
@@ -98,7 +90,9 @@ def ray_cases(tv, a, row):
     jax.block_until_ready([p.f for p in pns.values()])
     row["pallas_layout_s"] = (time.perf_counter() - t0) / len(pns)
     n = a.rays
-    o, d = _rays(n)
+    from bench_embree import probe_rays  # the same rays as bench_embree.py
+
+    o, d = probe_rays(n)
     args = (jnp.asarray(o), jnp.asarray(d), jnp.full((n,), jnp.inf, jnp.float32),
             jnp.zeros((n,), jnp.float32))
     for any_hit in (False, True):
