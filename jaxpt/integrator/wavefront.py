@@ -19,7 +19,7 @@ import numpy as np
 
 from ..kernels import media as medium_k
 from ..kernels import sampling
-from ..kernels.fusion import fence, fences, traced_one
+from ..kernels.fusion import fence, fences, on_cpu, traced_one
 from ..kernels.camera import generate_ray
 from ..kernels.film import FilmLayout, film_point
 from ..kernels.lights import light_pdf, power_heuristic, power_heuristic_inv, sample_light
@@ -124,12 +124,6 @@ def _permute_lanes(st: PoolState, variant: str) -> PoolState:
     return st._replace(**moved)
 
 
-def _on_cpu() -> bool:
-    """Whether the program is traced for XLA's CPU backend: the layouts chosen for its loop
-    vectorizer (per-lane copies of scalars, the prefix count below) are not used elsewhere."""
-    return jax.default_backend() == "cpu"
-
-
 def _running_count(flags):
     """Inclusive prefix count of a (P,) boolean, as int32: ``cumsum(flags)``, bit for bit. For
     pools of a multiple of 128 lanes the count within each row of 128 is a product with a
@@ -137,7 +131,7 @@ def _running_count(flags):
     column of row totals is a prefix sum; XLA's CPU prefix sum over the whole pool (a
     reduce-window) took about 3% of the seed scene's pass."""
     n = flags.shape[0]
-    if n % 128 or not _on_cpu():  # (on a GPU the product made the pass take 2.5x longer to compile)
+    if n % 128 or not on_cpu():  # (on a GPU the product made the pass take 2.5x longer to compile)
         return jnp.cumsum(flags, dtype=jnp.int32)
     x = flags.reshape(n // 128, 128).astype(jnp.float32)
     tri = jnp.triu(jnp.ones((128, 128), jnp.float32))
@@ -336,7 +330,7 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
             # loop's state read in a per-lane fusion is loaded again for every lane, and LLVM then
             # leaves the loop unvectorized (the camera was a tenth of the seed scene's pass).
             ids = jnp.where(give, new_id, 0)
-            if _on_cpu():
+            if on_cpu():
                 ids, seeds, passes = fence((ids, jnp.full((P,), seed), jnp.full((P,), pass_index)))
                 co, cd, ckey, cs = cam_fn(ids, seeds, passes)
             else:

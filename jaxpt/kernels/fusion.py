@@ -44,6 +44,13 @@ def fences(one):
         _ONE.reset(token)
 
 
+def on_cpu() -> bool:
+    """Whether programs are traced for XLA's CPU backend, where the layouts chosen for its loop
+    vectorizer (fences, per-lane copies of scalars, the integrator's prefix count, the nearest
+    hit's chain of minimums) are used; on a GPU they only lengthen the compile."""
+    return jax.default_backend() == "cpu"
+
+
 def traced_one(x, dtype):
     """A floating 1.0 XLA cannot see through, from any traced integer ``x`` (1.0 for x >= 0,
     2.0 otherwise: callers pass a count); ``fence`` branches on ``one > 0``."""

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .fusion import fence
+from .fusion import fence, on_cpu
 from .vecmath import apply_affine, apply_linear, dot, finite_tangent, matvec, normalize, safe_div
 
 KIND_CUBE, KIND_SPHERE, KIND_MESH = 0, 1, 2
@@ -250,7 +250,7 @@ def nearest_hit_lanes(scene, o, d, tmin=0.0, mesh_tmax=None, mesh_any_hit: bool 
                    prim=jnp.full(o.shape[:1], -1, jnp.int32), b1=z, b2=z)
     T = fence(jax.lax.optimization_barrier(jnp.concatenate(rows, axis=0)))
     n = T.shape[0]
-    if n <= _UNROLL and jax.default_backend() == "cpu":
+    if n <= _UNROLL and on_cpu():
         # a chain of minimums over the rows: elementwise, it joins the fusion that reads it
         # (a reduce over the rows was a separate, slow library call on the CPU)
         t = T[0]
