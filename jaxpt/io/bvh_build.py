@@ -55,6 +55,12 @@ class BVH:
     def n_nodes(self) -> int:
         return len(self.offset)
 
+    def node_arrays(self, index_dtype=np.int64):
+        """(bounds_min, bounds_max) as float32 and (offset, count) as ``index_dtype``: what a
+        device layout is packed from."""
+        return (np.asarray(self.bounds_min, np.float32), np.asarray(self.bounds_max, np.float32),
+                np.asarray(self.offset, index_dtype), np.asarray(self.count, index_dtype))
+
     def reorder(self, tri_vertices: np.ndarray) -> np.ndarray:
         """(F, 3, 3) float32 triangles in the BVH's leaf order."""
         return np.asarray(tri_vertices, np.float32)[self.prim_order]

@@ -121,10 +121,7 @@ def device_bvh(bvh, tri_vertices, width: int | None = None) -> tuple[BVHNodes, T
         raise ValueError(f"BVH width must be 2 or 4, got {width}")
     if width == 4:
         return _device_bvh4(bvh, tv), triangles_from_array(tv)
-    bmin = np.asarray(bvh.bounds_min, np.float32)
-    bmax = np.asarray(bvh.bounds_max, np.float32)
-    off = np.asarray(bvh.offset, np.int32)
-    cnt = np.asarray(bvh.count, np.int32)
+    bmin, bmax, off, cnt = bvh.node_arrays(np.int32)
     n = len(off)
     inner = np.flatnonzero(cnt == 0)
     leaf = np.flatnonzero(cnt > 0)
@@ -163,10 +160,7 @@ def _device_bvh4(bvh, tv) -> BVHNodes:
     component-major (lo x of slots 0-3, lo y, lo z, hi x, hi y, hi z), columns 24-27 the int32
     bits of the children's row indices (-1: empty slot), 28-31 padding. A triangle's row:
     columns 0-8 its corners v0, v1, v2. Row r >= n_inner is reordered triangle r - n_inner."""
-    bmin = np.asarray(bvh.bounds_min, np.float32)
-    bmax = np.asarray(bvh.bounds_max, np.float32)
-    off = np.asarray(bvh.offset, np.int64)
-    cnt = np.asarray(bvh.count, np.int64)
+    bmin, bmax, off, cnt = bvh.node_arrays()
     F = len(tv)
     inner = cnt == 0
     if not inner[0]:  # a single leaf: one node holding it

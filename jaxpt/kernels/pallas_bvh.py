@@ -107,10 +107,7 @@ def threaded_layout(bvh, tv, prim_ids=None) -> tuple[np.ndarray, np.ndarray]:
     reordered triangle j reports ``prim_ids[j]`` (default: j)."""
     if bvh.max_leaf_size > 1:
         raise ValueError(f"BVH leaves hold up to {bvh.max_leaf_size} triangles; the kernel handles 1")
-    bmin = np.asarray(bvh.bounds_min, np.float32)
-    bmax = np.asarray(bvh.bounds_max, np.float32)
-    off = np.asarray(bvh.offset, np.int64)
-    cnt = np.asarray(bvh.count, np.int64)
+    bmin, bmax, off, cnt = bvh.node_arrays()
     n = len(off)
     inner = cnt == 0
     f = np.zeros((n, ROW), np.float32)
