@@ -414,12 +414,13 @@ def test_early_ctrl_c_in_main(monkeypatch, capsys):
 def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
     """``--spp 2000000000`` at 16x16: the render starts compiling about as soon as JAX is up (no
     plan of every pass), and a Ctrl-C once passes have run stops it with exit 130, one line that
-    says so, and the image of the passes done. A Ctrl-C during compilation (the second run's,
-    from the cache) writes nothing."""
+    says so, and the image of the passes done. A Ctrl-C during compilation writes nothing: it is
+    sent the moment the first run says "compiling", and that run compiles cold (seconds), so the
+    signal always lands before the first pass; the second run then finds the program cached."""
     (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=1))
     args = [sys.executable, "-m", "jaxpt", "render", "box.txt", "--spp", "2000000000", "--depth", "1",
             "--spp-per-pass", "1", "--json"]
-    for stop_after, out in (("compiled in", "late.exr"), ("compiling", "early.exr")):
+    for stop_after, out in (("compiling", "early.exr"), ("compiled in", "late.exr")):
         t0 = time.perf_counter()
         p = subprocess.Popen([*args, "--out", out], cwd=tmp_path,
                              env=_env(JAXPT_CPU_DEVICES="1", JAXPT_CACHE_DIR=str(tmp_path / "cache")),
@@ -434,7 +435,8 @@ def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
                     t_plan = time.perf_counter() - t0
                 if stop_after in ln:
                     break
-            time.sleep(1.0 if stop_after == "compiled in" else 0.2)
+            if stop_after == "compiled in":
+                time.sleep(1.0)
             p.send_signal(signal.SIGINT)
             stdout, rest = p.communicate(timeout=120)
         finally:
@@ -447,7 +449,7 @@ def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
             assert "of 2000000000 spp" in line
             rep = json.loads(stdout)
             assert rep["interrupted"] is True and 0 < rep["spp"] < 2000000000
-            assert rep["compile_cached"] is False and rep["spp_requested"] == 2000000000
+            assert rep["compile_cached"] is True and rep["spp_requested"] == 2000000000
             assert read_image(tmp_path / out).shape == (16, 16, 3)
         else:  # the compilation finishes, then no pass runs
             said = [ln for ln in rest.splitlines() if "interrupted" in ln]
