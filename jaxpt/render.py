@@ -25,8 +25,8 @@ from .io.description import MAX_SPP
 from .metrics import PassNoise
 from .scene import Scene
 from .kernels.vecmath import round_up
-from .integrator.passes import (compiler_options, default_pool_size, default_spp_per_pass, pass_step,
-                                pass_step_traced)
+from .integrator.passes import (compiler_options, default_pool_size, default_spp_per_pass,
+                                pass_and_buffer_traced, pass_step, pass_step_traced)
 from .integrator.wavefront import PassConfig
 from .options import DEFAULT_RNG
 
@@ -69,6 +69,10 @@ DIFFERENTIABLE_LEAVES = (
     ".camera.focus_distance", ".camera.fovy", ".camera.aperture")
 # Derivative columns traced together (one forward-mode pass carries this many tangents).
 TANGENT_CHUNK = 8
+# Reverse mode keeps the primal passes' sample radiances for path replay (which otherwise
+# renders them again) while they fit in this many bytes; above it, memory stays bounded and
+# the replay re-renders them.
+REPLAY_BUFFER_BYTES = 1 << 28
 
 
 def _is_traced(tree) -> bool:
@@ -84,6 +88,25 @@ def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
         kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
         total, _, _ = pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
     return total / spp
+
+
+def _render_passes_and_buffers(scene: Scene, cfg: PassConfig, seed, spp: int):
+    """``_render_passes`` and every pass's sample radiances (``cfg.dropped == "nan"``: the
+    samples the film guard dropped are NaN)."""
+    cam = scene.camera
+    total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
+    buffers = []
+    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
+        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
+        total, _, _, buf = pass_and_buffer_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+        buffers.append(buf)
+    return total / spp, tuple(buffers)
+
+
+def _buffer_bytes(scene: Scene, cfg: PassConfig, spp: int) -> int:
+    """Bytes of every pass's sample radiances."""
+    n_passes = math.ceil(spp / cfg.spp_per_pass)
+    return n_passes * cfg.spp_per_pass * cfg.layout.n_cells * 3 * jnp.dtype(scene.camera.eye.dtype).itemsize
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
@@ -147,10 +170,19 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
 
     local = [m for m in moved if m[0] in LOCAL_LEAVES]
     moved = [m for m in moved if m[0] not in LOCAL_LEAVES]
-    out, t_out = (_render_passes(scene, cfg, seed, spp), 0.0) if not moved else _columns(
-        scene, moved, cfg_d, seed, spp)
+    buffers = None
+    if moved:
+        out, t_out = _columns(scene, moved, cfg_d, seed, spp)
+    elif local and cfg.loop == "while" and _buffer_bytes(scene, cfg, spp) <= REPLAY_BUFFER_BYTES:
+        # The image's own sample radiances, for path replay to start from (keys follow
+        # samples, so every lane-order variant gives the replay's paths).
+        out, buffers = _render_passes_and_buffers(scene, dataclasses.replace(cfg, dropped="nan"), seed, spp)
+        t_out = 0.0
+    else:
+        out, t_out = _render_passes(scene, cfg, seed, spp), 0.0
     if local:
-        t_out = t_out + _local_tangent(scene, local, dataclasses.replace(cfg, gradient="none"), seed, spp)
+        t_out = t_out + _local_tangent(scene, local, dataclasses.replace(cfg, gradient="none"), seed, spp,
+                                       buffers)
     if rim is not None:
         t_out = t_out + (2.0 / scene.camera.aperture) * (rim - out) * jnp.asarray(t_a, dt)
     return out, jnp.zeros_like(out) + t_out
@@ -193,28 +225,30 @@ def _columns(scene: Scene, moved, cfg: PassConfig, seed: int, spp: int):
     return out, t_out
 
 
-def _local_tangent(scene: Scene, local, cfg: PassConfig, seed, spp: int):
+def _local_tangent(scene: Scene, local, cfg: PassConfig, seed, spp: int, buffers=None):
     """The image's derivative along the tangents of ``local`` (values path replay covers), as
-    one linear map: applied by forward-mode columns, transposed (jax.grad) by path replay."""
+    one linear map: applied by forward-mode columns, transposed (jax.grad) by path replay
+    (from the image's sample radiances ``buffers``, one per pass, where given)."""
     from .kernels.ad import linear_map
     from .integrator.replay import with_leaves_values
 
     names = tuple(n for n, _, _ in local)
 
     def forward(res, tangents):
-        seed_, scene_ = res
+        seed_, scene_, _ = res
         moved = list(zip(names, with_leaves_values(scene_, names), tangents, strict=True))
         return _columns(scene_, moved, cfg, seed_, spp)[1]
 
     def backward(res, ct):
-        seed_, scene_ = res
-        return _replay(scene_, names, cfg, seed_, spp, ct)
+        seed_, scene_, buffers_ = res
+        return _replay(scene_, names, cfg, seed_, spp, ct, buffers_)
 
-    return linear_map(forward, backward, (seed, scene), tuple(t for _, _, t in local))
+    return linear_map(forward, backward, (seed, scene, buffers), tuple(t for _, _, t in local))
 
 
-def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct):
-    """Cotangents of the leaves ``names`` for the image cotangent ``ct``, pass by pass."""
+def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct, buffers=None):
+    """Cotangents of the leaves ``names`` for the image cotangent ``ct``, pass by pass
+    (``buffers``: the passes' sample radiances, else the replay renders them)."""
     from .integrator.replay import replay_config
 
     rcfg = replay_config(cfg)
@@ -222,7 +256,8 @@ def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct):
     grads = None
     for pi in range(math.ceil(spp / cfg.spp_per_pass)):
         kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
-        g = _replay_step(scene, names, rcfg, seed, np.int32(pi), np.int32(kv), ct)
+        g = _replay_step(scene, names, rcfg, seed, np.int32(pi), np.int32(kv), ct,
+                         None if buffers is None else buffers[pi])
         grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
     return tuple(grads)
 
@@ -234,8 +269,8 @@ def _replay_jit():
     return jax.jit(replay_pass, static_argnames=("names", "cfg"))
 
 
-def _replay_step(scene, names, cfg, seed, pass_index, k_valid, ct):
-    return _replay_jit()(scene, names, cfg, seed, pass_index, k_valid, ct)
+def _replay_step(scene, names, cfg, seed, pass_index, k_valid, ct, radiance=None):
+    return _replay_jit()(scene, names, cfg, seed, pass_index, k_valid, ct, radiance)
 
 
 _render_ad.defjvp(_render_ad_jvp, symbolic_zeros=True)

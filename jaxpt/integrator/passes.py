@@ -62,6 +62,14 @@ def default_spp_per_pass(n_cells: int, spp: int) -> int:
 
 def pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
     """One pass traced and resolved into the running sum ``total`` (H, W, 3)."""
+    total, nonfinite, segments, _ = pass_body_and_buffer(scene, total, seed, pass_index, k_valid, cfg)
+    return total, nonfinite, segments
+
+
+def pass_body_and_buffer(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
+    """``pass_body`` and the pass's sample radiances, (k, cells_h, cells_w, 3), as the film
+    resolves them (a sample dropped by the film guard is NaN there with ``cfg.dropped == "nan"``,
+    and 0 in the sum)."""
     lay = cfg.layout
     seed = jnp.asarray(seed, jnp.uint32)
     sid = jnp.arange(cfg.spp_per_pass * lay.n_cells, dtype=jnp.int32)
@@ -85,8 +93,10 @@ def pass_body(scene: Scene, total, seed, pass_index, k_valid, cfg: PassConfig):
     if weight is not None:
         buf = buf * weight[..., None]
     jit = jit.reshape(cfg.spp_per_pass, lay.cells_h, lay.cells_w, 2)
-    return total + resolve(lay, buf, jit, k_valid), nonfinite, segments
+    kept = jnp.where(jnp.isfinite(buf), buf, 0.0) if cfg.dropped == "nan" else buf
+    return total + resolve(lay, kept, jit, k_valid), nonfinite, segments, buf
 
 
 pass_step = partial(jax.jit, static_argnames=("cfg",), donate_argnums=(1,))(pass_body)
 pass_step_traced = partial(jax.jit, static_argnames=("cfg",))(pass_body)
+pass_and_buffer_traced = partial(jax.jit, static_argnames=("cfg",))(pass_body_and_buffer)

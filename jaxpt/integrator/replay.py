@@ -7,13 +7,14 @@ function of the parameters and of that vertex's detached state only. So
 
     dL/dtheta = sum_j [ beta_j dc_j/dtheta + (dw_j/dtheta / w_j) * L_after_j ],
 
-where ``L_after_j`` is the radiance the path gathers after vertex j, ``L - L_<=j``. Given the
-sample's total ``L`` from a first pass, a second pass traces the same paths again (the same
-random numbers: they are keyed by sample, never by lane) and adds, at every vertex, the
-vector-Jacobian product of that vertex's stages alone, with cotangents (dI for L, dI times
-``L_after / beta`` for beta). Memory is that of the pool (no tape), whatever DEPTH and spp;
-the cost is two primal passes plus one vertex-local backward sweep, whatever the number of
-parameters.
+where ``L_after_j`` is the radiance the path gathers after vertex j, ``L - L_<=j``. Given each
+sample's total ``L`` (the image's own pass buffers where they fit ``REPLAY_BUFFER_BYTES`` of
+``jaxpt.render``, else a first pass renders them again), a second pass traces the same paths
+again (the same random numbers: they are keyed by sample, never by lane) and adds, at every
+vertex, the vector-Jacobian product of that vertex's stages alone, with cotangents (dI for L,
+dI times ``L_after / beta`` for beta). Memory is that of the pool (no tape) plus, at most,
+those buffers, whatever DEPTH and spp; the cost is the image's render plus one re-trace with a
+vertex-local backward sweep, whatever the number of parameters.
 
 The values covered are those that weight paths without moving them (``LOCAL_LEAVES``):
 colours, specular exponents, lobe weights, emission, medium coefficients. An IOR bends rays
@@ -67,11 +68,14 @@ def _sample_cotangents(scene, cfg: PassConfig, seed, pass_index, k_valid, ct_ima
     return vjp(ct_image)[0].reshape(-1, 3)
 
 
-def replay_pass(scene, names: tuple, cfg: PassConfig, seed, pass_index, k_valid, ct_image):
+def replay_pass(scene, names: tuple, cfg: PassConfig, seed, pass_index, k_valid, ct_image, radiance=None):
     """The cotangents of the leaves ``names`` of ``scene`` for one pass, given the cotangent
-    ``ct_image`` (H, W, 3) of the pass's resolved sum. ``cfg``: a ``replay_config``."""
+    ``ct_image`` (H, W, 3) of the pass's resolved sum. ``cfg``: a ``replay_config``.
+    ``radiance``: the pass's sample radiances (k, cells_h, cells_w, 3), dropped samples NaN, as
+    the image's pass wrote them; without it, the replay's first pass renders them."""
     seed = jnp.asarray(seed, jnp.uint32)
-    radiance, _, _ = run_pass(scene, cfg, seed, pass_index, k_valid)
+    if radiance is None:
+        radiance, _, _ = run_pass(scene, cfg, seed, pass_index, k_valid)
     radiance = radiance.reshape(-1, 3)
     ct_sample = _sample_cotangents(scene, cfg, seed, pass_index, k_valid, ct_image)
     values = tuple(with_leaves_values(scene, names))
