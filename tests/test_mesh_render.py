@@ -153,7 +153,9 @@ def test_mesh_scene_idle_lanes_and_pool_size_keep_the_bits(tmp_path, monkeypatch
 
 def test_four_wide_layout_renders_the_same_image(tmp_path, monkeypatch):
     """The 4-wide BVH layout (the default on a GPU) renders what the binary one does: the same
-    nearest hits, so the same paths, up to float rounding in t."""
+    nearest hits, so the same paths, up to float rounding in t. (The binary layout's render has
+    the configuration of the idle-lanes test's first one, 8 spp per pass on the plain
+    traversal: one program for both tests.)"""
     write_obj(tmp_path / "ball.obj", icosphere(2, radius=1.0))
     monkeypatch.setattr(embree, "MODE", "off")  # the XLA BVH's layouts
     imgs = []
@@ -161,5 +163,5 @@ def test_four_wide_layout_renders_the_same_image(tmp_path, monkeypatch):
         monkeypatch.setattr(bvh, "WIDTH", width)
         sc = _scene(tmp_path, "mesh ball.obj", res=(12, 10))
         assert sc.meshes.nodes.width == width
-        imgs.append(render(sc, spp=4, key=5))
+        imgs.append(render(sc, spp=4, key=5, pool_size=4096, spp_per_pass=8))
     np.testing.assert_allclose(imgs[0], imgs[1], rtol=1e-4, atol=1e-5)
