@@ -27,8 +27,9 @@ from jaxpt.io.scene_file import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 REF_100 = ROOT / "tests" / "data" / "sampleScene.ref.100x100.npy"
-# (scene, resolution, spp, seed) rendered with both settings
-SAME_SEED = [("cornell.txt", 32, 8, 3), ("mesh.txt", 24, 4, 3), ("medium.txt", 24, 8, 3)]
+# (scene, resolution, spp, seed) rendered with both settings (the seed scene as one of the two
+# reference renders: one default-codegen program for both tests)
+SAME_SEED = [("cornell.txt", 100, 32, 1), ("mesh.txt", 24, 4, 3), ("medium.txt", 24, 8, 3)]
 
 _SCRIPT = r"""
 import json, sys
@@ -59,7 +60,8 @@ def _default_env():
 def default_codegen_images(tmp_path_factory):
     """Renders made with XLA's default codegen, in one subprocess."""
     jobs = [[str(ROOT / "scenes" / n), r, s, k] for n, r, s, k in SAME_SEED]
-    jobs += [[str(ROOT / "scenes" / "cornell.txt"), 100, 32, k] for k in (1, 2)]
+    jobs += [job for job in ([str(ROOT / "scenes" / "cornell.txt"), 100, 32, k] for k in (1, 2))
+             if job not in jobs]
     out = tmp_path_factory.mktemp("codegen") / "default.npz"
     env = _default_env()
     assert "xla_cpu_use_fusion_emitters" not in env.get("XLA_FLAGS", "")
