@@ -168,7 +168,9 @@ def test_progressive_session_matches_render():
 
 
 def test_aperture_zero_is_pinhole():
-    base = box_scene(res=(10, 10), spp=2)
+    """APERTURE 0 renders the pinhole's bits (8x8, 2 spp: the program of the float32 render in
+    test_float64_mode_matches_float32)."""
+    base = box_scene(res=(8, 8), spp=2)
     pin = render(scene_of(base), spp=2, key=1)
     lens0 = render(scene_of(base.replace("DEPTH 8\n", "DEPTH 8\nFOCAL 6\nAPERTURE 0\n")), spp=2, key=1)
     assert np.array_equal(pin, lens0)
