@@ -54,6 +54,10 @@ BENCHMARKS = {
         "non-finite values of the naive and exact focus derivative on a thin-lens box at 256x256",
         "--out benchmarks/results/focus_nan.json",
         "JSON on stdout and to --out"),
+    "ior_derivative_probe": (
+        "jax.grad of an IOR against a central difference on common random numbers, glass scene fit loss",
+        "--out benchmarks/results/ior_derivative_probe.json",
+        "JSON to --out"),
     "bench_pallas_bvh": (
         "Pallas BVH kernel against the XLA traversal per icosphere size (GPU): rays/s, mismatches, renders",
         "--out benchmarks/results/pallas_bvh_gpu.json  (--smoke: compile and check once)",

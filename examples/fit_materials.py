@@ -7,8 +7,15 @@ mean squared error against the target, each step with fresh keys: the residual c
 one render and the derivative from another, so the gradient is an unbiased estimate of the
 gradient of |E[image] - target|^2.
 
+The colour and the emittance take their derivatives from ``jax.grad`` (path replay). The IOR
+takes its own from a central difference of the same loss on common random numbers (two renders
+with the same key at IOR +- 0.01): jaxpt's derivative of an IOR misses the motion of the edges
+seen through the glass (docs/GRADIENTS.md), and in this scene those edges are most of what the
+IOR changes, so that derivative points the wrong way at some IORs. The central difference
+includes them, with a bias of order 0.01^2.
+
     pip install -e '.[fit,plot]'
-    python examples/fit_materials.py                     # 120 steps at 32x32, 16 spp a render
+    python examples/fit_materials.py                     # 160 steps at 32x32, 16 spp a render
     python examples/fit_materials.py --plot fit.png      # and a plot of the loss and parameters
 
 Prints the loss and each parameter's error per step.
@@ -48,11 +55,12 @@ def main(argv=None):
     import optax
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=120)
+    ap.add_argument("--steps", type=int, default=160)
     ap.add_argument("--res", type=int, default=32, help="image width and height (default 32)")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel per step (default 16)")
     ap.add_argument("--target-spp", type=int, default=1024)
-    ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--lr", type=float, default=0.06,
+                    help="Adam's first learning rate, decayed to 1/20 of it by a cosine (default 0.06)")
     ap.add_argument("--plot", help="write a plot of the loss and the parameters (needs matplotlib)")
     args = ap.parse_args(argv)
 
@@ -64,22 +72,39 @@ def main(argv=None):
     target = jaxpt.render(scene, spp=args.target_spp, key=12345)
     print(f"target: {args.res}x{args.res}, {args.target_spp} spp, {time.perf_counter() - t0:.1f} s")
 
-    def render(theta, key):
-        return jaxpt.render(jaxpt.replace_parameters(scene, to_values(theta)), spp=args.spp, key=key)
+    def render(theta, key, ior_step=0.0):
+        values = to_values(theta)
+        values[GLASS] = values[GLASS] + ior_step
+        return jaxpt.render(jaxpt.replace_parameters(scene, values), spp=args.spp, key=key)
 
-    def surrogate(theta, residual, key):
+    def surrogate(weights, ior_m1, residual, key, ior_step=0.0):
         """2 <residual, image>: its gradient, with the residual from an independent render,
         is an unbiased estimate of the gradient of |E[image] - target|^2 (the residual and the
-        derivative from one render would be correlated, which biases the gradient)."""
-        return 2.0 * jnp.mean(residual * render(theta, key))
+        derivative from one render would be correlated, which biases the gradient).
+        ``weights``: the colour's and the emittance's variables."""
+        return 2.0 * jnp.mean(residual * render({**weights, "ior_m1": ior_m1}, key, ior_step))
 
-    grad_fn = jax.jit(jax.grad(surrogate))
+    grad_fn = jax.jit(jax.grad(surrogate))  # with respect to the colour and the emittance
+    surrogate_fn = jax.jit(surrogate)
+    h = 0.01
 
     def value_and_grad(theta, step):
         residual = render(theta, 2 * step) - target
-        return jnp.mean(residual ** 2), grad_fn(theta, residual, 2 * step + 1)
+        key = 2 * step + 1
+        weights = {k: theta[k] for k in ("wall", "log_light")}
+        g = grad_fn(weights, theta["ior_m1"], residual, key)
+        # d loss / d IOR: a central difference on the same key, then the chain rule to the
+        # optimiser's variable (IOR = 1 + softplus(ior_m1)).
+        d_ior = (surrogate_fn(weights, theta["ior_m1"], residual, key, h)
+                 - surrogate_fn(weights, theta["ior_m1"], residual, key, -h)) / (2 * h)
+        g["ior_m1"] = d_ior * jax.nn.sigmoid(theta["ior_m1"])
+        return jnp.mean(residual ** 2), g
 
-    opt = optax.adam(args.lr)
+    # The gradients are noisy: a decaying step lets the fit settle instead of wandering. Their
+    # scale falls by orders of magnitude as the fit closes in, so Adam's second moment
+    # forgets within about ten steps (b2 0.9): with the default 0.999 the early, large
+    # gradients keep the later steps small, and the wall's green and blue stall near 0.11.
+    opt = optax.adam(optax.cosine_decay_schedule(args.lr, args.steps, alpha=0.05), b2=0.9)
     theta = from_values(START)
     state = opt.init(theta)
     history = []
