@@ -230,14 +230,18 @@ def _local_tangent(scene: Scene, local, cfg: PassConfig, seed, spp: int, buffers
     one linear map: applied by forward-mode columns, transposed (jax.grad) by path replay
     (from the image's sample radiances ``buffers``, one per pass, where given)."""
     from .kernels.ad import linear_map
-    from .integrator.replay import with_leaves_values
+    from .integrator.replay import with_leaves, with_leaves_values
 
     names = tuple(n for n, _, _ in local)
 
     def forward(res, tangents):
+        # One directional derivative along the tangents (jax.jacfwd batches it): reverse mode
+        # transposes this map by path replay, never through the passes, so it needs no columns.
         seed_, scene_, _ = res
-        moved = list(zip(names, with_leaves_values(scene_, names), tangents, strict=True))
-        return _columns(scene_, moved, cfg, seed_, spp)[1]
+        values = tuple(with_leaves_values(scene_, names))
+        tangents = tuple(jnp.asarray(t).astype(v.dtype) for t, v in zip(tangents, values, strict=True))
+        return jax.jvp(lambda vals: _render_passes(with_leaves(scene_, names, vals), cfg, seed_, spp),
+                       (values,), (tangents,))[1]
 
     def backward(res, ct):
         seed_, scene_, buffers_ = res
