@@ -81,12 +81,16 @@ def _is_traced(tree) -> bool:
 
 def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
     """The image as a traced value: every pass of ``spp`` samples traced in order (``seed``: a
-    uint32, possibly traced)."""
+    uint32, possibly traced). Each pass starts from a zero sum and is added here (the same
+    sums, bit for bit), so that under ``jax.jvp`` every pass is one program: a running sum
+    with a tangent would make the passes after the first another."""
     cam = scene.camera
-    total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
+    zero = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
+    total = zero
     for pi in range(math.ceil(spp / cfg.spp_per_pass)):
         kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
-        total, _, _ = pass_step_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+        part, _, _ = pass_step_traced(scene, zero, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+        total = part if pi == 0 else total + part
     return total / spp
 
 
@@ -94,11 +98,13 @@ def _render_passes_and_buffers(scene: Scene, cfg: PassConfig, seed, spp: int):
     """``_render_passes`` and every pass's sample radiances (``cfg.dropped == "nan"``: the
     samples the film guard dropped are NaN)."""
     cam = scene.camera
-    total = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
+    zero = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
+    total = zero
     buffers = []
     for pi in range(math.ceil(spp / cfg.spp_per_pass)):
         kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
-        total, _, _, buf = pass_and_buffer_traced(scene, total, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+        part, _, _, buf = pass_and_buffer_traced(scene, zero, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+        total = part if pi == 0 else total + part
         buffers.append(buf)
     return total / spp, tuple(buffers)
 
