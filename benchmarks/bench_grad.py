@@ -1,5 +1,6 @@
 """The cost of derivatives relative to the primal render: forward mode (jax.jvp) and reverse
-mode (jax.grad) with respect to 1, 5 and 16 scalar parameters, on the bundled glass scene.
+mode (jax.grad) with respect to 1, 5 and 16 scalar parameters, on the bundled glass scene,
+of the mean squared error of the image against a target image.
 
     python benchmarks/bench_grad.py [--res 64] [--spp 64] [--out benchmarks/results/grad_cpu.json]
 
@@ -56,6 +57,13 @@ def main(argv=None):
     def values_of(names):
         return {n: p0[n] for n in names}
 
+    # The loss a fit differentiates: the mean squared error against a target image (it needs
+    # the image itself, unlike a linear loss, whose derivative needs no primal image).
+    target = jaxpt.render(scene, spp=args.spp, key=12345)
+
+    def loss(values, key):
+        return jnp.mean((render_with(values, key) - target) ** 2)
+
     cases = {
         "primal": lambda key: jaxpt.render(scene, spp=args.spp, key=key),
         "primal, jax.jit": jax.jit(lambda key: render_with({}, key)),
@@ -65,9 +73,11 @@ def main(argv=None):
         t = jax.tree_util.tree_map(jnp.ones_like, v)
         if forward:
             cases[f"forward (jax.jvp), {label}"] = jax.jit(
-                lambda key, v=v, t=t: jax.jvp(lambda x: render_with(x, key).mean(), (v,), (t,)))
-        cases[f"reverse (jax.grad), {label}"] = jax.jit(
-            lambda key, v=v: jax.grad(lambda x: render_with(x, key).mean())(v))
+                lambda key, v=v, t=t: jax.jvp(lambda x: loss(x, key), (v,), (t,)))
+        cases[f"reverse (jax.grad), {label}"] = jax.jit(lambda key, v=v: jax.grad(loss)(v, key))
+        if len(names) <= 2 and not any(n.endswith(".ior") for n in names):
+            # Not jitted: each pass and each replay pass runs as its own program, as in a plain render.
+            cases[f"reverse (jax.grad, not jitted), {label}"] = lambda key, v=v: jax.grad(loss)(v, key)
 
     rows = {}
     for name, fn in cases.items():
