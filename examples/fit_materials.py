@@ -1,4 +1,4 @@
-"""Inverse rendering: recover three scene parameters from a target image with jax.grad and Adam.
+"""Inverse rendering: recover three scene parameters from a target image with Adam and jax.grad.
 
 The bundled glass scene (a glass sphere and a blue block in a Cornell box) is rendered with its
 own values as the target. From wrong starting values of the red wall's colour, the light's
@@ -7,12 +7,12 @@ mean squared error against the target, each step with fresh keys: the residual c
 one render and the derivative from another, so the gradient is an unbiased estimate of the
 gradient of |E[image] - target|^2.
 
-The colour and the emittance take their derivatives from ``jax.grad`` (path replay). The IOR
+The colour and the emittance take their derivatives from ``jax.grad`` (path replay); the IOR
 takes its own from a central difference of the same loss on common random numbers (two renders
 with the same key at IOR +- 0.01): jaxpt's derivative of an IOR misses the motion of the edges
 seen through the glass (docs/GRADIENTS.md), and in this scene those edges are most of what the
 IOR changes, so that derivative points the wrong way at some IORs. The central difference
-includes them, with a bias of order 0.01^2.
+includes them, with a bias of order 0.01^2 (benchmarks/ior_derivative_probe.py compares the two).
 
     pip install -e '.[fit,plot]'
     python examples/fit_materials.py                     # 160 steps at 32x32, 16 spp a render

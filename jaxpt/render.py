@@ -69,10 +69,6 @@ DIFFERENTIABLE_LEAVES = (
     ".camera.focus_distance", ".camera.fovy", ".camera.aperture")
 # Derivative columns traced together (one forward-mode pass carries this many tangents).
 TANGENT_CHUNK = 8
-# Reverse mode keeps the primal passes' sample radiances for path replay (which otherwise
-# renders them again) while they fit in this many bytes; above it, memory stays bounded and
-# the replay re-renders them.
-REPLAY_BUFFER_BYTES = 1 << 28
 
 
 def _is_traced(tree) -> bool:
@@ -107,6 +103,12 @@ def _render_passes_and_buffers(scene: Scene, cfg: PassConfig, seed, spp: int):
         total = part if pi == 0 else total + part
         buffers.append(buf)
     return total / spp, tuple(buffers)
+
+
+def _replay_buffer_bytes() -> int:
+    from .integrator import replay
+
+    return replay.BUFFER_BYTES
 
 
 def _buffer_bytes(scene: Scene, cfg: PassConfig, spp: int) -> int:
@@ -179,7 +181,7 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
     buffers = None
     if moved:
         out, t_out = _columns(scene, moved, cfg_d, seed, spp)
-    elif local and cfg.loop == "while" and _buffer_bytes(scene, cfg, spp) <= REPLAY_BUFFER_BYTES:
+    elif local and cfg.loop == "while" and _buffer_bytes(scene, cfg, spp) <= _replay_buffer_bytes():
         # The image's own sample radiances, for path replay to start from (keys follow
         # samples, so every lane-order variant gives the replay's paths).
         out, buffers = _render_passes_and_buffers(scene, dataclasses.replace(cfg, dropped="nan"), seed, spp)

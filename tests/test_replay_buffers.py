@@ -1,14 +1,12 @@
 """Path replay from the image's own sample radiances and without them.
 
 Reverse mode hands the image's pass buffers to path replay while they fit
-``jaxpt.render.REPLAY_BUFFER_BYTES``; past that cap the replay renders each pass's radiances
+``jaxpt.integrator.replay.BUFFER_BYTES``; past that cap the replay renders each pass's radiances
 again. Both start the same paths from the same totals, so the gradients agree to float
 rounding, and a sample the film guard drops (non-finite) gets no derivative in either.
 """
 
 from __future__ import annotations
-
-import importlib
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +18,6 @@ from jaxpt.build import build_scene
 from jaxpt.io.scene_file import parse_scene
 from jaxpt.params import parameters, replace_parameters
 from jaxpt.render import render
-
-render_module = importlib.import_module("jaxpt.render")  # (jaxpt.render is also the function)
 
 
 def test_replay_with_and_without_the_image_buffers_agree(monkeypatch):
@@ -43,7 +39,7 @@ def test_replay_with_and_without_the_image_buffers_agree(monkeypatch):
     monkeypatch.setattr(replay_module, "run_pass", counting_run_pass)
     kept = jax.grad(loss)(p0)
     assert not rendered
-    monkeypatch.setattr(render_module, "REPLAY_BUFFER_BYTES", 0)
+    monkeypatch.setattr(replay_module, "BUFFER_BYTES", 0)
     again = jax.grad(loss)(p0)
     assert rendered
     for n in p0:

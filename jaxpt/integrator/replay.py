@@ -8,8 +8,8 @@ function of the parameters and of that vertex's detached state only. So
     dL/dtheta = sum_j [ beta_j dc_j/dtheta + (dw_j/dtheta / w_j) * L_after_j ],
 
 where ``L_after_j`` is the radiance the path gathers after vertex j, ``L - L_<=j``. Given each
-sample's total ``L`` (the image's own pass buffers where they fit ``REPLAY_BUFFER_BYTES`` of
-``jaxpt.render``, else a first pass renders them again), a second pass traces the same paths
+sample's total ``L`` (the image's own pass buffers where they fit ``BUFFER_BYTES``, else a first
+pass renders them again), a second pass traces the same paths
 again (the same random numbers: they are keyed by sample, never by lane) and adds, at every
 vertex, the vector-Jacobian product of that vertex's stages alone, with cotangents (dI for L,
 dI times ``L_after / beta`` for beta). Memory is that of the pool (no tape) plus, at most,
@@ -31,6 +31,11 @@ import jax.numpy as jnp
 from ..kernels.film import resolve
 from ..kernels.fusion import fences, traced_one
 from .wavefront import PassConfig, camera_uniforms, cell_sample_index, pass_program, run_pass
+
+# Reverse mode keeps the image's sample radiances for the replay (which otherwise renders them
+# again) while they fit in this many bytes (12 a sample in float32); past that, memory stays
+# bounded and the replay renders each pass's again. Read when a derivative is traced.
+BUFFER_BYTES = 1 << 28
 
 # Scene leaves (as jax.tree_util.keystr names them) whose derivatives path replay computes.
 LOCAL_LEAVES = (
