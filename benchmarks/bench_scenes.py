@@ -276,7 +276,7 @@ def main(argv=None) -> int:
         return remake_table(a.table, table)
     if Path(_LLVM).is_file():
         os.environ.setdefault("DRJIT_LIBLLVM_PATH", _LLVM)
-    from jaxpt.cli.main import _compilation_cache
+    from jaxpt.cli.main import compilation_cache
     from jaxpt.parallel import distributed
     from jaxpt.tools.peer_mitsuba import pick_variant
 
@@ -296,7 +296,7 @@ def main(argv=None) -> int:
                                  *(argv if argv is not None else sys.argv[1:])]),
            "scenes": []}
     t0 = time.perf_counter()
-    with _compilation_cache(off=False):
+    with compilation_cache(off=False):
         devices = distributed.default_devices()
         for name in a.scenes.split(","):
             res["scenes"].append(bench_scene(name, a, Path(a.ref_dir), devices, variant))

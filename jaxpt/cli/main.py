@@ -886,11 +886,12 @@ class _Cache:
         return compile_seconds is not None and compile_seconds < 0.5
 
 
-class _compilation_cache:
-    """While active, JAX's persistent compilation cache is on in ``cache_dir()`` (unless
-    ``off``) for this process (``--workers`` processes compile for themselves, as before); on
-    exit the previous settings come back, so that ``cli.main`` called in a process leaves that
-    process's JAX as it found it."""
+class compilation_cache:
+    """The command line's compilation cache as a context manager, for scripts that render as
+    ``jaxpt render`` does (``benchmarks/bench_scenes.py``). While active, JAX's persistent
+    compilation cache is on in ``cache_dir()`` (unless ``off``) for this process
+    (``--workers`` processes compile for themselves); on exit the previous settings come back,
+    so that ``cli.main`` called in a process leaves that process's JAX as it found it."""
 
     def __init__(self, off: bool):
         self.cache = _Cache(None if off else cache_dir())
@@ -1162,7 +1163,7 @@ def _main(argv: list[str] | None) -> int:
         if delegated:  # the rest of argv goes through unparsed
             return _delegate(argv[0], argv[1:])
         _api()
-        with _compilation_cache(getattr(args, "no_cache", True)) as cache:
+        with compilation_cache(getattr(args, "no_cache", True)) as cache:
             args.cache = cache
             return {"render": _render, "info": _info, "converge": _converge,
                     "grad": _grad}[command](args)
