@@ -1,4 +1,4 @@
-"""Errors raised for bad input."""
+"""Errors raised for bad input, and warnings about what a result does not cover."""
 
 from __future__ import annotations
 
@@ -17,3 +17,8 @@ class SceneError(ValueError):
         if file is not None:
             prefix = f"{file}:{line}: " if line is not None else f"{file}: "
         super().__init__(prefix + message)
+
+
+class IORDerivativeWarning(UserWarning):
+    """A derivative with respect to an IOR (REFRIOR) was taken: it misses the motion of the
+    edges seen through the glass (docs/GRADIENTS.md, "Known limits of the estimator")."""

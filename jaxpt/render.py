@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from functools import partial
 
@@ -21,6 +22,7 @@ import numpy as np
 from .kernels import sampling
 from . import options
 from .kernels.film import FilmLayout
+from .errors import IORDerivativeWarning
 from .io.description import MAX_SPP
 from .metrics import PassNoise
 from .scene import Scene
@@ -155,6 +157,13 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
         out = _render_passes(scene, cfg, seed, spp)
         return out, jnp.zeros_like(out)
     names = {n for n, _, _ in moved}
+    if ".materials.ior" in names:
+        warnings.warn(
+            "the derivative with respect to an IOR (REFRIOR) misses the motion of the edges seen "
+            "through the glass; where the glass shows edges it can point the wrong way (measured on "
+            "the bundled glass scene). A central difference on common random numbers (two renders "
+            "with the same key) includes them: docs/GRADIENTS.md, 'Known limits of the estimator'",
+            IORDerivativeWarning, stacklevel=2)
     camera_moved = bool(names & {".camera.focus_distance", ".camera.fovy"})
     if camera_moved and method == "exact" and cfg.layout.filter == "box":
         raise ValueError(

@@ -286,6 +286,29 @@ def test_geometry_derivatives_raise_instead_of_returning_zero():
         jax.grad(f)(sc.spheres.to_world)
 
 
+def test_an_ior_derivative_warns_of_its_missing_edges():
+    """An IOR's derivative misses the edges seen through the glass (docs/GRADIENTS.md): taking
+    it warns, in both modes (traced only here: jax.eval_shape compiles nothing); a colour's
+    derivative does not."""
+    import warnings
+
+    from jaxpt.errors import IORDerivativeWarning
+
+    sc = surface_scene()
+
+    def f(values):
+        return render(replace_parameters(sc, values), spp=1, key=0).mean()
+
+    ior = {"material.4.ior": parameters(sc)["material.4.ior"]}
+    with pytest.warns(IORDerivativeWarning, match="edges seen through the glass"):
+        jax.eval_shape(jax.grad(f), ior)
+    with pytest.warns(IORDerivativeWarning):
+        jax.eval_shape(lambda v: jax.jvp(f, (v,), (v,)), ior)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", IORDerivativeWarning)
+        jax.eval_shape(jax.grad(f), {"material.0.rgb": parameters(sc)["material.0.rgb"]})
+
+
 def test_render_under_jit():
     """jax.jit around render, as a user writes it, needs no derivative and raises nothing."""
     sc = camera_scene()
