@@ -77,40 +77,28 @@ def _is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int):
+def _passes(cfg: PassConfig, spp: int):
+    """(pass index, samples per cell it draws) of every pass of ``spp`` samples."""
+    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
+        yield pi, min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
+
+
+def _render_passes(scene: Scene, cfg: PassConfig, seed, spp: int, keep_buffers: bool = False):
     """The image as a traced value: every pass of ``spp`` samples traced in order (``seed``: a
     uint32, possibly traced). Each pass starts from a zero sum and is added here (the same
     sums, bit for bit), so that under ``jax.jvp`` every pass is one program: a running sum
-    with a tangent would make the passes after the first another."""
+    with a tangent would make the passes after the first another. ``keep_buffers``: also
+    every pass's sample radiances, as (image, buffers) (``cfg.dropped == "nan"``: the samples
+    the film guard dropped are NaN)."""
     cam = scene.camera
     zero = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
-    total = zero
-    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
-        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
-        part, _, _ = pass_step_traced(scene, zero, seed, np.int32(pi), np.int32(kv), cfg=cfg)
+    step = pass_and_buffer_traced if keep_buffers else pass_step_traced
+    total, buffers = zero, []
+    for pi, kv in _passes(cfg, spp):
+        part, _, _, *buf = step(scene, zero, seed, np.int32(pi), np.int32(kv), cfg=cfg)
         total = part if pi == 0 else total + part
-    return total / spp
-
-
-def _render_passes_and_buffers(scene: Scene, cfg: PassConfig, seed, spp: int):
-    """``_render_passes`` and every pass's sample radiances (``cfg.dropped == "nan"``: the
-    samples the film guard dropped are NaN)."""
-    cam = scene.camera
-    zero = jnp.zeros((cam.height, cam.width, 3), cam.eye.dtype)
-    total = zero
-    buffers = []
-    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
-        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
-        part, _, _, buf = pass_and_buffer_traced(scene, zero, seed, np.int32(pi), np.int32(kv), cfg=cfg)
-        total = part if pi == 0 else total + part
-        buffers.append(buf)
-    return total / spp, tuple(buffers)
-
-
-def _replay_buffer_bytes() -> int:
-    from .integrator import replay
-
-    return replay.BUFFER_BYTES
+        buffers += buf
+    return (total / spp, tuple(buffers)) if keep_buffers else total / spp
 
 
 def _buffer_bytes(scene: Scene, cfg: PassConfig, spp: int) -> int:
@@ -181,19 +169,21 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
         moved = [m for m in moved if m[0] != ".camera.aperture"]
         if scene.features.thin_lens:  # (a pinhole's image is even in a: its derivative is 0)
             rim = _render_passes(scene, dataclasses.replace(cfg, lens="rim"), seed, spp)
-    # Values that weight paths without moving them: forward mode by columns, reverse mode by
-    # path replay (jaxpt.integrator.replay), whatever their number. The rest (IOR, camera): columns.
-    from .integrator.replay import LOCAL_LEAVES
+    # Values that weight paths without moving them: forward mode by one directional derivative,
+    # reverse mode by path replay (jaxpt.integrator.replay), whatever their number. The rest
+    # (IOR, camera): columns.
+    from .integrator import replay
 
-    local = [m for m in moved if m[0] in LOCAL_LEAVES]
-    moved = [m for m in moved if m[0] not in LOCAL_LEAVES]
+    local = [m for m in moved if m[0] in replay.LOCAL_LEAVES]
+    moved = [m for m in moved if m[0] not in replay.LOCAL_LEAVES]
     buffers = None
     if moved:
         out, t_out = _columns(scene, moved, cfg_d, seed, spp)
-    elif local and cfg.loop == "while" and _buffer_bytes(scene, cfg, spp) <= _replay_buffer_bytes():
+    elif local and cfg.loop == "while" and _buffer_bytes(scene, cfg, spp) <= replay.BUFFER_BYTES:
         # The image's own sample radiances, for path replay to start from (keys follow
         # samples, so every lane-order variant gives the replay's paths).
-        out, buffers = _render_passes_and_buffers(scene, dataclasses.replace(cfg, dropped="nan"), seed, spp)
+        out, buffers = _render_passes(scene, dataclasses.replace(cfg, dropped="nan"), seed, spp,
+                                      keep_buffers=True)
         t_out = 0.0
     else:
         out, t_out = _render_passes(scene, cfg, seed, spp), 0.0
@@ -244,7 +234,7 @@ def _columns(scene: Scene, moved, cfg: PassConfig, seed: int, spp: int):
 
 def _local_tangent(scene: Scene, local, cfg: PassConfig, seed, spp: int, buffers=None):
     """The image's derivative along the tangents of ``local`` (values path replay covers), as
-    one linear map: applied by forward-mode columns, transposed (jax.grad) by path replay
+    one linear map: applied by one directional derivative, transposed (jax.grad) by path replay
     (from the image's sample radiances ``buffers``, one per pass, where given)."""
     from .kernels.ad import linear_map
     from .integrator.replay import with_leaves, with_leaves_values
@@ -275,8 +265,7 @@ def _replay(scene: Scene, names: tuple, cfg: PassConfig, seed, spp: int, ct, buf
     rcfg = replay_config(cfg)
     ct = ct / spp
     grads = None
-    for pi in range(math.ceil(spp / cfg.spp_per_pass)):
-        kv = min(cfg.spp_per_pass, spp - pi * cfg.spp_per_pass)
+    for pi, kv in _passes(cfg, spp):
         g = _replay_step(scene, names, rcfg, seed, np.int32(pi), np.int32(kv), ct,
                          None if buffers is None else buffers[pi])
         grads = g if grads is None else jax.tree_util.tree_map(jnp.add, grads, g)
