@@ -133,9 +133,9 @@ class Execution:
 
     spp_per_pass: int | None = None
     pool_size: int | None = None
-    variant: Variant = "regen"
+    variant: Variant = DEFAULT_VARIANT
     devices: object = None
-    reduction: Reduction = "psum"
+    reduction: Reduction = DEFAULT_REDUCTION
     fences: bool | None = None
 
     def __post_init__(self):

@@ -292,7 +292,6 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
     media = scene.media
     seed = jnp.asarray(seed, jnp.uint32)
 
-    cam_fn = jax.vmap(lambda i, seed_, pass_: camera_sample(scene, cfg, seed_, pass_, i))
     def nearest(o, d, mesh_tmax=None, mesh_any_hit=False):
         return nearest_hit_lanes(scene, o, d, mesh_tmax=mesh_tmax, mesh_any_hit=mesh_any_hit)
     if scene.meshes is None:
@@ -329,12 +328,12 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
             # The seed and pass index as per-lane arrays, stored with the ids: a scalar of the
             # loop's state read in a per-lane fusion is loaded again for every lane, and LLVM then
             # leaves the loop unvectorized (the camera was a tenth of the seed scene's pass).
-            ids = jnp.where(give, new_id, 0)
+            ids, seeds, passes, axes = jnp.where(give, new_id, 0), seed, pass_index, (0, None, None)
             if on_cpu():
                 ids, seeds, passes = fence((ids, jnp.full((P,), seed), jnp.full((P,), pass_index)))
-                co, cd, ckey, cs = cam_fn(ids, seeds, passes)
-            else:
-                co, cd, ckey, cs = jax.vmap(lambda i: camera_sample(scene, cfg, seed, pass_index, i))(ids)
+                axes = (0, 0, 0)
+            co, cd, ckey, cs = jax.vmap(lambda i, s_, p_: camera_sample(scene, cfg, s_, p_, i),
+                                        in_axes=axes)(ids, seeds, passes)
             co, cd = fence((co, cd))
         g3 = give[:, None]
         st = st._replace(
