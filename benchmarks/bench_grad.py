@@ -15,7 +15,6 @@ of docs/GRADIENTS.md) has its own script, benchmarks/bench_focus_grad.py.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 import time
@@ -26,15 +25,17 @@ import jax.numpy as jnp
 import jaxpt
 from jaxpt.bundled import bundled_scene
 
-# (label, parameter names, forward mode timed too). Colours and emission are path replay's in
-# reverse mode; the IOR bends rays and takes a forward-mode column in both modes.
+# (label, parameter names, forward mode timed too, reverse mode timed without jax.jit too).
+# Colours and emission are path replay's in reverse mode; the IOR bends rays and takes a
+# forward-mode column in both modes.
 SETS = (
-    ("1 scalar", ("material.3.emittance",), True),
-    ("4 scalars", ("material.1.rgb", "material.3.emittance"), True),
-    ("5 scalars with an IOR", ("material.1.rgb", "material.3.emittance", "material.4.ior"), True),
+    ("1 scalar", ("material.3.emittance",), True, True),
+    ("4 scalars", ("material.1.rgb", "material.3.emittance"), True, True),
+    ("5 scalars with an IOR", ("material.1.rgb", "material.3.emittance", "material.4.ior"),
+     True, False),
     ("16 scalars", ("material.0.rgb", "material.1.rgb", "material.2.rgb", "material.5.rgb",
                     "material.3.emittance", "material.0.refl", "material.1.refl", "material.2.refl"),
-     False),
+     False, False),
 )
 
 
@@ -47,7 +48,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     desc = jaxpt.load_scene(bundled_scene("glass.txt"))
-    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=args.res, height=args.res))
+    desc = desc.with_camera(width=args.res, height=args.res)
     scene = jaxpt.build_scene(desc)
     p0 = jaxpt.parameters(scene)
 
@@ -68,14 +69,14 @@ def main(argv=None):
         "primal": lambda key: jaxpt.render(scene, spp=args.spp, key=key),
         "primal, jax.jit": jax.jit(lambda key: render_with({}, key)),
     }
-    for label, names, forward in SETS:
+    for label, names, forward, plain in SETS:
         v = values_of(names)
         t = jax.tree_util.tree_map(jnp.ones_like, v)
         if forward:
             cases[f"forward (jax.jvp), {label}"] = jax.jit(
                 lambda key, v=v, t=t: jax.jvp(lambda x: loss(x, key), (v,), (t,)))
         cases[f"reverse (jax.grad), {label}"] = jax.jit(lambda key, v=v: jax.grad(loss)(v, key))
-        if len(names) <= 2 and not any(n.endswith(".ior") for n in names):
+        if plain:
             # Not jitted: each pass and each replay pass runs as its own program, as in a plain render.
             cases[f"reverse (jax.grad, not jitted), {label}"] = lambda key, v=v: jax.grad(loss)(v, key)
 

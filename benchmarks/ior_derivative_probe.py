@@ -15,7 +15,6 @@ loss needs the sign of the gradient: negative below the truth, positive above.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 
@@ -40,7 +39,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     desc = jaxpt.load_scene(bundled_scene("glass.txt"))
-    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=args.res, height=args.res))
+    desc = desc.with_camera(width=args.res, height=args.res)
     scene = jaxpt.build_scene(desc)
     target = jaxpt.render(scene, spp=1024, key=12345)
 

@@ -24,7 +24,6 @@ Prints the loss and each parameter's error per step.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax
@@ -65,7 +64,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     desc = jaxpt.load_scene(bundled_scene("glass.txt"))
-    desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=args.res, height=args.res))
+    desc = desc.with_camera(width=args.res, height=args.res)
     scene = jaxpt.build_scene(desc)
     truth = {k: v for k, v in jaxpt.parameters(scene).items() if k in START}
     t0 = time.perf_counter()
