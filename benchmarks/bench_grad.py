@@ -32,7 +32,7 @@ SETS = (
     ("1 scalar", ("material.3.emittance",), True, True),
     ("4 scalars", ("material.1.rgb", "material.3.emittance"), True, True),
     ("5 scalars with an IOR", ("material.1.rgb", "material.3.emittance", "material.4.ior"),
-     True, False),
+     True, True),
     ("16 scalars", ("material.0.rgb", "material.1.rgb", "material.2.rgb", "material.5.rgb",
                     "material.3.emittance", "material.0.refl", "material.1.refl", "material.2.refl"),
      False, False),

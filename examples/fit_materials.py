@@ -7,12 +7,12 @@ mean squared error against the target, each step with fresh keys: the residual c
 one render and the derivative from another, so the gradient is an unbiased estimate of the
 gradient of |E[image] - target|^2.
 
-The colour and the emittance take their derivatives from ``jax.grad`` (path replay); the IOR
-takes its own from a central difference of the same loss on common random numbers (two renders
-with the same key at IOR +- 0.01): jaxpt's derivative of an IOR misses the motion of the edges
-seen through the glass (docs/GRADIENTS.md), and in this scene those edges are most of what the
-IOR changes, so that derivative points the wrong way at some IORs. The central difference
-includes them, with a bias of order 0.01^2 (benchmarks/ior_derivative_probe.py compares the two).
+All three derivatives come from one ``jax.grad``: the colour's and the emittance's by path
+replay, the IOR's by jaxpt's exact IOR derivative, a central difference on common random
+numbers (two more renders with the same key at IOR +- ``jaxpt.render.IOR_STEP``), which
+includes the motion of the edges seen through the glass. In this scene those edges are most of
+what the IOR changes: the per-ray derivative (``gradient="naive"``) misses them and points the
+wrong way at some IORs (docs/GRADIENTS.md; benchmarks/ior_derivative_probe.py compares them).
 
     pip install -e '.[fit,plot]'
     python examples/fit_materials.py                     # 160 steps at 32x32, 16 spp a render
@@ -71,33 +71,20 @@ def main(argv=None):
     target = jaxpt.render(scene, spp=args.target_spp, key=12345)
     print(f"target: {args.res}x{args.res}, {args.target_spp} spp, {time.perf_counter() - t0:.1f} s")
 
-    def render(theta, key, ior_step=0.0):
-        values = to_values(theta)
-        values[GLASS] = values[GLASS] + ior_step
-        return jaxpt.render(jaxpt.replace_parameters(scene, values), spp=args.spp, key=key)
+    def render(theta, key):
+        return jaxpt.render(jaxpt.replace_parameters(scene, to_values(theta)), spp=args.spp, key=key)
 
-    def surrogate(weights, ior_m1, residual, key, ior_step=0.0):
+    def surrogate(theta, residual, key):
         """2 <residual, image>: its gradient, with the residual from an independent render,
         is an unbiased estimate of the gradient of |E[image] - target|^2 (the residual and the
-        derivative from one render would be correlated, which biases the gradient).
-        ``weights``: the colour's and the emittance's variables."""
-        return 2.0 * jnp.mean(residual * render({**weights, "ior_m1": ior_m1}, key, ior_step))
+        derivative from one render would be correlated, which biases the gradient)."""
+        return 2.0 * jnp.mean(residual * render(theta, key))
 
-    grad_fn = jax.jit(jax.grad(surrogate))  # with respect to the colour and the emittance
-    surrogate_fn = jax.jit(surrogate)
-    h = 0.01
+    grad_fn = jax.jit(jax.grad(surrogate))
 
     def value_and_grad(theta, step):
         residual = render(theta, 2 * step) - target
-        key = 2 * step + 1
-        weights = {k: theta[k] for k in ("wall", "log_light")}
-        g = grad_fn(weights, theta["ior_m1"], residual, key)
-        # d loss / d IOR: a central difference on the same key, then the chain rule to the
-        # optimiser's variable (IOR = 1 + softplus(ior_m1)).
-        d_ior = (surrogate_fn(weights, theta["ior_m1"], residual, key, h)
-                 - surrogate_fn(weights, theta["ior_m1"], residual, key, -h)) / (2 * h)
-        g["ior_m1"] = d_ior * jax.nn.sigmoid(theta["ior_m1"])
-        return jnp.mean(residual ** 2), g
+        return jnp.mean(residual ** 2), grad_fn(theta, residual, 2 * step + 1)
 
     # The gradients are noisy: a decaying step lets the fit settle instead of wandering. Their
     # scale falls by orders of magnitude as the fit closes in, so Adam's second moment

@@ -1,4 +1,4 @@
-"""Errors raised for bad input, and warnings about what a result does not cover."""
+"""Errors raised for bad input."""
 
 from __future__ import annotations
 
@@ -18,7 +18,3 @@ class SceneError(ValueError):
             prefix = f"{file}:{line}: " if line is not None else f"{file}: "
         super().__init__(prefix + message)
 
-
-class IORDerivativeWarning(UserWarning):
-    """A derivative with respect to an IOR (REFRIOR) was taken: it misses the motion of the
-    edges seen through the glass (docs/GRADIENTS.md, "Known limits of the estimator")."""

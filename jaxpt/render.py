@@ -11,7 +11,6 @@ import dataclasses
 import functools
 import math
 import time
-import warnings
 from dataclasses import dataclass
 from functools import partial
 
@@ -22,7 +21,6 @@ import numpy as np
 from .kernels import sampling
 from . import options
 from .kernels.film import FilmLayout
-from .errors import IORDerivativeWarning
 from .io.description import MAX_SPP
 from .metrics import PassNoise
 from .scene import Scene
@@ -71,6 +69,9 @@ DIFFERENTIABLE_LEAVES = (
     ".camera.focus_distance", ".camera.fovy", ".camera.aperture")
 # Derivative columns traced together (one forward-mode pass carries this many tangents).
 TANGENT_CHUNK = 8
+# The step of the central difference that gives an IOR's exact derivative (gradient="exact"):
+# its bias is of order IOR_STEP^2, its noise grows as 1 / IOR_STEP where the glass shows edges.
+IOR_STEP = 5e-2
 
 
 def _is_traced(tree) -> bool:
@@ -145,13 +146,6 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
         out = _render_passes(scene, cfg, seed, spp)
         return out, jnp.zeros_like(out)
     names = {n for n, _, _ in moved}
-    if ".materials.ior" in names:
-        warnings.warn(
-            "the derivative with respect to an IOR (REFRIOR) misses the motion of the edges seen "
-            "through the glass; where the glass shows edges it can point the wrong way (measured on "
-            "the bundled glass scene). A central difference on common random numbers (two renders "
-            "with the same key) includes them: docs/GRADIENTS.md, 'Known limits of the estimator'",
-            IORDerivativeWarning, stacklevel=2)
     camera_moved = bool(names & {".camera.focus_distance", ".camera.fovy"})
     if camera_moved and method == "exact" and cfg.layout.filter == "box":
         raise ValueError(
@@ -169,9 +163,16 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
         moved = [m for m in moved if m[0] != ".camera.aperture"]
         if scene.features.thin_lens:  # (a pinhole's image is even in a: its derivative is 0)
             rim = _render_passes(scene, dataclasses.replace(cfg, lens="rim"), seed, spp)
+    # An IOR moves the rays that pass the glass, and with them the edges the glass shows: the
+    # exact derivative is a central difference on the same key, which includes their motion
+    # (the per-ray derivative, gradient="naive", misses it).
+    ior = None
+    if method == "exact" and ".materials.ior" in names:
+        (ior,) = [m for m in moved if m[0] == ".materials.ior"]
+        moved = [m for m in moved if m[0] != ".materials.ior"]
     # Values that weight paths without moving them: forward mode by one directional derivative,
     # reverse mode by path replay (jaxpt.integrator.replay), whatever their number. The rest
-    # (IOR, camera): columns.
+    # (the camera; an IOR with gradient="naive"): columns.
     from .integrator import replay
 
     local = [m for m in moved if m[0] in replay.LOCAL_LEAVES]
@@ -192,7 +193,34 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
                                        buffers)
     if rim is not None:
         t_out = t_out + (2.0 / scene.camera.aperture) * (rim - out) * jnp.asarray(t_a, dt)
+    if ior is not None:
+        t_out = t_out + _ior_difference(scene, ior, dataclasses.replace(cfg, gradient="none"), seed, spp)
     return out, jnp.zeros_like(out) + t_out
+
+
+def _ior_difference(scene: Scene, ior, cfg: PassConfig, seed, spp: int):
+    """The image's derivative along an IOR tangent by central differences on the same key, one
+    column per refractive material ((I(ior + h e_i) - I(ior - h e_i)) / 2h, h = IOR_STEP),
+    contracted with the tangent. The columns depend on the primal values only, so reverse mode
+    contracts the same columns (jax.grad equals jax.jvp on the same key). A material whose
+    glass weight is 0 never refracts: its column is 0 and is not rendered (where the weights
+    are traced, every material takes one)."""
+    from .integrator.replay import with_leaves
+
+    name, x, t = ior
+    w_glass = scene.materials.w_glass
+    if _is_traced(w_glass):
+        ids = range(int(x.shape[0]))
+    else:
+        ids = np.flatnonzero(np.asarray(w_glass) > 0)
+    dt = scene.camera.eye.dtype
+    t_out = 0.0
+    for i in ids:
+        step = jnp.zeros(x.shape, x.dtype).at[i].set(IOR_STEP)
+        up = _render_passes(with_leaves(scene, (name,), (x + step,)), cfg, seed, spp)
+        down = _render_passes(with_leaves(scene, (name,), (x - step,)), cfg, seed, spp)
+        t_out = t_out + (up - down) * (jnp.asarray(t, dt)[i] / (2.0 * IOR_STEP))
+    return t_out
 
 
 def _columns(scene: Scene, moved, cfg: PassConfig, seed: int, spp: int):
@@ -573,10 +601,12 @@ def render(scene: Scene, *, spp: int, key=0, depth: int | None = None, filter: o
     array.
 
     Args:
-      gradient: how derivatives with respect to ``camera.focus_distance`` and ``camera.fovy``
-        are formed: ``"exact"`` moves each sample's film position instead of its ray, so the
-        derivative includes visibility changes at silhouettes (needs filter 'tent' or
-        'gaussian'); ``"naive"`` differentiates each ray (misses visibility; for comparison).
+      gradient: how derivatives with respect to values that move rays are formed. ``"exact"``:
+        for ``camera.focus_distance`` and ``camera.fovy`` each sample's film position moves
+        instead of its ray, so the derivative includes visibility changes at silhouettes
+        (needs filter 'tent' or 'gaussian'); an IOR's is a central difference on the same key
+        (step ``IOR_STEP``), which includes the edges seen through the glass. ``"naive"``
+        differentiates each ray (misses visibility; for comparison).
       loop: ``"while"`` (path regeneration, the default) or ``"scan"`` (a bounded ``lax.scan``
         over DEPTH without regeneration, one pool per pass; for comparison). Both are
         differentiable in forward and reverse mode (docs/GRADIENTS.md).

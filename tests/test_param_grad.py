@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from conftest import box_scene
+from conftest import box_scene, scene_object
 from jaxpt.build import build_scene
 from jaxpt.params import parameters, replace_parameters
 from jaxpt.render import render
@@ -127,9 +127,10 @@ def block_means(img):
     return jnp.concatenate([img.mean()[None], blocks])
 
 
-def _render_fn(scene, spp, filter):
+def _render_fn(scene, spp, filter, gradient="exact"):
     def f(values, key):
-        return block_means(render(replace_parameters(scene, values), spp=spp, key=key, filter=filter))
+        return block_means(render(replace_parameters(scene, values), spp=spp, key=key, filter=filter,
+                                  gradient=gradient))
     return f
 
 
@@ -138,12 +139,12 @@ def directional(jac, shape):
     return jac.reshape(jac.shape[0], -1).sum(axis=1) if shape else jac
 
 
-def check_against_fd(scene, steps, *, spp, filter="box", seed0=0):
+def check_against_fd(scene, steps, *, spp, filter="box", seed0=0, gradient="exact"):
     """Forward-mode derivatives of every parameter in ``steps`` (name -> h) against central
     differences on the same keys; returns {name: (mean AD, mean FD)} after asserting."""
     p0 = parameters(scene)
     values = {n: p0[n] for n in steps}
-    f = _render_fn(scene, spp, filter)
+    f = _render_fn(scene, spp, filter, gradient)
     ad = {n: [] for n in steps}
     fd = {n: [] for n in steps}
     for k in range(K):
@@ -185,18 +186,53 @@ def test_surface_parameter_derivatives_match_finite_differences():
         "material.1.emittance": 0.5, "material.4.refr": 0.05}, spp=64)
 
 
-def test_ior_derivative_matches_finite_differences():
-    """REFRIOR of the glass block: Fresnel's split and the refracted direction (the derivative
-    was exactly 0 before the Fresnel choice was detached). Its per-sample derivatives are
+def test_per_ray_ior_derivative_matches_finite_differences():
+    """REFRIOR of the glass block by the per-ray derivative (gradient="naive"), where what the
+    glass shows is continuous: Fresnel's split and the refracted direction (the derivative was
+    exactly 0 before the Fresnel choice was detached). Its per-sample derivatives are
     heavy-tailed, hence 128 spp."""
-    check_against_fd(surface_scene(), {"material.3.ior": 0.1}, spp=128, seed0=3)
+    check_against_fd(surface_scene(), {"material.3.ior": 0.1}, spp=128, seed0=3, gradient="naive")
+
+
+def glass_edge_scene():
+    """The closed box with a tilted glass slab in front of a light on the back wall: the light's
+    edges are seen through the slab and move with its IOR."""
+    mats = ("\nMATERIAL 2\nRGB 0 0 0\nSPECRGB 1 1 1\nREFR 1\nREFRIOR 1.5\n"
+            "\nMATERIAL 3\nRGB 1 1 1\nEMITTANCE 4\n")
+    objs = (scene_object(7, "cube", 2, "0 5 3", "5 5 2.5", rotat="0 40 0")
+            + scene_object(8, "cube", 3, "0.5 5.5 -4.9", "2.5 2.5 0.1"))
+    return build_scene(parse_scene(box_scene(res=(12, 12), depth=16, wall_rgb="0.7 0.7 0.7",
+                                             extra_materials=mats, extra_objects=objs)))
+
+
+def test_ior_derivative_includes_the_edges_seen_through_the_glass():
+    """REFRIOR's exact derivative (the default) where the glass shows a light's edges: a central
+    difference of step jaxpt.render.IOR_STEP on the same key, in forward and reverse mode,
+    against a central difference of twice that step. (The per-ray derivative, which misses the
+    edges' motion, gives -0.11 +- 0.02 for the image mean here against -0.33 +- 0.03.)"""
+    from jaxpt.render import IOR_STEP
+
+    check_against_fd(glass_edge_scene(), {"material.2.ior": 2 * IOR_STEP}, spp=64, seed0=7)
+
+
+def test_ior_derivative_is_zero_for_materials_that_do_not_refract():
+    """The IOR of a material that does not refract is never read: its exact derivative is 0
+    (no difference is rendered for it), the glass's is not."""
+    sc = glass_edge_scene()
+    p = parameters(sc)
+
+    def f(v):
+        return render(replace_parameters(sc, v), spp=1, key=0).mean()
+
+    g = jax.grad(f)({"material.0.ior": p["material.0.ior"], "material.2.ior": p["material.2.ior"]})
+    assert float(g["material.0.ior"]) == 0.0 and float(g["material.2.ior"]) != 0.0
 
 
 MEMORY_SCRIPT = r"""
 import resource, sys
 sys.path.insert(0, sys.argv[1])
 import jax, jax.numpy as jnp
-from conftest import box_scene
+from conftest import box_scene, scene_object
 from jaxpt import build_scene, parse_scene, parameters, render, replace_parameters
 sc = build_scene(parse_scene(box_scene(res=(256, 256), depth=16)))
 img = render(sc, spp=16, key=1)
@@ -284,29 +320,6 @@ def test_geometry_derivatives_raise_instead_of_returning_zero():
 
     with pytest.raises(ValueError, match="spheres.to_world"):
         jax.grad(f)(sc.spheres.to_world)
-
-
-def test_an_ior_derivative_warns_of_its_missing_edges():
-    """An IOR's derivative misses the edges seen through the glass (docs/GRADIENTS.md): taking
-    it warns, in both modes (traced only here: jax.eval_shape compiles nothing); a colour's
-    derivative does not."""
-    import warnings
-
-    from jaxpt.errors import IORDerivativeWarning
-
-    sc = surface_scene()
-
-    def f(values):
-        return render(replace_parameters(sc, values), spp=1, key=0).mean()
-
-    ior = {"material.4.ior": parameters(sc)["material.4.ior"]}
-    with pytest.warns(IORDerivativeWarning, match="edges seen through the glass"):
-        jax.eval_shape(jax.grad(f), ior)
-    with pytest.warns(IORDerivativeWarning):
-        jax.eval_shape(lambda v: jax.jvp(f, (v,), (v,)), ior)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", IORDerivativeWarning)
-        jax.eval_shape(jax.grad(f), {"material.0.rgb": parameters(sc)["material.0.rgb"]})
 
 
 def test_render_under_jit():

@@ -17,8 +17,9 @@ those buffers, whatever DEPTH and spp; the cost is the image's render plus one r
 vertex-local backward sweep, whatever the number of parameters.
 
 The values covered are those that weight paths without moving them (``LOCAL_LEAVES``):
-colours, specular exponents, lobe weights, emission, medium coefficients. An IOR bends rays
-and the camera values move them; their derivatives come from forward mode (``jaxpt.render``).
+colours, specular exponents, lobe weights, emission, medium coefficients. The camera values
+move rays and an IOR bends them; their derivatives come from forward mode or, for an IOR, a
+central difference (``jaxpt.render``).
 """
 
 from __future__ import annotations
