@@ -29,6 +29,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from ..kernels.ad import select_rows
 from ..kernels.film import resolve
 from ..kernels.fusion import fences, traced_one
 from .wavefront import PassConfig, camera_uniforms, cell_sample_index, pass_program, run_pass
@@ -88,6 +89,9 @@ def replay_pass(scene, names: tuple, cfg: PassConfig, seed, pass_index, k_valid,
     prog = pass_program(scene, cfg, seed, pass_index, k_valid)
 
     def vertex_of(vals, st, active):
+        # The differentiated tables read by selection: their cotangents are then sums over
+        # the lanes, not scatter-adds into a few rows (kernels.ad.SelectRows).
+        vals = tuple(select_rows(v) for v in vals)
         prog_v = pass_program(with_leaves(scene, names, vals), cfg, seed, pass_index, k_valid)
         return prog_v.vertex(st, active)
 

@@ -71,3 +71,40 @@ def _register_linear_call_batching():
         return out, [0] * len(out)
 
     table[linear_call_p] = rule
+
+
+# Tables of at most this many rows are read by ``SelectRows`` in path replay.
+SELECT_ROWS_MAX = 64
+
+
+class SelectRows:
+    """A per-material table (M, ...) read by selection: ``t[idx]`` is the sum over the rows of
+    ``where(idx == m, t[m], 0)`` (the same value as a gather; indices wrap and clamp as
+    ``jnp`` indexing does). Its transpose is a reduction over the lanes instead of a
+    scatter-add, which a GPU runs with atomics that every lane sends to the same few rows:
+    path replay reads the tables it differentiates this way. Has the ``shape``, ``dtype`` and
+    indexing of the array, which is all the kernels use of a material or medium table."""
+
+    def __init__(self, table):
+        self.table = table
+        self.shape = table.shape
+        self.dtype = table.dtype
+        self.ndim = table.ndim
+
+    def __getitem__(self, idx):
+        t = self.table
+        n = t.shape[0]
+        idx = jnp.asarray(idx)
+        idx = jnp.clip(jnp.where(idx < 0, idx + n, idx), 0, n - 1)
+        lead = (1,) * idx.ndim
+        rows = jnp.arange(n, dtype=idx.dtype).reshape(lead + (n,))
+        hit = (idx[..., None] == rows).reshape(idx.shape + (n,) + (1,) * (t.ndim - 1))
+        return jnp.sum(jnp.where(hit, t.reshape(lead + t.shape), jnp.zeros((), t.dtype)), axis=idx.ndim)
+
+
+def select_rows(table):
+    """``table`` as a :class:`SelectRows` where it has at most SELECT_ROWS_MAX rows (the
+    selection costs a lane that many reads), else as it is."""
+    if getattr(table, "ndim", 0) >= 1 and table.shape[0] <= SELECT_ROWS_MAX:
+        return SelectRows(table)
+    return table
