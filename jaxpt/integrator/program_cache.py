@@ -11,8 +11,8 @@ milliseconds from what the caller has in hand:
 - the structure of its arguments (``str`` of the pytree definition, which holds the scene's
   static ``Features`` and every static field) and each leaf's type, shape, dtype, weak type
   and sharding;
-- a digest of jaxpt's own source (every ``.py`` file of the package), so that editing or
-  upgrading jaxpt changes every key;
+- a digest of jaxpt's own source (every ``.py`` and ``.cc`` file of the package), so that
+  editing or upgrading jaxpt changes every key;
 - the versions of Python, JAX, jaxlib and NumPy; the backend, its platform version, device
   kind and count and the default device; on a CPU the processor's model and feature flags;
 - every JAX configuration value (except logging and cache settings) and the environment
@@ -24,9 +24,10 @@ argument structure, the serialized executable (``jax.experimental.serialize_exec
 the output tree. An entry that is truncated, corrupt, written under another key or fails to
 load is ignored: the program is then compiled (``_compiled_afresh`` says why JAX's own cache
 is bypassed for it) and the entry rewritten. A loaded program that fails its first pass has its
-entry removed (``discard``). Programs with host callbacks (Embree mesh scenes), effects or
-constants kept alive by the process are never stored: their executables point into the
-process that built them.
+entry removed (``discard``). Programs with host callbacks (Embree mesh scenes queried through
+``jax.pure_callback``, where Embree's FFI handler cannot be built), effects or constants kept
+alive by the process are never stored: their executables point into the process that built
+them. (The FFI handler's custom call names its target; the scene is a runtime input.)
 
 Entries are pickles, loaded with the same trust as JAX's own cache: the directory is the
 user's. The cache is off unless ``active(directory)`` is in effect: the command line turns it
@@ -73,10 +74,11 @@ def directory() -> Path | None:
 
 @functools.lru_cache(maxsize=None)
 def source_digest() -> str:
-    """SHA-256 of jaxpt's Python source (paths and contents), computed once per process."""
+    """SHA-256 of jaxpt's source (paths and contents of its Python and C++ files), computed once
+    per process."""
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
-    for p in sorted(root.rglob("*.py")):
+    for p in sorted([*root.rglob("*.py"), *root.rglob("*.cc")]):
         h.update(str(p.relative_to(root)).encode() + b"\x00")
         h.update(p.read_bytes() + b"\x00")
     return h.hexdigest()

@@ -53,13 +53,21 @@ Importing this module loads neither embreex nor Embree; both load on first use.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import glob
+import hashlib
 import importlib.util
+import logging
 import os
 import secrets
+import shlex
+import shutil
+import subprocess
+import tempfile
 import threading
 import weakref
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -69,8 +77,11 @@ from .. import options
 from ..scene import pytree_dataclass
 
 MODE = os.environ.get("JAXPT_EMBREE", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
-PACKET = 16  # rays per Embree packet: 4, 8 or 16 (rtcIntersect16)
+FFI = os.environ.get("JAXPT_EMBREE_FFI", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
+PACKET = 16  # rays per Embree packet of the host callback: 4, 8 or 16 (rtcIntersect16)
+WIDTH = 1  # rays per Embree call of the FFI handler: 1 (rtcIntersect1) or 16 (rtcIntersect16)
 THREADS: int | None = None  # host threads per query (None: the CPUs this process may use)
+logger = logging.getLogger(__name__)
 _MIN_PACKETS_PER_THREAD = 64  # smaller queries run on one thread
 
 _RTC_GEOMETRY_TYPE_TRIANGLE = 0
@@ -89,9 +100,11 @@ _U, _V, _PRIM, _GEOM = 15, 16, 17, 18
 @pytree_dataclass
 class EmbreeNodes:
     """``Meshes.nodes`` of a scene whose mesh is traced by Embree: the handle (int32 array of
-    shape ()) of its Embree scene in this module's registry."""
+    shape ()) of its Embree scene in this module's registry, and (static) whether the pass
+    queries it through the FFI handler (True) or the host callback."""
 
     handle: jax.Array
+    ffi: bool = dataclasses.field(default=False, metadata={"static": True})
 
 
 # ----------------------------------------------------------------------------- the library
@@ -189,6 +202,124 @@ def _device():
         return lib, _DEVICE[0]
 
 
+# ----------------------------------------------------------------------------- the FFI handler
+
+_SOURCE = Path(__file__).with_name("embree_ffi.cc")
+_TARGET_NAME = "jaxpt_embree_query"
+_FFI_VERSION = 1  # jaxpt_embree_ffi_version() of embree_ffi.cc
+_FFI: list = []  # [ctypes.CDLL] once built and loaded, [None] where it cannot be
+_FFI_ERROR: list = []  # why it cannot be
+_TARGET: list = []  # the library registered as the XLA target in this process (once: XLA keeps it)
+_FFI_LOCK = threading.Lock()
+
+
+def ffi_cache_dir() -> Path:
+    """Where the handler is built: ``$XDG_CACHE_HOME/jaxpt/ffi``, else ``~/.cache/jaxpt/ffi``."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxpt" / "ffi"
+
+
+def _compiler() -> list[str]:
+    cxx = os.environ.get("CXX")
+    if cxx:
+        return shlex.split(cxx)
+    for name in ("c++", "g++", "clang++"):
+        found = shutil.which(name)
+        if found:
+            return [found]
+    raise FileNotFoundError("no C++ compiler (c++, g++, clang++ or $CXX)")
+
+
+def _build_ffi(embree_path: str) -> Path:
+    """The handler's shared library, compiled (once per source, jaxlib and Embree library) into
+    :func:`ffi_cache_dir`; written under a temporary name and renamed, so a reader never sees
+    half a file."""
+    import jaxlib
+
+    cmd = _compiler() + ["-O2", "-std=c++17", "-shared", "-fPIC", "-pthread", "-w",
+                         "-I", jax.ffi.include_dir()]
+    src = _SOURCE.read_bytes()
+    h = hashlib.sha256(repr((src, jaxlib.__version__, jax.ffi.include_dir(), os.path.realpath(embree_path),
+                             cmd)).encode()).hexdigest()[:20]
+    out = ffi_cache_dir() / f"embree_ffi-{h}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-embree_ffi-", suffix=".so")
+    os.close(fd)
+    try:
+        r = subprocess.run(cmd + [str(_SOURCE), "-o", tmp], capture_output=True, text=True, timeout=300)
+        if r.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed ({r.returncode}): {r.stderr.strip()[-2000:]}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def _load_ffi():
+    """Build, load and register the handler: the library, handed Embree's entry points and
+    every scene built so far."""
+    if _TARGET:
+        return _TARGET[0]
+    emb = _lib()
+    if emb is None:
+        raise RuntimeError("Embree is not available")
+    so = ctypes.CDLL(str(_build_ffi(emb._name)))
+    if so.jaxpt_embree_ffi_version() != _FFI_VERSION:
+        raise RuntimeError("a handler of another version")
+    vp = ctypes.c_void_p
+    so.jaxpt_embree_init.argtypes = [vp] * 6
+    so.jaxpt_embree_init.restype = None
+    so.jaxpt_embree_register.argtypes = [ctypes.c_int32, vp]
+    so.jaxpt_embree_register.restype = None
+    so.jaxpt_embree_unregister.argtypes = [ctypes.c_int32]
+    so.jaxpt_embree_unregister.restype = None
+    entry = ("rtcIntersect1", "rtcOccluded1", "rtcIntersect16", "rtcOccluded16", "rtcRetainScene",
+             "rtcReleaseScene")
+    so.jaxpt_embree_init(*(ctypes.cast(getattr(emb, f), vp) for f in entry))
+    jax.ffi.register_ffi_target(_TARGET_NAME, jax.ffi.pycapsule(so.jaxpt_embree_query), platform="cpu")
+    _TARGET.append(so)
+    return so
+
+
+def _ffi():
+    """The FFI handler's library (ctypes), built on first use, or None where it cannot be
+    (no compiler, a failed build or load: then the host callback answers, as it does with
+    ``FFI = "off"``)."""
+    with _FFI_LOCK:
+        if not _FFI:
+            try:
+                so = _load_ffi()
+            except Exception as e:  # noqa: BLE001 -- any failure: the host callback instead
+                logger.debug("jaxpt: Embree's FFI handler is not available (%s: %s); the host "
+                             "callback answers", type(e).__name__, e)
+                _FFI_ERROR[:] = [f"{type(e).__name__}: {e}"]
+                so = None
+            _FFI.append(so)
+            if so is not None:
+                with _LOCK:
+                    scenes = list(_REGISTRY.items())
+                for h, sc in scenes:
+                    so.jaxpt_embree_register(h, sc.ptr)
+        return _FFI[0]
+
+
+def use_ffi() -> bool:
+    """Whether Embree scenes built now are queried through the FFI handler (see ``FFI``):
+    by default where it builds and loads; ``FFI = "off"`` (``JAXPT_EMBREE_FFI=0``) keeps the
+    host callback, ``"on"`` requires the handler."""
+    mode = options.switch("JAXPT_EMBREE_FFI", FFI)
+    if mode == "off":
+        return False
+    ok = _ffi() is not None
+    if mode == "on" and not ok:
+        raise RuntimeError("Embree's FFI handler was asked for (jaxpt.kernels.embree.FFI / "
+                           f"JAXPT_EMBREE_FFI) but cannot be built: {(_FFI_ERROR or ['?'])[0]}")
+    return ok
+
+
 # ----------------------------------------------------------------------------- scenes
 
 class _Scene:
@@ -237,35 +368,44 @@ _REGISTRY: dict[int, _Scene] = {}
 BUILDS = [0]  # Embree scenes built in this process (tests count them)
 
 
-def _register(handle: int, tris) -> None:
+def _register(handle: int, tris) -> bool:
+    """Build the scene of ``tris`` under ``handle`` (here and in the FFI handler's registry);
+    returns :func:`use_ffi`."""
     sc = _Scene(tris)
+    ffi = use_ffi()
     with _LOCK:
         old = _REGISTRY.pop(handle, None)
         _REGISTRY[handle] = sc
         BUILDS[0] += 1
+    if _FFI and _FFI[0] is not None:
+        _FFI[0].jaxpt_embree_register(handle, sc.ptr)
     if old is not None:
         old.release()
+    return ffi
 
 
 def _release(handle: int) -> None:
     with _LOCK:
         sc = _REGISTRY.pop(handle, None)
+    if _FFI and _FFI[0] is not None:
+        _FFI[0].jaxpt_embree_unregister(handle)
     if sc is not None:
         sc.release()
 
 
 def build(tris) -> EmbreeNodes:
     """The Embree scene of the (F, 3, 3) triangles (triangle i = primID i), registered under a
-    fresh handle, and the :class:`EmbreeNodes` that names it (released with its handle array)."""
+    fresh handle, and the :class:`EmbreeNodes` that names it (released with its handle array),
+    queried through the FFI handler where :func:`use_ffi`."""
     with _LOCK:
         while True:
             h = secrets.randbits(31)
             if h not in _REGISTRY:
                 break
-    _register(h, tris)
+    ffi = _register(h, tris)
     arr = jnp.asarray(h, jnp.int32)
     weakref.finalize(arr, _release, h)
-    return EmbreeNodes(handle=arr)
+    return EmbreeNodes(handle=arr, ffi=ffi)
 
 
 def device_meshes(tris):
@@ -290,8 +430,6 @@ def for_triangles(tris) -> EmbreeNodes:
 def with_embree(scene):
     """``scene`` with its mesh traced by Embree, triangles in the order they have (a scene
     built for the XLA BVH keeps the BVH's order, so every index and table stays valid)."""
-    import dataclasses
-
     m = scene.meshes
     if m is None or isinstance(m.nodes, EmbreeNodes):
         return scene
@@ -438,11 +576,16 @@ def _host(handle, o, d, tmax, tmin, *, any_hit: bool):
     return tuple(x.reshape(lead) for x in (t, prim, u, v))
 
 
-def _callback(handle, o, d, tmax, tmin, any_hit: bool):
-    """Embree's (t, prim, u, v) of a batch of rays (o, d (P, 3); tmax, tmin (P,))."""
+def _callback(handle, o, d, tmax, tmin, any_hit: bool, ffi: bool):
+    """Embree's (t, prim, u, v) of a batch of rays (o, d (P, 3); tmax, tmin (P,)): the FFI
+    handler's custom call, or the host callback."""
     P = o.shape[0]
     shapes = (jax.ShapeDtypeStruct((P,), jnp.float32), jax.ShapeDtypeStruct((P,), jnp.int32),
               jax.ShapeDtypeStruct((P,), jnp.float32), jax.ShapeDtypeStruct((P,), jnp.float32))
+    if ffi:
+        call = jax.ffi.ffi_call(_TARGET_NAME, shapes, vmap_method="broadcast_all")
+        return call(handle, o, d, tmax, tmin, any_hit=np.int64(any_hit),
+                    threads=np.int64(THREADS or 0), width=np.int64(WIDTH))
     return jax.pure_callback(partial(_host, any_hit=any_hit), shapes, handle, o, d, tmax, tmin,
                              vmap_method="broadcast_all")
 
@@ -470,10 +613,10 @@ def _refine(tris, o, d, tmin, raw, any_hit: bool):
             jnp.where(use, b2, jnp.where(hit, v_e, 0.0)))
 
 
-def _make_nearest(any_hit: bool):
+def _make_nearest(any_hit: bool, ffi: bool):
     @jax.custom_batching.custom_vmap
     def raw_one(handle, o, d, tmax, tmin):
-        return tuple(x[0] for x in _callback(handle, o[None], d[None], tmax[None], tmin[None], any_hit))
+        return tuple(x[0] for x in _callback(handle, o[None], d[None], tmax[None], tmin[None], any_hit, ffi))
 
     @raw_one.def_vmap
     def raw_vmap(axis_size, in_batched, handle, o, d, tmax, tmin):
@@ -484,7 +627,7 @@ def _make_nearest(any_hit: bool):
         def full(x, b):
             return x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
 
-        out = _callback(handle, full(o, ob), full(d, db), full(tmax, xb), full(tmin, mb), any_hit)
+        out = _callback(handle, full(o, ob), full(d, db), full(tmax, xb), full(tmin, mb), any_hit, ffi)
         return out, (True,) * 4
 
     def primal(handle, tris, o, d, tmax, tmin):
@@ -518,15 +661,17 @@ def _make_nearest(any_hit: bool):
     return nearest
 
 
-_NEAREST = {flag: _make_nearest(flag) for flag in (False, True)}
+_NEAREST = {(a, f): _make_nearest(a, f) for a in (False, True) for f in (False, True)}
 
 
 def intersect_triangles_embree(nodes: EmbreeNodes, tris, o, d, tmax=jnp.inf, tmin=0.0, any_hit: bool = False):
     """``bvh.intersect_triangles_bvh`` (ONE ray, the same outputs; vmap it over rays) answered by
-    Embree. ``any_hit``: t = tmin and prim = -1 for a ray blocked in (tmin, tmax)."""
+    Embree (the FFI handler where ``nodes.ffi`` and it loads here, else the host callback).
+    ``any_hit``: t = tmin and prim = -1 for a ray blocked in (tmin, tmax)."""
     f32 = jnp.float32
-    return _NEAREST[bool(any_hit)](nodes.handle, tris, jnp.asarray(o, f32), jnp.asarray(d, f32),
-                                   jnp.asarray(tmax, f32), jnp.asarray(tmin, f32))
+    ffi = bool(nodes.ffi) and use_ffi()
+    return _NEAREST[bool(any_hit), ffi](nodes.handle, tris, jnp.asarray(o, f32), jnp.asarray(d, f32),
+                                        jnp.asarray(tmax, f32), jnp.asarray(tmin, f32))
 
 
 def intersect_triangles(nodes, tris, o, d, tmax=jnp.inf, tmin=0.0, any_hit: bool = False):
