@@ -1,7 +1,10 @@
 """Embree (jaxpt.kernels.embree) against the XLA BVH: the same hits ray by ray (random and grazing rays,
 shared edges, degenerate, tiny and sliver triangles), any hit against nearest hit, derivatives,
 renders of the mesh scene, the once-per-frame build, and
-the fallback to the XLA BVH where Embree is not installed.
+the fallback to the XLA BVH where Embree is not installed. Every Embree answer is asked of both
+query paths, the FFI handler (where it builds here) and the host callback, which must agree bit
+for bit; a mesh pass on the FFI path is stored by the program cache, and without a compiler
+the host callback renders.
 
 Embree picks the triangle; t and the barycentrics are the watertight test's on it (the XLA
 BVH's formula), so where both pick the same triangle the numbers are equal bit for bit; where
@@ -10,6 +13,7 @@ be hit at the XLA BVH's distance within the formula's rounding bound."""
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -34,6 +38,25 @@ _emb = jax.jit(jax.vmap(embree.intersect_triangles_embree, in_axes=(None, None, 
                static_argnums=6)
 
 
+def _paths(en):
+    """``en`` on each query path: the FFI handler's (where it builds here), the host callback's."""
+    return ([dataclasses.replace(en, ffi=True)] if embree.use_ffi() else []) + [
+        dataclasses.replace(en, ffi=False)]
+
+
+def _bits_equal(outs):
+    for other in outs[1:]:
+        for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(other), strict=True):
+            a, b = np.asarray(a), np.asarray(b)
+            assert a.dtype == b.dtype and np.array_equal(a.view(np.uint32), b.view(np.uint32))
+    return outs[0]
+
+
+def _embree(en, tris, args, any_hit=False):
+    """Embree's (t, prim, b1, b2) of the rays ``args``, the same bit for bit on both paths."""
+    return _bits_equal([tuple(np.asarray(x) for x in _emb(n, tris, *args, any_hit)) for n in _paths(en)])
+
+
 def _both(tv, o, d, tmax=np.inf, tmin=0.0, any_hit=False):
     """(XLA BVH, Embree) results of the rays on the triangles ``tv``, both indexing the BVH's order."""
     tv = np.asarray(tv, np.float32)
@@ -43,8 +66,7 @@ def _both(tv, o, d, tmax=np.inf, tmin=0.0, any_hit=False):
     args = (jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32),
             jnp.broadcast_to(jnp.float32(tmax), (n,)), jnp.broadcast_to(jnp.float32(tmin), (n,)))
     a = tuple(np.asarray(x) for x in _xla(nodes, tris, *args, any_hit))
-    b = tuple(np.asarray(x) for x in _emb(en, tris, *args, any_hit))
-    return tris, a, b
+    return tris, a, _embree(en, tris, args, any_hit)
 
 
 def _agree(tv, o, d, tmax=np.inf, tmin=0.0, max_ties=0.01):
@@ -180,7 +202,7 @@ def test_any_hit_agrees_with_nearest_hit():
     en = embree.for_triangles(tris)
     n = len(o)
     args = (jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32), jnp.asarray(tmax), jnp.zeros(n))
-    t_any, p_any, _, _ = (np.asarray(x) for x in _emb(en, tris, *args, True))
+    t_any, p_any, _, _ = _embree(en, tris, args, True)
     blocked = near[0] < tmax
     assert np.array_equal(t_any < tmax, blocked) and 0 < blocked.sum() < n
     assert np.all(p_any == -1) and np.all(t_any[blocked] == 0.0) and np.all(np.isinf(t_any[~blocked]))
@@ -212,10 +234,42 @@ def test_derivatives_are_the_xla_bvhs():
         f = lambda o_, d_: tuple(x for i, x in enumerate(fn(nd, tris, o_, d_, jnp.inf, 0.0)) if i != 1)
         return jax.jit(jax.vmap(jax.jacfwd(f, argnums=(0, 1))))(o, d)
 
-    ja, jb = jac(intersect_triangles_bvh, nodes), jac(embree.intersect_triangles_embree, en)
+    ja = jac(intersect_triangles_bvh, nodes)
+    jb = _bits_equal([jac(embree.intersect_triangles_embree, n) for n in _paths(en)])
     for a, b in zip(jax.tree.leaves(ja), jax.tree.leaves(jb), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.any(np.asarray(jax.tree.leaves(jb)[0]) != 0)
+
+
+@needs_embree
+def test_ffi_handler_under_nested_vmap_is_the_host_callback():
+    """Rays batched twice over (the handler then sees the handle once per ray), nearest and any
+    hit, tmin and tmax inside and around the hits, rays that cannot hit: the FFI handler's answer
+    is the host callback's bit for bit, and its program holds no host callback."""
+    if not embree.use_ffi():
+        pytest.skip("Embree's FFI handler cannot be built here")
+    rng = np.random.default_rng(6)
+    tv = np.asarray(icosphere(3).triangles, np.float32)
+    en = embree.build(tv)
+    assert en.ffi
+    from jaxpt.kernels.bvh import triangles_from_array
+
+    tris = triangles_from_array(tv)
+    o, d = _rays_at(tv, 1200, rng, spread=0.4)
+    tmax = rng.uniform(0.0, 4.0, 1200)
+    tmin = np.where(rng.random(1200) < 0.3, rng.uniform(0.0, 2.0, 1200), 0.0)
+    o[:10] = np.nan
+    d[10:20] = 0.0
+    tmax[20:30] = tmin[20:30]
+    args = [jnp.asarray(x, jnp.float32).reshape((4, 300) + np.shape(x)[1:]) for x in (o, d, tmax, tmin)]
+    inner = jax.vmap(embree.intersect_triangles_embree, in_axes=(None, None, 0, 0, 0, 0, None))
+    f = jax.jit(jax.vmap(inner, in_axes=(None, None, 0, 0, 0, 0, None)), static_argnums=6)
+    for any_hit in (False, True):
+        t, p, _, _ = _bits_equal([f(n, tris, *args, any_hit) for n in _paths(en)])
+        assert 0 < np.sum(np.isfinite(t)) < t.size and np.all(p.reshape(-1)[:30] == -1)
+        assert not np.any(np.isfinite(t.reshape(-1)[:30]))
+    text = f.lower(en, tris, *args, True).as_text()
+    assert "jaxpt_embree_query" in text and "callback" not in text
 
 
 # ------------------------------------------------------------------------------- renders
@@ -249,6 +303,9 @@ def test_mesh_scene_renders_the_xla_bvhs_image(monkeypatch):
     a, b, c = _render(sb), _render(se), _render(sd)
     assert np.all(np.isfinite(a)) and a.mean() > 0
     np.testing.assert_array_equal(a, b)
+    if se.meshes.nodes.ffi:  # the host callback's image is the FFI handler's
+        cb = dataclasses.replace(se.meshes, nodes=dataclasses.replace(se.meshes.nodes, ffi=False))
+        np.testing.assert_array_equal(a, _render(dataclasses.replace(se, meshes=cb)))
     assert abs(c.mean() - a.mean()) <= 1e-3 * a.mean() and np.mean(np.abs(c - a) > 1e-5 * a.max()) < 0.05
 
 
@@ -277,6 +334,69 @@ def test_scene_built_once_per_frame_and_rebuilt_in_another_process(monkeypatch):
     np.testing.assert_array_equal(np.asarray(s2.image()), img)
 
 
+@needs_embree
+def test_ffi_mesh_pass_is_stored_in_the_program_cache(tmp_path):
+    """On the FFI path a mesh pass has no host callback: the program cache stores it, and the
+    next frame's scene (another Embree scene, another handle) runs the loaded program."""
+    from jaxpt.integrator import program_cache as pc
+    from jaxpt.render import RenderSession
+
+    if not embree.use_ffi():
+        pytest.skip("Embree's FFI handler cannot be built here")
+    imgs = []
+    pc._LOADED.clear()
+    try:
+        with pc.active(tmp_path):
+            for loaded in (False, True):
+                sc = build_scene(_mesh_desc(8))
+                assert sc.meshes.nodes.ffi
+                s = RenderSession(sc, spp=2, key=1, pool_size=4096)
+                for _ in s.passes():
+                    pass
+                assert s.program_loaded is loaded
+                imgs.append(np.asarray(s.image()))
+                pc._LOADED.clear()  # as in a fresh process
+                assert len(list(tmp_path.glob("pass_step-*.bin"))) == 1
+    finally:
+        pc._LOADED.clear()
+    np.testing.assert_array_equal(imgs[0], imgs[1])
+    assert imgs[0].mean() > 0
+
+
+@needs_embree
+def test_without_a_compiler_the_host_callback_renders(tmp_path, monkeypatch, caplog):
+    """No C++ compiler (and no handler built before): Embree scenes use the host callback, the
+    mesh scene renders and its pass is not stored; ``FFI = "on"`` says why it cannot be."""
+    import logging
+
+    from jaxpt.integrator import program_cache as pc
+    from jaxpt.render import RenderSession
+
+    for name in ("_FFI", "_FFI_ERROR", "_TARGET"):
+        monkeypatch.setattr(embree, name, [])
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    with caplog.at_level(logging.DEBUG, logger=embree.__name__):
+        sc = build_scene(_mesh_desc(8))
+    assert not sc.meshes.nodes.ffi and embree._FFI == [None] and "host callback" in caplog.text
+    pc._LOADED.clear()
+    try:
+        with pc.active(tmp_path / "programs"):
+            s = RenderSession(sc, spp=2, key=1, pool_size=4096)
+            for _ in s.passes():
+                pass
+            assert s.program_loaded is False and not list((tmp_path / "programs").glob("*.bin"))
+    finally:
+        pc._LOADED.clear()
+    img = np.asarray(s.image())
+    assert np.all(np.isfinite(img)) and img.mean() > 0
+    monkeypatch.setattr(embree, "FFI", "on")
+    with pytest.raises(RuntimeError, match="FileNotFoundError"):
+        embree.use_ffi()
+    monkeypatch.setattr(embree, "FFI", "0")
+    assert not embree.use_ffi()
+
+
 # ------------------------------------------------------------------------------- selection
 
 def test_without_embree_the_xla_bvh_traces_meshes(monkeypatch):
@@ -301,6 +421,7 @@ def test_mode_off_and_the_default():
 
     env = dict(os.environ, JAXPT_EMBREE="0", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     code = ("import sys, jaxpt, jaxpt.kernels.embree as e; "
-            "assert 'embreex' not in sys.modules and not e._LIB; assert not e.use_embree(); print('ok')")
+            "assert 'embreex' not in sys.modules and not e._LIB and not e._FFI; assert not e.use_embree(); "
+            "print('ok')")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

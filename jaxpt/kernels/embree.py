@@ -557,7 +557,9 @@ def _host(handle, o, d, tmax, tmin, *, any_hit: bool):
     """The callback: any leading shape (``vmap_method="broadcast_all"``)."""
     handle, o, d, tmax, tmin = (np.asarray(x) for x in (handle, o, d, tmax, tmin))
     lead = tmax.shape
-    hs = handle.reshape(-1) if handle.size > 1 else None
+    # (a handle batched with the rays has their leading dimensions)
+    hs = np.broadcast_to(handle.reshape(handle.shape + (1,) * (len(lead) - handle.ndim)), lead).reshape(-1) \
+        if handle.size > 1 else None
     o, d = o.reshape(-1, 3), d.reshape(-1, 3)
     tmax, tmin = tmax.reshape(-1), tmin.reshape(-1)
     N = tmax.shape[0]

@@ -89,7 +89,7 @@ inline bool Interval(const float* o, const float* d, float tmin, float tmax, flo
 
 struct Batch {
   const int32_t* handle;
-  size_t n_handles;  // 1, or one per ray
+  size_t per_handle;  // rays per handle (the handle's shape leads the rays')
   const float *o, *d, *tmax, *tmin;
   float *t, *u, *v;
   int32_t* prim;
@@ -97,7 +97,7 @@ struct Batch {
   const std::vector<std::pair<int32_t, void*>>* scenes;
 
   void* SceneOf(size_t i) const {
-    int32_t h = handle[n_handles == 1 ? 0 : i];
+    int32_t h = handle[i / per_handle];
     for (const auto& s : *scenes)
       if (s.first == h) return s.second;
     return nullptr;
@@ -199,7 +199,7 @@ ffi::Error Query(ffi::Buffer<ffi::S32> handle, ffi::Buffer<ffi::F32> o, ffi::Buf
   const size_t N = tmax.element_count();
   const size_t nh = handle.element_count();
   if (o.element_count() != 3 * N || d.element_count() != 3 * N || tmin.element_count() != N ||
-      t->element_count() != N || (nh != 1 && nh != N))
+      t->element_count() != N || nh == 0 || N % nh != 0)
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "jaxpt_embree_query: inconsistent shapes");
   if (!api.intersect1) return ffi::Error(ffi::ErrorCode::kFailedPrecondition, "jaxpt_embree_query: no Embree");
   if (N == 0) return ffi::Error::Success();
@@ -227,7 +227,7 @@ ffi::Error Query(ffi::Buffer<ffi::S32> handle, ffi::Buffer<ffi::F32> o, ffi::Buf
     }
   }
 
-  Batch b{hs, nh, o.typed_data(), d.typed_data(), tmax.typed_data(), tmin.typed_data(), t->typed_data(),
+  Batch b{hs, N / nh, o.typed_data(), d.typed_data(), tmax.typed_data(), tmin.typed_data(), t->typed_data(),
           u->typed_data(), v->typed_data(), prim->typed_data(), any_hit != 0, &scenes};
   const bool packets = width == 16;
   std::atomic<size_t> next{0};
@@ -261,7 +261,7 @@ ffi::Error Query(ffi::Buffer<ffi::S32> handle, ffi::Buffer<ffi::F32> o, ffi::Buf
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxpt_embree_query, Query,
                               ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::S32>>()  // handle: () or one per ray
+                                  .Arg<ffi::Buffer<ffi::S32>>()  // handle: the rays' leading dims
                                   .Arg<ffi::Buffer<ffi::F32>>()  // o (..., 3)
                                   .Arg<ffi::Buffer<ffi::F32>>()  // d (..., 3)
                                   .Arg<ffi::Buffer<ffi::F32>>()  // tmax (...)
