@@ -4,9 +4,12 @@ bench_mesh.py with one icosphere of 80 ... 1.31 M triangles (subdivisions 1..8).
 For each size: the build (numpy BVH + device layout, against the Embree scene), the ray rate
 of a batch of ``--rays`` random rays into the bare icosphere (half from inside, half from
 outside aimed at it; nearest and any hit; Embree through jaxpt.kernels.embree.query, embreex's own
-``EmbreeScene.run`` for comparison, and the XLA BVH's traversal unless ``--no-xla-rays``), and
-the render's samples/s with each intersector (best of ``--repeat`` after compiling). Writes
-JSON to benchmarks/results/embree_cpu.json (``--out``).
+``EmbreeScene.run`` for comparison, and the XLA BVH's traversal unless ``--no-xla-rays``), the
+rate of Embree's query inside a jitted program on each path (``ffi_*``: the FFI handler,
+single rays and 16-wide packets; ``callback_*``: the host callback; timed alternately, best of
+``--repeat``), and the render's samples/s with each intersector (the XLA BVH, Embree through
+the FFI handler, Embree through the host callback; best of ``--repeat`` after compiling).
+Writes JSON to benchmarks/results/embree_cpu.json (``--out``).
 
     PYTHONPATH=. python benchmarks/bench_embree.py [--subdivs 1,3,5,7,8] [--resolution 64] [--spp 4]
 """
@@ -109,6 +112,50 @@ def ray_rates(tv, n_rays, repeat, xla_rays):
     return out
 
 
+def jit_ray_rates(tv, n_rays, repeat):
+    """Rays/s of Embree's query (its raw answer, before the watertight recompute) inside a jitted
+    program: the host callback against the FFI handler with single rays (``WIDTH = 1``) and
+    16-wide packets, on one thread and on all, timed alternately (best of ``repeat``)."""
+    import jax
+    import jax.numpy as jnp
+
+    o, d = probe_rays(n_rays)
+    nodes = embree.build(tv)
+    args = (nodes.handle, jnp.asarray(o), jnp.asarray(d), jnp.full(n_rays, jnp.inf, jnp.float32),
+            jnp.zeros(n_rays, jnp.float32))
+    paths = [("callback", False, embree.PACKET)]
+    if nodes.ffi:
+        paths += [("ffi_single", True, 1), ("ffi_packet16", True, 16)]
+    out = {}
+    width = embree.WIDTH
+    try:
+        for th in sorted({1, embree._threads()}):
+            embree.THREADS = th  # read by the callback when it runs, by the handler when traced
+            for any_hit in (False, True):
+                fns, answers = {}, {}
+                for name, ffi, w in paths:
+                    embree.WIDTH = w
+                    f = jax.jit(lambda *a, ffi=ffi, any_hit=any_hit: embree._callback(*a, any_hit, ffi))
+                    answers[name] = [np.asarray(x) for x in f(*args)]  # traced here
+                    fns[name] = f
+                ref = answers["callback"]
+                for name, ans in answers.items():
+                    if name != "callback":
+                        out[f"{name}_same_prim_fraction"] = float(np.mean(ans[1] == ref[1]))
+                best = {name: np.inf for name in fns}
+                for _ in range(repeat):
+                    for name, f in fns.items():
+                        t0 = time.perf_counter()
+                        jax.block_until_ready(f(*args))
+                        best[name] = min(best[name], time.perf_counter() - t0)
+                for name, sec in best.items():
+                    out[f"{name}_{'any' if any_hit else 'nearest'}_rays_per_s_threads{th}"] = n_rays / sec
+    finally:
+        embree.THREADS, embree.WIDTH = None, width
+    embree._release(int(nodes.handle))
+    return out
+
+
 def render_rate(sc, spp, repeat):
     """The best of ``repeat`` renders of ``sc`` (one compile): (rates and seconds, its image)."""
     best = None
@@ -136,6 +183,7 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--no-xla-rays", action="store_true", help="skip the XLA BVH's ray rate")
     ap.add_argument("--no-render", action="store_true")
+    ap.add_argument("--no-xla-render", action="store_true", help="render with Embree only")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "embree_cpu.json"))
     a = ap.parse_args(argv)
     if not embree.available():
@@ -144,7 +192,7 @@ def main(argv=None):
     rows = []
     meta = dict(device=device_kind(), machine=platform.machine(), cpus=embree._threads(),
                 load_avg=os.getloadavg() if hasattr(os, "getloadavg") else None,
-                resolution=a.resolution, spp=a.spp, rays=a.rays, packet=embree.PACKET)
+                resolution=a.resolution, spp=a.spp, rays=a.rays, packet=embree.PACKET, ffi_width=embree.WIDTH)
     print(json.dumps(meta), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         for sub in (int(x) for x in a.subdivs.split(",")):
@@ -152,19 +200,28 @@ def main(argv=None):
             tv = np.asarray(mesh.triangles, np.float32)
             row = dict(subdiv=sub, triangles=len(tv))
             row.update(ray_rates(tv, a.rays, a.repeat, not a.no_xla_rays))
+            row.update(jit_ray_rates(tv, a.rays, max(a.repeat, 3)))
             if not a.no_render:
                 write_obj(Path(tmp) / "ico.obj", mesh)
                 desc = parse_scene(SCENE.format(res=a.resolution, spp=a.spp), base_dir=tmp)
-                for mode in ("off", "on"):
-                    embree.MODE = mode
+                runs = [("xla", "off", "auto"), ("embree", "on", "auto"), ("embree_callback", "on", "off")]
+                if a.no_xla_render:
+                    runs = runs[1:]
+                for tag, mode, ffi in runs:
+                    embree.MODE, embree.FFI = mode, ffi
                     t0 = time.perf_counter()
                     sc = build_scene(desc)
-                    row[f"build_scene_s_{'xla' if mode == 'off' else 'embree'}"] = time.perf_counter() - t0
+                    row[f"build_scene_s_{tag}"] = time.perf_counter() - t0
+                    if tag == "embree":
+                        row["embree_ffi"] = bool(sc.meshes.nodes.ffi)
                     r, _ = render_rate(sc, a.spp, a.repeat)
-                    row.update({f"{k}_{'xla' if mode == 'off' else 'embree'}": v for k, v in r.items()})
+                    row.update({f"{k}_{tag}": v for k, v in r.items()})
                     del sc
-                embree.MODE = "auto"
-                row["render_speedup"] = row["samples_per_s_embree"] / row["samples_per_s_xla"]
+                embree.MODE, embree.FFI = "auto", "auto"
+                if not a.no_xla_render:
+                    row["render_speedup"] = row["samples_per_s_embree"] / row["samples_per_s_xla"]
+                row["render_speedup_ffi_over_callback"] = (row["samples_per_s_embree"]
+                                                           / row["samples_per_s_embree_callback"])
             rows.append(row)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}),
                   flush=True)

@@ -79,7 +79,7 @@ from ..scene import pytree_dataclass
 MODE = os.environ.get("JAXPT_EMBREE", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
 FFI = os.environ.get("JAXPT_EMBREE_FFI", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
 PACKET = 16  # rays per Embree packet of the host callback: 4, 8 or 16 (rtcIntersect16)
-WIDTH = 1  # rays per Embree call of the FFI handler: 1 (rtcIntersect1) or 16 (rtcIntersect16)
+WIDTH = 16  # rays per Embree call of the FFI handler: 1 (rtcIntersect1) or 16 (rtcIntersect16)
 THREADS: int | None = None  # host threads per query (None: the CPUs this process may use)
 logger = logging.getLogger(__name__)
 _MIN_PACKETS_PER_THREAD = 64  # smaller queries run on one thread
