@@ -1,20 +1,50 @@
 """Intel Embree for the mesh's ray queries on the CPU (nearest hit and any hit).
 
-The wavefront's batches of rays are handed to Embree from inside the pass through
-``jax.pure_callback``: a ``custom_vmap`` rule (as ``bvh.intersect_triangles_bvh`` has) sees the
-whole batch and makes one callback for it, which packs the rays that can hit anything into
-16-wide packets (``RTCRayHit16``) and calls ``rtcIntersect16`` / ``rtcOccluded16`` on them from
-a few threads (ctypes releases the GIL during each call).
+The wavefront's batches of rays are handed to Embree from inside the pass: a ``custom_vmap``
+rule (as ``bvh.intersect_triangles_bvh`` has) sees the whole batch and makes one query of it,
+by one of two paths with the same answers bit for bit:
+
+- the FFI handler (the default): ``embree_ffi.cc``, an XLA FFI custom call that packs the rays
+  that can hit anything into 16-wide packets (``WIDTH``; 1: ``rtcIntersect1`` per ray) and
+  calls ``rtcIntersect16`` / ``rtcOccluded16`` on them from a few ``std::thread``s. The
+  scene's handle is an input of the call, resolved in the handler's own registry (filled as
+  scenes are built, emptied as they are released), so the program holds no host callback: one
+  compiled pass serves every frame, and the program cache (``integrator.program_cache``)
+  stores it.
+- the host callback (``jax.pure_callback``), the reference and the fallback: the same packets
+  packed in numpy and traced from a few Python threads (ctypes releases the GIL during each
+  call). Programs with host callbacks are never stored by the program cache.
+
+The handler is built on first use (the first Embree scene, never at import or where Embree is
+not used) with the system C++ compiler (``$CXX``, else ``c++``, ``g++`` or ``clang++``) into
+:func:`ffi_cache_dir` (``$XDG_CACHE_HOME/jaxpt/ffi``, else ``~/.cache/jaxpt/ffi``), under a
+name keyed by its source, jaxlib's version and headers, the Embree library and the compiler
+command, written under a temporary name and renamed; it links no Embree: this module hands it
+the entry points of the ``libembree4`` it loaded. Where there is no compiler or the build or
+load fails, the host callback answers (one debug-level log line); ``FFI = "off"``
+(``JAXPT_EMBREE_FFI=0``) forces it, ``"on"`` requires the handler. The path is chosen when an
+Embree scene is built and kept in the scene (``EmbreeNodes.ffi``, static, so it is part of a
+compiled program's key).
+
+Figures (``benchmarks/bench_embree.py``, the 2-core test machine, load average 2.5-3.7;
+262 144 random rays at an icosphere, the raw query inside a jitted program, best of 3, timed
+alternately): at 1 280 triangles the handler traces 4.7 M nearest / 6.2 M any-hit rays/s on
+one thread against the callback's 2.5 M / 2.6 M (1.9x / 2.4x), 6.6 M / 10.2 M on two against
+3.0 M / 3.0 M (2.6x / 3.4x); at 1.31 M triangles 1.46 M / 1.70 M against 1.04 M / 1.36 M on
+one thread (1.4x / 1.25x), 1.75 M / 1.61 M against 1.23 M / 1.16 M on two (1.4x). The mesh
+render (64x64, 16 spp): 2.2x the callback's samples/s at 1 280 triangles, 1.5x at 1.31 M.
+Packets trace 0.93-1.24x the rays/s of the handler's ``rtcIntersect1`` loop (1.06x on average)
+and run the callback's Embree code, so 16 is the default.
+``jaxpt render scenes/mesh.txt --spp 4 --resolution 64x64`` run twice (load 2.4-3.1): the
+first run compiles its pass in 3.6-7.4 s, the second loads it from the program cache in
+0.23-0.34 s (2.7-3.4 s wall in all); on the callback path every run compiles it (3.7-4.2 s;
+6.3-7.6 s wall).
 
 Binding: the C API of the ``libembree4`` that the ``embreex`` wheel ships (``embreex>=4``, the
-binding trimesh uses), called through ``ctypes``, because embreex's own batch query
-(``EmbreeScene.run``: one ``rtcIntersect1`` per ray in a Cython loop, holding the GIL) has no
-``tnear`` (it counts t >= 0, so a ray would hit the surface it starts on) and builds a
-1.31 M-triangle scene in 5.5 s, against 1.6 s here (``benchmarks/bench_embree.py``, the 2-core
-test machine under a load of 6-8). Its single-ray loop traces faster, though: 2.3x the rays/s of
-these packets at 1 280 triangles (3.0 M against 1.3 M rays/s on one thread), 1.3x at 1.31 M
-(0.57 M against 0.43 M); packets of 4 or 8 rays were slower than 16. A compiled loop of
-``rtcIntersect1`` (an XLA FFI handler) is what would close that gap.
+binding trimesh uses), called through ``ctypes`` and from the handler, because embreex's own
+batch query (``EmbreeScene.run``: one ``rtcIntersect1`` per ray in a Cython loop, holding the
+GIL) has no ``tnear`` (it counts t >= 0, so a ray would hit the surface it starts on) and
+builds a 1.31 M-triangle scene in 2.9 s, against 0.7 s here.
 
 What Embree returns is the hit triangle; the distance and barycentrics are then recomputed
 in JAX by the watertight test of ``jaxpt.bvh`` on that one triangle (the test the XLA BVH
@@ -80,7 +110,8 @@ MODE = os.environ.get("JAXPT_EMBREE", "auto").strip().lower()  # "auto", "on"/"1
 FFI = os.environ.get("JAXPT_EMBREE_FFI", "auto").strip().lower()  # "auto", "on"/"1" or "off"/"0"
 PACKET = 16  # rays per Embree packet of the host callback: 4, 8 or 16 (rtcIntersect16)
 WIDTH = 16  # rays per Embree call of the FFI handler: 1 (rtcIntersect1) or 16 (rtcIntersect16)
-THREADS: int | None = None  # host threads per query (None: the CPUs this process may use)
+THREADS: int | None = None  # host threads per query (None: the CPUs this process may use; the
+# callback reads it when it runs, the FFI handler's pass when it is traced)
 logger = logging.getLogger(__name__)
 _MIN_PACKETS_PER_THREAD = 64  # smaller queries run on one thread
 
