@@ -397,6 +397,14 @@ def test_without_a_compiler_the_host_callback_renders(tmp_path, monkeypatch, cap
     assert not embree.use_ffi()
 
 
+def test_ffi_handler_is_not_built_off_the_cpu(monkeypatch):
+    """Where the default backend is not the CPU, ``use_ffi`` says no without building anything."""
+    for name in ("_FFI", "_FFI_ERROR", "_TARGET"):
+        monkeypatch.setattr(embree, name, [])
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert not embree.use_ffi() and embree._FFI == []
+
+
 # ------------------------------------------------------------------------------- selection
 
 def test_without_embree_the_xla_bvh_traces_meshes(monkeypatch):

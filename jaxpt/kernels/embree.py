@@ -339,10 +339,11 @@ def _ffi():
 
 def use_ffi() -> bool:
     """Whether Embree scenes built now are queried through the FFI handler (see ``FFI``):
-    by default where it builds and loads; ``FFI = "off"`` (``JAXPT_EMBREE_FFI=0``) keeps the
-    host callback, ``"on"`` requires the handler."""
+    by default where the default backend is the CPU (the handler is the CPU's) and it builds
+    and loads; ``FFI = "off"`` (``JAXPT_EMBREE_FFI=0``) keeps the host callback, ``"on"``
+    requires the handler."""
     mode = options.switch("JAXPT_EMBREE_FFI", FFI)
-    if mode == "off":
+    if mode == "off" or (mode == "auto" and jax.default_backend() != "cpu"):
         return False
     ok = _ffi() is not None
     if mode == "on" and not ok:
