@@ -89,6 +89,7 @@ import hashlib
 import importlib.util
 import logging
 import os
+import platform
 import secrets
 import shlex
 import shutil
@@ -271,7 +272,7 @@ def _build_ffi(embree_path: str) -> Path:
                          "-I", jax.ffi.include_dir()]
     src = _SOURCE.read_bytes()
     h = hashlib.sha256(repr((src, jaxlib.__version__, jax.ffi.include_dir(), os.path.realpath(embree_path),
-                             cmd)).encode()).hexdigest()[:20]
+                             cmd, platform.machine())).encode()).hexdigest()[:20]
     out = ffi_cache_dir() / f"embree_ffi-{h}.so"
     if out.exists():
         return out
@@ -297,7 +298,12 @@ def _load_ffi():
     emb = _lib()
     if emb is None:
         raise RuntimeError("Embree is not available")
-    so = ctypes.CDLL(str(_build_ffi(emb._name)))
+    path = _build_ffi(emb._name)
+    try:
+        so = ctypes.CDLL(str(path))
+    except OSError:  # a library that does not load here (another machine's): built again
+        path.unlink(missing_ok=True)
+        so = ctypes.CDLL(str(_build_ffi(emb._name)))
     if so.jaxpt_embree_ffi_version() != _FFI_VERSION:
         raise RuntimeError("a handler of another version")
     vp = ctypes.c_void_p

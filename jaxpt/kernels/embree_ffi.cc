@@ -199,10 +199,12 @@ ffi::Error Query(ffi::Buffer<ffi::S32> handle, ffi::Buffer<ffi::F32> o, ffi::Buf
   const size_t N = tmax.element_count();
   const size_t nh = handle.element_count();
   if (o.element_count() != 3 * N || d.element_count() != 3 * N || tmin.element_count() != N ||
-      t->element_count() != N || nh == 0 || N % nh != 0)
+      t->element_count() != N)
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "jaxpt_embree_query: inconsistent shapes");
-  if (!api.intersect1) return ffi::Error(ffi::ErrorCode::kFailedPrecondition, "jaxpt_embree_query: no Embree");
   if (N == 0) return ffi::Error::Success();
+  if (nh == 0 || N % nh != 0)
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "jaxpt_embree_query: a handle per ray batch expected");
+  if (!api.intersect1) return ffi::Error(ffi::ErrorCode::kFailedPrecondition, "jaxpt_embree_query: no Embree");
 
   // The scenes the batch names, retained while it runs
   const int32_t* hs = handle.typed_data();
