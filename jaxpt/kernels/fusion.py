@@ -54,7 +54,10 @@ def on_cpu() -> bool:
 def traced_one(x, dtype):
     """A floating 1.0 XLA cannot see through, from any traced integer ``x`` (1.0 for x >= 0,
     2.0 otherwise: callers pass a count); ``fence`` branches on ``one > 0``."""
-    return jnp.where(jnp.asarray(x) >= 0, 1.0, 2.0).astype(dtype)
+    # (Through an optimization barrier: where ``x`` is a constant of an enclosing jax.jit,
+    # XLA would otherwise fold the predicate and with it every fence.)
+    x = jax.lax.optimization_barrier(jnp.asarray(x))
+    return jnp.where(x >= 0, 1.0, 2.0).astype(dtype)
 
 
 def fence(tree):
