@@ -9,10 +9,11 @@ gradient of |E[image] - target|^2.
 
 All three derivatives come from one ``jax.grad``: the colour's and the emittance's by path
 replay, the IOR's by jaxpt's exact IOR derivative, a central difference on common random
-numbers (two more renders with the same key at IOR +- ``jaxpt.render.IOR_STEP``), which
-includes the motion of the edges seen through the glass. In this scene those edges are most of
-what the IOR changes: the per-ray derivative (``gradient="naive"``) misses them and points the
-wrong way at some IORs (docs/GRADIENTS.md; benchmarks/ior_derivative_probe.py compares them).
+numbers (two more renders with the same key at IOR +- ``IOR_STEP``, of the module
+``jaxpt.render``), which includes the motion of the edges seen through the glass. In this scene
+those edges are most of what the IOR changes: the per-ray derivative (``gradient="naive"``)
+misses them and points the wrong way at some IORs (docs/GRADIENTS.md;
+benchmarks/ior_derivative_probe.py compares them).
 
     pip install -e '.[fit,plot]'
     python examples/fit_materials.py                     # 160 steps at 32x32, 16 spp a render
