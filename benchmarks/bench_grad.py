@@ -26,8 +26,8 @@ import jaxpt
 from jaxpt.bundled import bundled_scene
 
 # (label, parameter names, forward mode timed too, reverse mode timed without jax.jit too).
-# Colours and emission are path replay's in reverse mode; the IOR bends rays and takes a
-# forward-mode column in both modes.
+# Colours and emission are path replay's in reverse mode; the IOR bends rays, and its exact
+# derivative takes two more renders (a central difference) in both modes.
 SETS = (
     ("1 scalar", ("material.3.emittance",), True, True),
     ("4 scalars", ("material.1.rgb", "material.3.emittance"), True, True),

@@ -1,6 +1,6 @@
 """The IOR's derivative where edges are seen through the glass: ``jax.grad`` with jaxpt's
 exact derivative (``gradient="exact"``, the default: a central difference of step
-``jaxpt.render.IOR_STEP`` on the same key) and with the per-ray derivative
+``IOR_STEP`` of ``jaxpt.render`` on the same key) and with the per-ray derivative
 (``gradient="naive"``: forward mode through the refracted rays), against an independent
 central difference on common random numbers of another step (``--h``), for the gradient of the
 fitting loss of examples/fit_materials.py (the bundled glass scene, the target at IOR 1.5, the

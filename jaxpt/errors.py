@@ -17,4 +17,3 @@ class SceneError(ValueError):
         if file is not None:
             prefix = f"{file}:{line}: " if line is not None else f"{file}: "
         super().__init__(prefix + message)
-

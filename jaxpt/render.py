@@ -134,12 +134,20 @@ def _perturbed(scene: Scene, d_scene):
     return out
 
 
+def _split_off(moved, name: str):
+    """(the entry of leaf ``name`` in ``moved``, the others)."""
+    (entry,) = [m for m in moved if m[0] == name]
+    return entry, [m for m in moved if m[0] != name]
+
+
 def _render_ad_jvp(cfg, spp, method, primals, tangents):
-    """Derivative columns by forward mode, one per perturbed scalar, contracted with the
-    tangents. The columns depend on the primal values only, so under reverse mode they are
-    computed in the forward sweep and the backward sweep is one contraction: memory is that of
-    the columns ((scalars, H, W, 3)), whatever DEPTH and spp, and jax.grad equals jax.jvp on
-    the same key (the same columns)."""
+    """The image and its derivative along the tangents, in three parts: the values path replay
+    covers, as one linear map (forward: one directional derivative; reverse: path replay); an
+    IOR (gradient="exact"), by central differences; the rest (the camera; an IOR with
+    gradient="naive"), by forward-mode columns, one per perturbed scalar. Columns and
+    differences depend on the primal values only, so under reverse mode they are computed in
+    the forward sweep and the backward sweep is one contraction, and jax.grad equals jax.jvp
+    on the same key."""
     (seed, scene), (_, d_scene) = primals, tangents
     moved = _perturbed(scene, d_scene)
     if not moved:
@@ -159,8 +167,7 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
     # disk). The rim mean is a second render with the same keys, lens points on the rim.
     rim, t_a = None, None
     if method == "exact" and ".camera.aperture" in names:
-        (t_a,) = [t for n, _, t in moved if n == ".camera.aperture"]
-        moved = [m for m in moved if m[0] != ".camera.aperture"]
+        (_, _, t_a), moved = _split_off(moved, ".camera.aperture")
         if scene.features.thin_lens:  # (a pinhole's image is even in a: its derivative is 0)
             rim = _render_passes(scene, dataclasses.replace(cfg, lens="rim"), seed, spp)
     # An IOR moves the rays that pass the glass, and with them the edges the glass shows: the
@@ -168,8 +175,7 @@ def _render_ad_jvp(cfg, spp, method, primals, tangents):
     # (the per-ray derivative, gradient="naive", misses it).
     ior = None
     if method == "exact" and ".materials.ior" in names:
-        (ior,) = [m for m in moved if m[0] == ".materials.ior"]
-        moved = [m for m in moved if m[0] != ".materials.ior"]
+        ior, moved = _split_off(moved, ".materials.ior")
     # Values that weight paths without moving them: forward mode by one directional derivative,
     # reverse mode by path replay (jaxpt.integrator.replay), whatever their number. The rest
     # (the camera; an IOR with gradient="naive"): columns.

@@ -207,7 +207,7 @@ def glass_edge_scene():
 
 def test_ior_derivative_includes_the_edges_seen_through_the_glass():
     """REFRIOR's exact derivative (the default) where the glass shows a light's edges: a central
-    difference of step jaxpt.render.IOR_STEP on the same key, in forward and reverse mode,
+    difference of step IOR_STEP (of jaxpt.render) on the same key, in forward and reverse mode,
     against a central difference of twice that step. (The per-ray derivative, which misses the
     edges' motion, gives -0.11 +- 0.02 for the image mean here against -0.33 +- 0.03.)"""
     from jaxpt.render import IOR_STEP
@@ -232,7 +232,7 @@ MEMORY_SCRIPT = r"""
 import resource, sys
 sys.path.insert(0, sys.argv[1])
 import jax, jax.numpy as jnp
-from conftest import box_scene, scene_object
+from conftest import box_scene
 from jaxpt import build_scene, parse_scene, parameters, render, replace_parameters
 sc = build_scene(parse_scene(box_scene(res=(256, 256), depth=16)))
 img = render(sc, spp=16, key=1)
