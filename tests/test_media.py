@@ -288,3 +288,45 @@ def test_medium_code_only_in_medium_scenes():
                                extra_objects=sphere_obj(7, 2, "0 4 2", 1)))
     assert smoke.features.media and "media" in smoke.features.names()
     assert "/medium/" in _lowered_text(smoke)
+
+
+def _two_smoke_cubes():
+    cubes = ("\nOBJECT 7\ncube\nmaterial 2\nframe 0\nTRANS -2 4 0\nROTAT 0 20 0\nSCALE 3 3 3\n"
+             "\nOBJECT 8\ncube\nmaterial 2\nframe 0\nTRANS 2.5 3 1\nROTAT 10 0 0\nSCALE 2 4 2\n")
+    return scene_of(box_scene(res=(8, 8), spp=1, depth=8, extra_materials=medium_mat(2, "0.1 0.2 0.3", 0.6),
+                              extra_objects=cubes))
+
+
+@pytest.mark.parametrize("make, light_y, lanes", [(_medium_txt, 9.9, 4096), (_two_smoke_cubes, 9.55, 4096),
+                                                  (_two_smoke_cubes, 9.55, 1000), (_two_smoke_cubes, 9.55, 999)])
+def test_compacted_shadow_steps_give_the_per_lane_bits(make, light_y, lanes):
+    """The pass's shadow transmittance (the steps past the first boundary on the gathered lanes
+    only, a group of lanes at a time) equals the one-lane kernel on every lane, bit for bit:
+    random points inside and outside the smoke towards random points of the light, in each
+    lane's own medium; pool sizes that split into 16 groups, 8 groups and one group. Lanes
+    that need no shadow ray get 1."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxpt.kernels import media as medium_k
+
+    sc = make()
+    rng = np.random.default_rng(lanes)
+    o = rng.uniform([-4.8, 0.2, -4.8], [4.8, 9.5, 4.8], (lanes, 3)).astype(np.float32)
+    light = int(sc.emitters.prim[0])
+    tgt = np.c_[rng.uniform(-1.4, 1.4, lanes), np.full(lanes, light_y), rng.uniform(-1.4, 1.4, lanes)]
+    d = tgt - o
+    dist = np.linalg.norm(d, axis=1).astype(np.float32)
+    w = (d / dist[:, None]).astype(np.float32)
+    kind = np.zeros(lanes, np.int32)
+    prim = np.full(lanes, light, np.int32)
+    smoke = int(np.nonzero(np.asarray(sc.media.is_medium))[0][-1])
+    m0 = rng.choice([-1, smoke], lanes).astype(np.int32)
+    need = rng.uniform(size=lanes) < 0.8
+    args = tuple(jnp.asarray(a) for a in (o, w, dist, kind, prim, m0))
+    one = np.asarray(jax.jit(jax.vmap(lambda *a: medium_k.shadow_transmittance(sc, *a)))(*args))
+    pool = np.asarray(jax.jit(lambda *a: medium_k.shadow_transmittance_lanes(sc, *a))(*args, jnp.asarray(need)))
+    assert np.array_equal(pool[need].view(np.uint32), one[need].view(np.uint32))
+    assert np.all(pool[~need] == 1.0)
+    through = np.mean((one[need] > 0).any(axis=1) & (one[need] < 1).any(axis=1))
+    assert 0.05 < through < 0.95, through  # the rays do cross smoke, and not all of them

@@ -57,9 +57,11 @@ def with_leaves(scene, names: tuple, values: tuple):
 def replay_config(cfg: PassConfig) -> PassConfig:
     """The configuration both passes of a replay run: the image's samples and paths (keys follow
     samples, so every lane-order variant traces the same paths), with regeneration in working
-    precision; dropped samples marked."""
+    precision; dropped samples marked; shadow rays in media stepped on every lane (the
+    compacted steps are a while loop, which the replay's vector-Jacobian products cannot
+    transpose; the values are the same)."""
     return dataclasses.replace(cfg, variant="regen", loop="while", gradient="none",
-                               dropped="nan")
+                               dropped="nan", compact_shadows=False)
 
 
 def _sample_cotangents(scene, cfg: PassConfig, seed, pass_index, k_valid, ct_image):

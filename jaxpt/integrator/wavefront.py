@@ -63,6 +63,9 @@ class PassConfig:
     # (images) or "nan" (path replay: the sample is then left out of the derivative)
     lens: options.Lens = "disk"  # camera rays' lens points: "disk" (the image) or "rim" (uniform on the
     # lens's edge: the boundary term of the aperture derivative)
+    compact_shadows: bool = True  # in media, shadow rays' steps past the first boundary on the
+    # lanes that need them only (a while loop: path replay, which transposes the stages, turns it
+    # off; the values are the same)
 
     def __post_init__(self):
         for name, value in (("variant", self.variant), ("loop", self.loop), ("rng", self.rng),
@@ -435,7 +438,7 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
             cont = jnp.zeros((P,), bool)
         so = fence(jax.vmap(offset_origin)(v.sp.p, v.sp.n, v.sp.err, ls.wi))
         if med:
-            f_cos, p_b, cont, tr, visible = media_shadow(st, fl, ls, f_cos, p_b, cont, so)
+            f_cos, p_b, cont, tr, visible = media_shadow(st, fl, ls, f_cos, p_b, cont, so, going)
         else:
             tr, visible = 1.0, shadow_ray(so, ls, going, cont)
         ok = going & ls.valid & visible & cont
@@ -518,7 +521,7 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
         with jax.named_scope("medium"):
             return st.v_prev, jnp.where(v.miss, 1.0, jnp.sqrt(jnp.sum((v.sp.p - st.v_prev) ** 2, axis=-1)))
 
-    def media_shadow(st: PoolState, fl: Flight, ls, f_cos, p_b, cont, so):
+    def media_shadow(st: PoolState, fl: Flight, ls, f_cos, p_b, cont, so, going):
         """NEE with media: the phase function at scattering points; the transmittance along the
         shadow ray (through media and matched boundaries) as its visibility. Returns (f_cos,
         p_b, cont, transmittance, visible)."""
@@ -527,8 +530,12 @@ def pass_program(scene, cfg: PassConfig, seed, pass_index, k_valid) -> Program:
             p_b = jnp.where(fl.scat, medium_k.INV_4PI, p_b)
             cont = cont | fl.scat
             so = _at_scatter(fl, so)
-            tr = jax.vmap(lambda o_, w_, d_, k_, p_, m_: medium_k.shadow_transmittance(
-                scene, o_, w_, d_, k_, p_, m_))(so, ls.wi, ls.dist, ls.kind, ls.prim, st.medium)
+            if cfg.compact_shadows and not scan:
+                tr = medium_k.shadow_transmittance_lanes(scene, so, ls.wi, ls.dist, ls.kind, ls.prim,
+                                                         st.medium, going & ls.valid & cont)
+            else:
+                tr = jax.vmap(lambda o_, w_, d_, k_, p_, m_: medium_k.shadow_transmittance(
+                    scene, o_, w_, d_, k_, p_, m_))(so, ls.wi, ls.dist, ls.kind, ls.prim, st.medium)
             return f_cos, p_b, cont, tr, jnp.any(tr > 0, axis=-1)
 
     def media_scatter(st: PoolState, v: Vertex, fl: Flight, going, bs, rand):

@@ -47,6 +47,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from .compact import on_lanes
 from .shapes import KIND_CUBE, KIND_MESH, KIND_SPHERE, nearest_hit, offset_origin, surface_point
 from .vecmath import dot
 
@@ -112,36 +113,62 @@ def crossed(media, kind, prim, material, n, w, m):
     return jnp.where(dot(w, n) < 0, inside, outer_of(media, kind, prim)).astype(m.dtype)
 
 
+def _shadow_init(o, m0):
+    """A shadow ray's state: (origin, medium, distance covered, transmittance (3,), done)."""
+    return o, m0, jnp.zeros((), o.dtype), jnp.ones(3, o.dtype), jnp.zeros((), bool)
+
+
+def _shadow_step(scene, w, dist, kind_l, prim_l, c):
+    """One step of a shadow ray (one lane): to the next surface, and through it if it is an
+    index-matched boundary (a done lane is left as it is)."""
+    media = scene.media
+    o, m, acc, tr, done = c
+    rem = dist - acc
+    far = rem * (1 - 1e-4)  # a hit this far or farther counts as the light
+    # the BVH need not look beyond far; finished lanes skip it (tmax 0)
+    h = nearest_hit(scene, o, w, mesh_tmax=jnp.where(done, 0.0, far))
+    sp = surface_point(scene, h, o, w)
+    reached = ((h.kind == kind_l) & (h.prim == prim_l)) | (h.t >= far)
+    seg = jnp.maximum(jnp.where(reached, rem, h.t), 0.0)
+    sa, ss = coefficients(media, m)
+    tr_seg = jnp.where(m >= 0, jnp.exp(-(sa + ss) * seg), 1.0)
+    matched = media.matched[sp.material] & (h.kind >= 0)
+    live = ~done
+    tr = jnp.where(live, tr * tr_seg, tr)
+    tr = jnp.where(live & ~reached & ~matched, 0.0, tr)
+    through = live & ~reached & matched
+    o2 = offset_origin(sp.p, sp.n, sp.err, w)
+    m = jnp.where(through, crossed(media, h.kind, h.prim, sp.material, sp.n, w, m), m)
+    acc = jnp.where(through, acc + dot(o2 - o, w), acc)
+    o = jnp.where(through, o2, o)
+    return o, m, acc, tr, done | ~through
+
+
 def shadow_transmittance(scene, o, w, dist, kind_l, prim_l, m0):
     """Transmittance (3,) from ``o`` along ``w`` to the light point at ``dist`` on primitive
     (kind_l, prim_l), starting in medium ``m0``: passes through index-matched boundaries
     (updating the medium), 0 when any other surface is in the way or when more than
     ``shadow_steps - 1`` boundaries would have to be passed."""
-    media = scene.media
-    dt = o.dtype
-
-    def step(_, c):
-        o, m, acc, tr, done = c
-        rem = dist - acc
-        far = rem * (1 - 1e-4)  # a hit this far or farther counts as the light
-        # the BVH need not look beyond far; finished lanes skip it (tmax 0)
-        h = nearest_hit(scene, o, w, mesh_tmax=jnp.where(done, 0.0, far))
-        sp = surface_point(scene, h, o, w)
-        reached = ((h.kind == kind_l) & (h.prim == prim_l)) | (h.t >= far)
-        seg = jnp.maximum(jnp.where(reached, rem, h.t), 0.0)
-        sa, ss = coefficients(media, m)
-        tr_seg = jnp.where(m >= 0, jnp.exp(-(sa + ss) * seg), 1.0)
-        matched = media.matched[sp.material] & (h.kind >= 0)
-        live = ~done
-        tr = jnp.where(live, tr * tr_seg, tr)
-        tr = jnp.where(live & ~reached & ~matched, 0.0, tr)
-        through = live & ~reached & matched
-        o2 = offset_origin(sp.p, sp.n, sp.err, w)
-        m = jnp.where(through, crossed(media, h.kind, h.prim, sp.material, sp.n, w, m), m)
-        acc = jnp.where(through, acc + dot(o2 - o, w), acc)
-        o = jnp.where(through, o2, o)
-        return o, m, acc, tr, done | ~through
-
-    init = (o, m0, jnp.zeros((), dt), jnp.ones(3, dt), jnp.zeros((), bool))
-    _, _, _, tr, done = jax.lax.fori_loop(0, media.shadow_steps, step, init)
+    _, _, _, tr, done = jax.lax.fori_loop(
+        0, scene.media.shadow_steps,
+        lambda _, c: _shadow_step(scene, w, dist, kind_l, prim_l, c), _shadow_init(o, m0))
     return jnp.where(done, tr, 0.0)
+
+
+def shadow_transmittance_lanes(scene, o, w, dist, kind_l, prim_l, m0, need):
+    """``shadow_transmittance`` of every lane (arrays with a leading lane axis) where ``need``
+    (1 elsewhere: no shadow ray is traced), the same values, with less work: the first step
+    on every lane, the later ones only on the lanes still passing through boundaries (most
+    lanes are done after one: :func:`jaxpt.kernels.compact.on_lanes`). (The first step on the
+    gathered lanes too would round a few origins differently with XLA's newer CPU emitters.)
+    Forward-differentiable only: path replay uses ``shadow_transmittance``."""
+    step = jax.vmap(lambda c, w_, d_, k_, p_: _shadow_step(scene, w_, d_, k_, p_, c))
+    o0, m0, acc0, tr0, _ = jax.vmap(_shadow_init)(o, m0)
+    args = (w, dist, kind_l, prim_l)
+    c = step((o0, m0, acc0, tr0, ~need), *args)
+    n_steps = scene.media.shadow_steps
+    if n_steps > 1:
+        c = on_lanes(lambda c_, *a: jax.lax.fori_loop(1, n_steps, lambda _, s: step(s, *a), c_),
+                     ~c[4], c, args)
+    _, _, _, tr, done = c
+    return jnp.where(done[:, None], tr, 0.0)
