@@ -297,8 +297,9 @@ def _two_smoke_cubes():
                               extra_objects=cubes))
 
 
-@pytest.mark.parametrize("make, light_y, lanes", [(_medium_txt, 9.9, 4096), (_two_smoke_cubes, 9.55, 4096),
-                                                  (_two_smoke_cubes, 9.55, 1000), (_two_smoke_cubes, 9.55, 999)])
+@pytest.mark.parametrize("make, light_y, lanes", [
+    (_medium_txt, 9.9, 4096), (_two_smoke_cubes, 9.55, 4096), (_two_smoke_cubes, 9.55, 1000),
+    (_two_smoke_cubes, 9.55, 999)])
 def test_compacted_shadow_steps_give_the_per_lane_bits(make, light_y, lanes):
     """The pass's shadow transmittance (the steps past the first boundary on the gathered lanes
     only, a group of lanes at a time) equals the one-lane kernel on every lane, bit for bit:
@@ -325,7 +326,8 @@ def test_compacted_shadow_steps_give_the_per_lane_bits(make, light_y, lanes):
     need = rng.uniform(size=lanes) < 0.8
     args = tuple(jnp.asarray(a) for a in (o, w, dist, kind, prim, m0))
     one = np.asarray(jax.jit(jax.vmap(lambda *a: medium_k.shadow_transmittance(sc, *a)))(*args))
-    pool = np.asarray(jax.jit(lambda *a: medium_k.shadow_transmittance_lanes(sc, *a))(*args, jnp.asarray(need)))
+    pool = jax.jit(lambda *a: medium_k.shadow_transmittance_lanes(sc, *a))(*args, jnp.asarray(need))
+    pool = np.asarray(pool)
     assert np.array_equal(pool[need].view(np.uint32), one[need].view(np.uint32))
     assert np.all(pool[~need] == 1.0)
     through = np.mean((one[need] > 0).any(axis=1) & (one[need] < 1).any(axis=1))
