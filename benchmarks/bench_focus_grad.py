@@ -49,19 +49,19 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=48)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--key", "--seed", dest="key", type=int, default=0, help="random seed (also --seed)")
     args = ap.parse_args()
     sc = dof_scene(args.resolution)
-    kw = dict(spp=args.spp, key=args.seed, filter="tent")
+    kw = dict(spp=args.spp, key=args.key, filter="tent")
 
     def primal():
         jax.block_until_ready(render(sc, **kw))
 
     def exact():
-        camera_gradient(sc, "focus_distance", method="exact", **kw)
+        camera_gradient(sc, "focus_distance", gradient="exact", **kw)
 
     def naive():
-        camera_gradient(sc, "focus_distance", method="naive", **kw)
+        camera_gradient(sc, "focus_distance", gradient="naive", **kw)
 
     print(f"device {device_kind()}, {args.resolution}x{args.resolution}, {args.spp} spp, "
           f"scenes/dof.txt (depth {sc.depth}), tent filter, median of {args.repeats} after compilation")

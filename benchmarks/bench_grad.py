@@ -2,7 +2,7 @@
 mode (jax.grad) with respect to 1, 5 and 16 scalar parameters, on the bundled glass scene,
 of the mean squared error of the image against a target image.
 
-    python benchmarks/bench_grad.py [--res 64] [--spp 64] [--out benchmarks/results/grad_cpu.json]
+    python benchmarks/bench_grad.py [--resolution 64] [--spp 64] [--out benchmarks/results/grad_cpu.json]
 
 Writes JSON (seconds after compilation, best of --repeat runs; compile seconds of the first
 call; the ratio of each to the primal) and prints a Markdown table. The device is whatever JAX
@@ -41,7 +41,8 @@ SETS = (
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--res", type=int, default=64)
+    ap.add_argument("--resolution", "--res", dest="res", type=int, default=64,
+                    help="image width and height (default 64; also written --res)")
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--out", help="JSON file to write")

@@ -180,7 +180,7 @@ def bench_size(spec: dict, a, tmp: Path, devices, variant: str, gpu: bool) -> di
     j = {"renderer": "jaxpt", "sampler": "sobol (default)", "spp": a.spp, "seconds_rounds": []}
 
     def jaxpt_round(rnd):
-        r = throughput(scene, spp=a.spp, nee=True, variant="regen", devices=devices, seed=rnd + 1,
+        r = throughput(scene, spp=a.spp, nee=True, variant="regen", devices=devices, key=rnd + 1,
                        keep_image=True)
         j["seconds_rounds"].append(w * h * r["spp"] / r["samples_per_second"])
         j.setdefault("compile_seconds_rounds", []).append(r["compile_seconds"])

@@ -156,7 +156,7 @@ def bench_scene(name, a, ref_dir, devices, variant) -> dict:
         recs[s] = {"renderer": f"mitsuba {variant}", "sampler": s, "spp": a.spp, "seconds_rounds": []}
     imgs = {k: [] for k in recs}
     for rnd in range(a.rounds):
-        r = throughput(scene, spp=a.spp, nee=True, variant="regen", devices=devices, seed=rnd + 1,
+        r = throughput(scene, spp=a.spp, nee=True, variant="regen", devices=devices, key=rnd + 1,
                        keep_image=True)
         j = recs["jaxpt"]
         # the whole render's seconds at the rate of its passes after the first

@@ -2,7 +2,7 @@
 filter, 256x256, 2 keys x 16 spp), naive and exact: the reproduction of a report of NaNs in the
 naive derivative (not reproduced on the CPU at smaller sizes).
 
-    PYTHONPATH=. python benchmarks/focus_nan_probe.py [--res 256] [--out probe.json]
+    PYTHONPATH=. python benchmarks/focus_nan_probe.py [--resolution 256] [--out probe.json]
 
 Prints and writes JSON: per method, the count of non-finite derivative and image values.
 """
@@ -27,7 +27,8 @@ from jaxpt import build_scene, parameters, parse_scene, render, replace_paramete
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--resolution", "--res", dest="res", type=int, default=256,
+                    help="image width and height (default 256; also written --res)")
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--out", help="JSON file to write")
     args = ap.parse_args(argv)

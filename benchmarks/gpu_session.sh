@@ -78,7 +78,7 @@ if want 1; then
     run timeout 40 python3 -m jaxpt.tools.bench --resolution 800x800 --spp 256 --variants regen \
         --nee on --rng threefry --mitsuba off >>"$log"
     run timeout 40 python3 -m jaxpt.cli.main render --spp 1024 --resolution 800x800 --quiet --json \
-        --out /tmp/seed1024.exr >>"$log"
+        --output /tmp/seed1024.exr >>"$log"
 fi
 if want 2; then
     run timeout 100 python3 benchmarks/bench_mesh.py --resolution 200 --spp 16 --max-subdiv 8 >>"$log"
@@ -158,13 +158,13 @@ fi
 if want 15; then
     run timeout 60 python3 benchmarks/bench_pallas_bvh.py --smoke >>"$log"
     run timeout 260 python3 benchmarks/bench_pallas_bvh.py --budget 200 --out "$out/bench_pallas_bvh.json" >>"$log"
-    run timeout 120 python3 benchmarks/bench_grad.py --res 256 --spp 64 --repeat 2 --out "$out/grad_gpu_256.json" >>"$log"
+    run timeout 120 python3 benchmarks/bench_grad.py --resolution 256 --spp 64 --repeat 2 --out "$out/grad_gpu_256.json" >>"$log"
 fi
 if want 15 || want 17; then  # PART 17: part 15's last two steps alone
     run timeout 60 python3 benchmarks/focus_nan_probe.py --out "$out/focus_nan.json" >>"$log"
     export JAXPT_CACHE_DIR=/tmp/jaxpt_cache
     for k in cold warm; do
-        run timeout 50 python3 -m jaxpt.cli.main render --quiet --json --out /tmp/first_$k.png >>"$log"
+        run timeout 50 python3 -m jaxpt.cli.main render --quiet --json --output /tmp/first_$k.png >>"$log"
     done
 fi
 if want 16; then

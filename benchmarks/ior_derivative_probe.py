@@ -6,7 +6,7 @@ central difference on common random numbers of another step (``--h``), for the g
 fitting loss of examples/fit_materials.py (the bundled glass scene, the target at IOR 1.5, the
 residual from an independent render), at IORs below and above the truth.
 
-    PYTHONPATH=. python benchmarks/ior_derivative_probe.py [--res 32] [--spp 16] [--keys 8]
+    PYTHONPATH=. python benchmarks/ior_derivative_probe.py [--resolution 32] [--spp 16] [--keys 8]
         [--out benchmarks/results/ior_derivative_probe.json]
 
 A central difference includes the motion of the edges seen through the sphere (a boundary term
@@ -34,7 +34,8 @@ GLASS = "material.4.ior"
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--res", type=int, default=32)
+    ap.add_argument("--resolution", "--res", dest="res", type=int, default=32,
+                    help="image width and height (default 32; also written --res)")
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--keys", type=int, default=8)
     ap.add_argument("--h", type=float, default=0.1, help="the independent central difference's step in IOR")

@@ -24,7 +24,7 @@ ROOT = HERE.parent
 BENCHMARKS = {
     "bench_grad": (
         "derivative cost against the primal: jax.jvp and jax.grad, 1 and 5 scalar parameters",
-        "--res 64 --spp 64 --out benchmarks/results/grad_cpu.json",
+        "--resolution 64 --spp 64 --out benchmarks/results/grad_cpu.json",
         "JSON to --out"),
     "bench_focus_grad": (
         "focus-derivative cost (exact and naive jax.jvp) against the primal, scenes/dof.txt",

@@ -38,9 +38,9 @@ from jaxpt.render import RenderSession  # noqa: E402
 from jaxpt.io.scene_file import load_scene  # noqa: E402
 
 
-def run_one(scene, *, spp: int, k: int, n: int, seed: int, reduction: str, reduction_repeats: int):
+def run_one(scene, *, spp: int, k: int, n: int, key: int, reduction: str, reduction_repeats: int):
     devices = jax.devices()[:n]
-    s = RenderSession(scene, spp=spp, key=seed, spp_per_pass=k, devices=devices, reduction=reduction)
+    s = RenderSession(scene, spp=spp, key=key, spp_per_pass=k, devices=devices, reduction=reduction)
     compile_s = s.compile()
     pass_s = [info.seconds for info in s.passes()]
     cam = scene.camera
@@ -74,7 +74,8 @@ def main(argv=None) -> int:
                    help="per device (default: balanced for the largest count)")
     p.add_argument("--reduction", choices=options.CHOICES["reduction"], default=options.DEFAULT_REDUCTION)
     p.add_argument("--reduction-repeats", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--key", "--seed", dest="key", type=int, default=0,
+                   help="random seed, RenderSession's key= (default 0; also written --seed)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args(argv)
 
@@ -91,7 +92,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     runs = []
     for n in counts:
-        r = run_one(scene, spp=a.spp, k=k, n=n, seed=a.seed, reduction=a.reduction,
+        r = run_one(scene, spp=a.spp, k=k, n=n, key=a.key, reduction=a.reduction,
                     reduction_repeats=a.reduction_repeats)
         runs.append(r)
         print(f"  {n} device(s): {r['seconds']:.2f} s, {r['samples_per_second']:.4g} samples/s",

@@ -72,10 +72,10 @@ def main() -> None:
     sc = scene(args.resolution, args.depth, args.aperture)
     f0 = float(sc.camera.focus_distance)
     t0 = time.perf_counter()
-    img, exact = focus_gradient(sc, spp=args.spp, key=0, filter="tent", method="exact")
+    img, exact = focus_gradient(sc, spp=args.spp, key=0, filter="tent", gradient="exact")
     t_exact = time.perf_counter() - t0
     t0 = time.perf_counter()
-    _, naive = focus_gradient(sc, spp=args.spp, key=0, filter="tent", method="naive")
+    _, naive = focus_gradient(sc, spp=args.spp, key=0, filter="tent", gradient="naive")
     t_naive = time.perf_counter() - t0
     t0 = time.perf_counter()
     fds = []

@@ -17,7 +17,7 @@ compilation (compile time is reported on its own), and compares each image with 
   falling) or fireflies (rare huge samples that dominate the mean squared error).
 
 The reference is an image file (``.exr``: linear) or, without one, a render of the same scene
-with 16x the largest spp and another seed (so that its noise is independent of the measured
+with 16x the largest spp and another key (so that its noise is independent of the measured
 images; it adds about ``1/16`` of the last point's relMSE to every point). A reference file whose
 size is an integer multiple of the render's is box-downsampled: pixels are box-filtered (the
 seed's pixel filter and Mitsuba's ``box``), so the mean of an ``f x f`` block of an image ``f``
@@ -55,6 +55,7 @@ __all__ = [
     "parse_spp_points",
     "plot_convergence",
     "point_metrics",
+    "reference_key",
     "reference_seed",
 ]
 
@@ -108,9 +109,12 @@ def parse_spp_points(text: str) -> list[int]:
     return pts
 
 
-def reference_seed(seed: int) -> int:
-    """The seed of the rendered reference: another stream than ``seed``'s."""
-    return (int(seed) + 0x5EED) & 0xFFFFFFFF
+def reference_key(key: int) -> int:
+    """The key (an int seed) of the rendered reference: another stream than ``key``'s."""
+    return (int(key) + 0x5EED) & 0xFFFFFFFF
+
+
+reference_seed = reference_key  # the former name
 
 
 def box_downsample(img: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -181,12 +185,13 @@ def desc_for(scene, resolution=None, depth=None):
 
 
 def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
-                reference: str | os.PathLike | np.ndarray | None = None, seed: int = 0, nee: bool = True,
+                reference: str | os.PathLike | np.ndarray | None = None, key: int = 0, nee: bool = True,
                 depth: int | None = None, filter: options.Filter = "box", variant: options.Variant = "regen",
                 resolution: tuple[int, int] | None = None, time_budget: float | None = None,
                 spp_per_pass: int | None = None, pool_size: int | None = None, frame: int = 0,
                 rng: options.Rng | None = None, reference_factor: int = REFERENCE_SPP_FACTOR,
-                devices=None, progress: Callable[[dict], None] | None = None) -> dict:
+                devices=None, progress: Callable[[dict], None] | None = None, seed: int | None = None
+                ) -> dict:
     """Measure error against spp and render time; returns the JSON-shaped report.
 
     Args:
@@ -194,8 +199,9 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
       spp_points: strictly increasing spp at which the image is measured.
       reference: an image file (box-downsampled when an integer multiple of the render's size),
         an (H, W, 3) array, or None: render one at ``reference_factor`` x the largest spp with
-        :func:`reference_seed` ``(seed)``.
-      seed: seed of the measured session.
+        :func:`reference_key` ``(key)``.
+      key: the measured session's random seed (an int), as :class:`RenderSession`'s ``key=``;
+        ``seed=`` is its deprecated former name.
       nee, depth, filter, variant, pool_size, spp_per_pass, rng: passed to :class:`RenderSession`
         (``rng`` None: its default sampler).
       resolution: (width, height) replacing the scene's RES.
@@ -210,14 +216,17 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
       ``{"scene", "reference", "device", "compile_seconds", "slope", "points": [{"spp",
       "seconds", "samples_per_second", "relmse", "rmse", "delta_e", "relmse_spp",
       "estimated_relmse"}, ...], ...}``
-      plus ``width``, ``height``, ``seed``, ``nee``, ``depth``, ``variant``, ``filter``,
-      ``spp_per_pass``, ``slope_flagged``, ``slope_threshold``, ``reference_seed``,
-      ``reference_spp`` and ``reference_seconds`` (None for a file), ``stopped_by_time_budget``.
+      plus ``width``, ``height``, ``key``, ``nee``, ``depth``, ``variant``, ``filter``,
+      ``spp_per_pass``, ``slope_flagged``, ``slope_threshold``, ``reference_key``,
+      ``reference_spp`` and ``reference_seconds`` (None for a file), ``stopped_by_time_budget``;
+      ``seed`` and ``reference_seed`` repeat ``key`` and ``reference_key`` (their former names).
     """
     from .build import build_scene
     from .integrator.passes import device_kind
     from .render import NOISE_MIN_PASSES, RenderSession
 
+    if seed is not None:
+        key = options.renamed({"seed": seed}, ("seed",), "convergence")["key"]
     options.check("filter", filter)
     options.check("variant", variant)
     if rng is not None:
@@ -233,27 +242,27 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
     if rng is not None:
         session_kw["rng"] = rng
 
-    ref_seed = ref_spp = ref_seconds = None
+    ref_key = ref_spp = ref_seconds = None
     if isinstance(reference, np.ndarray):
         ref, ref_label = box_downsample(reference, height, width), "<array>"
     elif reference is not None:
         ref, ref_label = load_reference(reference, width, height)
 
-    session = RenderSession(built, spp=pts[-1], key=seed, spp_per_pass=spp_per_pass, **session_kw)
+    session = RenderSession(built, spp=pts[-1], key=key, spp_per_pass=spp_per_pass, **session_kw)
     compile_s = session.compile()
 
     if reference is None:
         ref_spp = int(reference_factor) * pts[-1]
-        ref_seed = reference_seed(seed)
+        ref_key = reference_key(key)
         # The same pass size as the measured session: one compiled program serves both.
-        rs = RenderSession(built, spp=ref_spp, key=ref_seed, spp_per_pass=session.cfg.spp_per_pass,
+        rs = RenderSession(built, spp=ref_spp, key=ref_key, spp_per_pass=session.cfg.spp_per_pass,
                            **session_kw)
         for _ in rs.passes():
             pass
         ref = rs.image().astype(np.float64)
         ref_seconds = rs.render_seconds
         ref_label = (f"jaxpt render at {ref_spp} spp ({reference_factor}x the largest spp, "
-                     f"seed {ref_seed}, nee {'on' if nee else 'off'})")
+                     f"key {ref_key}, nee {'on' if nee else 'off'})")
     if ref.shape != (height, width, 3):
         raise ValueError(f"the reference has shape {ref.shape}, expected {(height, width, 3)}")
 
@@ -294,7 +303,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
         "renderer": "jaxpt",
         "width": width,
         "height": height,
-        "seed": int(seed),
+        "key": int(key),
+        "seed": int(key),  # the former name of "key"
         "nee": bool(nee),
         "depth": desc.camera.depth,
         "variant": variant,
@@ -302,7 +312,8 @@ def convergence(scene, *, spp_points: Sequence[int] = DEFAULT_SPP_POINTS,
         "filter": filter,
         "spp_per_pass": session.cfg.spp_per_pass,
         "pool_size": session.cfg.pool_size,
-        "reference_seed": ref_seed,
+        "reference_key": ref_key,
+        "reference_seed": ref_key,  # the former name of "reference_key"
         "reference_spp": ref_spp,
         "reference_seconds": ref_seconds,
         "nonfinite_samples": session.nonfinite_samples,
@@ -357,7 +368,7 @@ def format_report(report: dict) -> str:
     if report.get("renderer", "jaxpt") == "jaxpt":
         head.append(f"nee {'on' if report.get('nee', True) else 'off'}, depth {report.get('depth')}, "
                     f"variant {report.get('variant')}, filter {report.get('filter')}, "
-                    f"seed {report.get('seed')}, {report.get('spp_per_pass')} spp per pass")
+                    f"key {report.get('key', report.get('seed'))}, {report.get('spp_per_pass')} spp per pass")
     for note in report.get("notes", ()):
         head.append(note)
     head.append(f"compile: {report['compile_seconds']:.2f} s (not included in seconds)")

@@ -3,10 +3,11 @@ scene parameter: :func:`jaxpt.parameters` and ``jax.jvp`` / ``jax.grad`` through
 :func:`jaxpt.render`).
 
 ``focus_gradient`` and ``fovy_gradient`` return (image, d image / d parameter) from one
-``jax.jvp`` through :func:`jaxpt.render`. With ``method="exact"`` (the default) the
-parameter moves film positions, not rays, so the derivative includes the visibility changes
-at silhouettes; ``method="naive"`` differentiates each camera ray, as a plain autodiff
-renderer would, and misses them. See docs/GRADIENTS.md.
+``jax.jvp`` through :func:`jaxpt.render`. With ``gradient="exact"`` (the default, render's
+``gradient=``) the parameter moves film positions, not rays, so the derivative includes the
+visibility changes at silhouettes; ``gradient="naive"`` differentiates each camera ray, as a
+plain autodiff renderer would, and misses them (``method=`` is the former name of
+``gradient=``). See docs/GRADIENTS.md.
 """
 
 from __future__ import annotations
@@ -32,17 +33,20 @@ def with_camera(scene: Scene, **values) -> Scene:
 
 
 def camera_gradient(scene: Scene, wrt: options.Wrt, *, spp: int, key=0, filter: options.Filter = "tent",
-                    method: options.Gradient = "exact", **render_kw):
+                    gradient: options.Gradient = "exact", **render_kw):
     """(image, d image / d wrt) as float32 numpy arrays (H, W, 3).
 
     Args:
       wrt: 'focus_distance' or 'fovy' (degrees); 'focal' (the file's FOCAL) is a deprecated
         name of 'focus_distance'.
-      method: 'exact' (film reparametrisation; needs filter 'tent' or 'gaussian') or 'naive'.
+      gradient: as render's: 'exact' (film reparametrisation; needs filter 'tent' or
+        'gaussian') or 'naive'; ``method=`` is its deprecated former name.
       render_kw: passed to :func:`jaxpt.render` (depth, nee, ...).
     """
+    if "method" in render_kw:  # the former name of gradient=
+        gradient = options.renamed(render_kw, ("method",), "camera_gradient").pop("gradient")
     options.check("wrt", wrt)
-    options.check("method", method)
+    options.check("gradient", gradient)
     if wrt == "focal":
         warnings.warn("camera_gradient: wrt='focal' is deprecated; use wrt='focus_distance'",
                       DeprecationWarning, stacklevel=2)
@@ -54,20 +58,20 @@ def camera_gradient(scene: Scene, wrt: options.Wrt, *, spp: int, key=0, filter: 
 
     def f(x):
         return render(with_camera(scene, **{field: x}), spp=spp, key=key, filter=filter,
-                      gradient=method, **render_kw)
+                      gradient=gradient, **render_kw)
 
     img, d_img = jax.jvp(f, (x0,), (jnp.ones_like(x0),))
     return np.asarray(img, np.float32), np.asarray(d_img, np.float32)
 
 
 def focus_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",
-                   method: options.Gradient = "exact", **render_kw):
+                   gradient: options.Gradient = "exact", **render_kw):
     """(image, d image / d focus_distance); see :func:`camera_gradient`."""
-    return camera_gradient(scene, "focus_distance", spp=spp, key=key, filter=filter, method=method,
+    return camera_gradient(scene, "focus_distance", spp=spp, key=key, filter=filter, gradient=gradient,
                            **render_kw)
 
 
 def fovy_gradient(scene: Scene, *, spp: int, key=0, filter: options.Filter = "tent",
-                  method: options.Gradient = "exact", **render_kw):
+                  gradient: options.Gradient = "exact", **render_kw):
     """(image, d image / d fovy in degrees); see :func:`camera_gradient`."""
-    return camera_gradient(scene, "fovy", spp=spp, key=key, filter=filter, method=method, **render_kw)
+    return camera_gradient(scene, "fovy", spp=spp, key=key, filter=filter, gradient=gradient, **render_kw)

@@ -1,4 +1,5 @@
-"""The renderer's string options: their allowed values, their defaults and the one check.
+"""The renderer's string options: their allowed values, their defaults and the one check;
+and the former names of the public API's keywords (:data:`FORMER_KEYWORDS`, :func:`renamed`).
 
 :class:`Execution` groups the options of how a render runs (pool, passes, devices).
 
@@ -15,6 +16,7 @@ without starting JAX.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, fields, replace
 from typing import Literal, get_args
 
@@ -29,7 +31,7 @@ Rng = Literal["sobol", "hash", "threefry"]
 # seed scene); hash: independent uniforms from a counter hash; threefry: JAX's generator.
 Filter = Literal["box", "tent", "gaussian"]
 LightSampling = Literal["area", "solid_angle"]
-Gradient = Literal["exact", "naive"]  # how camera derivatives are formed (render's gradient=)
+Gradient = Literal["exact", "naive"]  # how camera derivatives are formed (gradient=)
 Loop = Literal["while", "scan"]
 Reduction = Literal["psum", "ordered"]  # how the devices' images are summed each pass
 Wrt = Literal["focus_distance", "fovy", "focal"]  # camera_gradient's parameter; focal: focus_distance
@@ -46,7 +48,6 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "filter": get_args(Filter),
     "light_sampling": get_args(LightSampling),
     "gradient": get_args(Gradient),
-    "method": get_args(Gradient),  # camera_gradient's name for render's gradient=
     "loop": get_args(Loop),
     "reduction": get_args(Reduction),
     "wrt": get_args(Wrt),
@@ -62,7 +63,6 @@ DEFAULTS: dict[str, str] = {
     "filter": "box",  # the seed program's; the gradient functions default to "tent"
     "light_sampling": "area",
     "gradient": "exact",
-    "method": "exact",
     "loop": "while",
     "reduction": "psum",
     "camera_gradient": "none",
@@ -90,6 +90,34 @@ def check(name: str, value, choices: tuple[str, ...] | None = None) -> str:
     if not isinstance(value, str) or value not in allowed:
         raise ValueError(f"unknown {name} {value!r}; expected one of {', '.join(map(repr, allowed))}")
     return value
+
+
+# One name per quantity from the parser on. The former keyword names of the library, by the
+# current name: each still works, with a DeprecationWarning (:func:`renamed`). The command
+# line's former flags (``--seed``, ``--out``, ``--method``) are aliases of its current ones
+# (``--key``, ``--output``, ``--gradient``), and its JSON reports keep the former keys
+# (``"seed"``, ``"reference_seed"``, ``"method"``) beside the current ones.
+FORMER_KEYWORDS: dict[str, str] = {
+    "seed": "key",  # the random seed: an int, or (to render) a JAX PRNG key
+    "method": "gradient",  # how camera derivatives are formed: "exact" or "naive"
+    "iterations": "spp",  # CameraDesc: the file's ITERATIONS
+    "focal": "focus_distance",  # CameraDesc: the file's FOCAL
+    "file": "output",  # CameraDesc: the file's FILE, the output image's path
+}
+
+
+def renamed(kw: dict, former: tuple[str, ...], where: str, stacklevel: int = 2) -> dict:
+    """``kw`` with each former name in ``former`` (keys of :data:`FORMER_KEYWORDS`) replaced by
+    its current one, each with a DeprecationWarning naming ``where``; a former name wins over the
+    current one (``dataclasses.replace`` passes every current field along with the caller's
+    former name). ``stacklevel`` counts from the caller of ``renamed``."""
+    for old in former:
+        if old in kw:
+            new = FORMER_KEYWORDS[old]
+            warnings.warn(f"{where}: {old}= is deprecated; use {new}=", DeprecationWarning,
+                          stacklevel=stacklevel + 1)
+            kw[new] = kw.pop(old)
+    return kw
 
 
 def switch(name: str, value: str, aliases: dict[str, str] | None = None) -> str:

@@ -81,17 +81,18 @@ def run_cli(*args: str, cwd: Path, timeout: float = 240) -> subprocess.Completed
 def test_render_json_scene_form_and_bmp_to_png(tmp_path):
     (tmp_path / "box.txt").write_text(box_scene("out/box.bmp", res="8 8", spp=1))
     r = run_cli("render", "scene=box.txt", "--resolution", "16x12", "--spp", "2", "--depth", "3",
-                "--seed", "3", "--light-sampling", "solid_angle", "--json", "--quiet", cwd=tmp_path)
+                "--key", "3", "--light-sampling", "solid_angle", "--json", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     rep = json.loads(r.stdout)  # stdout holds the JSON object and nothing else
-    for key in ("scene", "output", "width", "height", "spp", "depth", "seed", "frame", "seconds",
+    for key in ("scene", "output", "width", "height", "spp", "depth", "key", "seed", "frame", "seconds",
                 "compile_seconds", "render_seconds", "samples_per_second", "device", "features",
                 "nonfinite_samples", "segments_per_second", "variant", "pool_size", "filter", "nee"):
         assert key in rep, key
     assert rep["scene"] == "box.txt"
-    assert (rep["width"], rep["height"], rep["spp"], rep["depth"], rep["seed"], rep["frame"]) == (
+    assert (rep["width"], rep["height"], rep["spp"], rep["depth"], rep["key"], rep["frame"]) == (
         16, 12, 2, 3, 3, 0)
+    assert rep["seed"] == rep["key"]  # the former name of the key
     assert rep["output"] == str(Path("out") / "box.png")
     assert rep["variant"] == "regen" and rep["filter"] == "box" and rep["nee"] is True
     assert rep["light_sampling"] == "solid_angle"
@@ -126,8 +127,8 @@ def test_cpu_render_uses_one_device_per_core(tmp_path, monkeypatch):
     reps, imgs = {}, {}
     for n in ("3", "1"):
         monkeypatch.setenv("JAXPT_CPU_DEVICES", n)
-        r = run_cli("render", "box.txt", "--json", "--quiet", "--out", f"b{n}.exr", "--write-every", "1e-9",
-                    "--spp-per-pass", "1", cwd=tmp_path)
+        r = run_cli("render", "box.txt", "--json", "--quiet", "--output", f"b{n}.exr", "--write-every",
+                    "1e-9", "--spp-per-pass", "1", cwd=tmp_path)
         assert r.returncode == 0, r.stderr
         reps[n], imgs[n] = json.loads(r.stdout), read_image(tmp_path / f"b{n}.exr")
     assert reps["3"]["devices"] == 3 and sum(reps["3"]["spp_per_device"]) == 4
@@ -136,19 +137,20 @@ def test_cpu_render_uses_one_device_per_core(tmp_path, monkeypatch):
     assert reps["1"]["devices"] == 1
     np.testing.assert_allclose(imgs["3"], imgs["1"], rtol=1e-5, atol=1e-6)
     monkeypatch.setenv("JAXPT_CPU_DEVICES", "two")
-    r = run_cli("render", "box.txt", "--quiet", "--out", "x.exr", cwd=tmp_path)
+    r = run_cli("render", "box.txt", "--quiet", "--output", "x.exr", cwd=tmp_path)
     assert r.returncode == 2 and "JAXPT_CPU_DEVICES='two'" in r.stderr
     assert not (tmp_path / "x.exr").exists()
     monkeypatch.delenv("JAXPT_CPU_DEVICES")
     monkeypatch.setenv("XLA_FLAGS", f"{suite_flags} --xla_force_host_platform_device_count=2".strip())
-    r = run_cli("render", "box.txt", "--json", "--quiet", "--out", "f.exr", cwd=tmp_path)
+    r = run_cli("render", "box.txt", "--json", "--quiet", "--output", "f.exr", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["devices"] == 1
 
 
 def test_all_frames_exr(tmp_path):
     (tmp_path / "anim.txt").write_text(box_scene("ignored.png", moving_sphere=True))
-    r = run_cli("render", "anim.txt", "--all-frames", "--out", "anim.exr", "--filter", "tent", cwd=tmp_path)
+    r = run_cli("render", "anim.txt", "--all-frames", "--output", "anim.exr", "--filter", "tent",
+                cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "warning" not in r.stderr
     names = sorted(p.name for p in tmp_path.iterdir())
@@ -339,10 +341,10 @@ def test_render_stops_at_the_target_relmse(tmp_path):
     assert 0 < rep["estimated_relmse"] <= 0.02
     assert 8 <= rep["spp"] < 100000 and rep["spp_requested"] == 100000 and not rep["interrupted"]
     assert read_image(tmp_path / "box.exr").shape == (8, 8, 3)
-    r = run_cli("render", "box.txt", "--json", "--quiet", "--spp", "2", "--out", "plain.exr", cwd=tmp_path)
+    r = run_cli("render", "box.txt", "--json", "--quiet", "--spp", "2", "--output", "plain.exr", cwd=tmp_path)
     rep = json.loads(r.stdout)
     assert rep["target_relmse"] is None and rep["estimated_relmse"] is None and rep["reached_target"] is False
-    r = run_cli("render", "box.txt", "--target-relmse", "0.02", "--workers", "2", "--out", "w.exr",
+    r = run_cli("render", "box.txt", "--target-relmse", "0.02", "--workers", "2", "--output", "w.exr",
                 cwd=tmp_path)
     assert r.returncode == 2 and "--target-relmse" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "w.exr").exists()

@@ -81,16 +81,17 @@ def _run(args, cwd):
 
 def test_grad_writes_derivative_and_primal(tmp_path):
     (tmp_path / "dof.txt").write_text(SCENE)
-    r = _run(["grad", "dof.txt", "--wrt", "focal", "--spp", "2", "--resolution", "12x12", "--json",
-              "--out", "d.exr"], tmp_path)
+    r = _run(["grad", "dof.txt", "--wrt", "focus_distance", "--spp", "2", "--resolution", "12x12", "--json",
+              "--output", "d.exr"], tmp_path)
     assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)
-    for key in ("scene", "wrt", "method", "filter", "spp", "output", "primal_output", "seconds",
+    for key in ("scene", "wrt", "gradient", "key", "filter", "spp", "output", "primal_output", "seconds",
                 "compile_seconds", "render_seconds", "mean_derivative", "mean_abs_derivative",
                 "device"):
         assert key in report, key
-    assert (report["wrt"], report["method"], report["filter"], report["spp"]) == ("focal", "exact",
-                                                                                  "tent", 2)
+    assert (report["wrt"], report["gradient"], report["filter"], report["spp"]) == (
+        "focus_distance", "exact", "tent", 2)
+    assert (report["method"], report["seed"]) == (report["gradient"], report["key"])  # former names
     assert report["output"] == "d.exr" and report["primal_output"] == "d.primal.exr"
     d = read_image(tmp_path / "d.exr")
     img = read_image(tmp_path / "d.primal.exr")
@@ -102,8 +103,8 @@ def test_grad_writes_derivative_and_primal(tmp_path):
 
 def test_grad_box_filter_is_rejected_and_writes_nothing(tmp_path):
     (tmp_path / "dof.txt").write_text(SCENE)
-    r = _run(["grad", "dof.txt", "--wrt", "focal", "--spp", "2", "--resolution", "12x12",
-              "--filter", "box", "--out", "d.exr"], tmp_path)
+    r = _run(["grad", "dof.txt", "--wrt", "focus_distance", "--spp", "2", "--resolution", "12x12",
+              "--filter", "box", "--output", "d.exr"], tmp_path)
     assert r.returncode == 2, r.stderr
     assert "--filter tent" in r.stderr  # the CLI's own spelling, not the library's
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dof.txt"]

@@ -31,7 +31,7 @@ import pytest
 
 from jaxpt import RenderSession, build_scene, metrics, parse_scene, render
 from jaxpt.converge import (SLOPE_THRESHOLD, box_downsample, convergence, fit_slope, format_report,
-                            parse_spp_points, reference_seed)
+                            parse_spp_points, reference_key)
 
 from conftest import box_scene
 
@@ -45,7 +45,7 @@ SLOPE_RANGE = (-1.25, -0.8)
 def box():
     desc = parse_scene(box_scene(res=(16, 16), depth=3, spp=4))
     scene = build_scene(desc)
-    ref = render(scene, spp=16 * PTS[-1], key=reference_seed(0), spp_per_pass=PTS[-1])
+    ref = render(scene, spp=16 * PTS[-1], key=reference_key(0), spp_per_pass=PTS[-1])
     return desc, scene, ref
 
 
@@ -101,7 +101,7 @@ def test_unbiased_relmse_times_spp_is_flat(box):
     desc, _, ref = box
     prods = []
     for seed in (0, 1, 2):
-        rep = convergence(desc, spp_points=PTS, reference=ref, seed=seed, rng="hash")
+        rep = convergence(desc, spp_points=PTS, reference=ref, key=seed, rng="hash")
         assert rep["rng"] == "hash"
         assert [p["spp"] for p in rep["points"]] == PTS
         prod = np.array([p["relmse_spp"] for p in rep["points"]])
@@ -113,7 +113,7 @@ def test_unbiased_relmse_times_spp_is_flat(box):
         prods.append(prod)
     prod = np.mean(prods, axis=0)  # one seed's 256-pixel relMSE is too heavy-tailed alone
     assert prod.max() / prod.min() <= FLAT_FACTOR, prod
-    assert rep["reference"] == "<array>" and rep["reference_seed"] is None
+    assert rep["reference"] == "<array>" and rep["reference_key"] is None
     text = format_report(rep)
     assert "relMSE*spp" in text and "slope of log relMSE against log spp" in text
 
@@ -125,7 +125,7 @@ def test_the_estimate_from_the_passes_sits_beside_the_measured_relmse(box):
     relMSE measured against the reference (seeds 0-2), which itself holds 1/16 of the image's
     variance; it falls from point to point."""
     desc, _, ref = box
-    rep = convergence(desc, spp_points=PTS, reference=ref, seed=0, rng="hash", spp_per_pass=1)
+    rep = convergence(desc, spp_points=PTS, reference=ref, key=0, rng="hash", spp_per_pass=1)
     est = [p["estimated_relmse"] for p in rep["points"]]
     assert est[:3] == [None, None, None] and all(e is not None for e in est[3:])
     assert all(b < a for a, b in zip(est[3:], est[4:], strict=False)), est
@@ -163,8 +163,8 @@ def test_sobol_converges_at_least_as_fast_as_independent_sampling(box):
     below the independent sampler's. Measured on this box (seed 0): slope -1.28 against -1.12,
     relMSE at 64 spp 0.76 of the independent sampler's."""
     desc, _, ref = box
-    sob = convergence(desc, spp_points=PTS, reference=ref, seed=0)
-    ind = convergence(desc, spp_points=PTS, reference=ref, seed=0, rng="hash")
+    sob = convergence(desc, spp_points=PTS, reference=ref, key=0)
+    ind = convergence(desc, spp_points=PTS, reference=ref, key=0, rng="hash")
     assert sob["rng"] == "sobol"
     assert not sob["slope_flagged"] and sob["slope"] <= SLOPE_RANGE[1], sob["slope"]
     assert sob["points"][-1]["relmse"] < ind["points"][-1]["relmse"], (sob["points"][-1], ind["points"][-1])
@@ -212,7 +212,7 @@ def test_cli_converge_json_and_table(tmp_path):
     assert header.split() == ["spp", "seconds", "samples/s", "relMSE", "RMSE", "mean", "dE2000",
                               "relMSE*spp", "est.", "relMSE"]
     ref_line = next(ln for ln in lines if ln.startswith("reference: "))
-    assert "(16x the largest spp, seed" in ref_line
+    assert "(16x the largest spp, key" in ref_line
     assert any(ln.startswith("slope of log relMSE against log spp") for ln in lines)
     assert "nee off" in r.stdout
 

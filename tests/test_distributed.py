@@ -72,7 +72,7 @@ for p in (1, 2, 3, 5, 7):
     prog_pts.append(dict(spp_done=prog.spp_done, device_spp=prog.device_spp,
                          err=float(np.abs(prog.image() - 0.5).max())))
 conv = convergence(fur_desc, spp_points=[1, 2, 3, 5, 7], reference=np.full((12, 12, 3), 0.5),
-                   nee=False, spp_per_pass=1, devices="all", seed=1)
+                   nee=False, spp_per_pass=1, devices="all", key=1)
 out["progressive"] = dict(points=prog_pts, conv_devices=conv["devices"],
                           conv=[(q["spp"], q["relmse"]) for q in conv["points"]])
 # Statistics: 4 devices (seed 1) against 1 device (seed 2), and a biased 4-device render; with

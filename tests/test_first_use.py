@@ -100,14 +100,16 @@ def test_cli_choices_are_the_renderers(capsys):
                                 ("render", "--filter", "filter"), ("render", "--reduction", "reduction"),
                                 ("render", "--light-sampling", "light_sampling"),
                                 ("converge", "--rng", "rng"), ("converge", "--variant", "variant"),
-                                ("grad", "--method", "method")):
+                                ("grad", "--gradient", "gradient")):
         action = next(a for a in helps[command]._actions if flag in a.option_strings)
         assert tuple(action.choices) == options.CHOICES[name], (command, flag)
         assert action.default == options.DEFAULTS[name], (command, flag)
         with pytest.raises(SystemExit):
             helps[command].parse_args([flag, "nope"])
         allowed = ", ".join(repr(v) for v in options.CHOICES[name])
-        assert f"argument {flag}: unknown {name} 'nope'; expected one of {allowed}" in capsys.readouterr().err
+        shown = "/".join(action.option_strings)  # --gradient/--method: the flag and its former name
+        err = capsys.readouterr().err
+        assert f"argument {shown}: unknown {name} 'nope'; expected one of {allowed}" in err
     rng = next(a for a in helps["render"]._actions if "--rng" in a.option_strings)
     assert all(name in rng.help for name in options.CHOICES["rng"])
 
@@ -215,7 +217,7 @@ def test_second_render_comes_from_the_cache(tmp_path):
     env = dict(JAXPT_CACHE_DIR=str(tmp_path / "cache"), JAXPT_CPU_DEVICES="1")
 
     def render(name):
-        r = _run("render", "box.txt", "--out", name, "--json", cwd=tmp_path, **env)
+        r = _run("render", "box.txt", "--output", name, "--json", cwd=tmp_path, **env)
         assert r.returncode == 0, r.stderr
         return json.loads(r.stdout), r.stderr
 
@@ -253,7 +255,7 @@ def test_multi_device_render_comes_from_the_cache(tmp_path):
     env = dict(JAXPT_CACHE_DIR=str(tmp_path / "cache"), JAXPT_CPU_DEVICES="2")
     reps = []
     for name in ("a.exr", "b.exr"):
-        r = _run("render", "box.txt", "--out", name, "--json", "--devices", "2", cwd=tmp_path, **env)
+        r = _run("render", "box.txt", "--output", name, "--json", "--devices", "2", cwd=tmp_path, **env)
         assert r.returncode == 0, r.stderr
         reps.append(json.loads(r.stdout))
     assert [r["devices"] for r in reps] == [2, 2]
@@ -306,7 +308,7 @@ def test_output_that_cannot_be_written_fails_before_rendering(tmp_path, monkeypa
     created (as before)."""
     (tmp_path / "box.txt").write_text(box_scene("box.png", spp=2))
     (tmp_path / "plain").write_text("a file, not a directory")
-    r = _run("render", "box.txt", "--out", "plain/sub/x.png", cwd=tmp_path, timeout=120,
+    r = _run("render", "box.txt", "--output", "plain/sub/x.png", cwd=tmp_path, timeout=120,
              JAXPT_CACHE_DIR="off")
     assert r.returncode == 3, r.stderr
     line = _one_line(r.stderr, "plain/sub/x.png")
@@ -319,11 +321,11 @@ def test_output_that_cannot_be_written_fails_before_rendering(tmp_path, monkeypa
     for out in ("/proc/jaxpt-out.png", "/sys/jaxpt-out.png"):
         if cli.unwritable_reason(out) is None:
             continue  # a machine where it can be written after all
-        assert cli.main(["render", "box.txt", "--out", out]) == 3
+        assert cli.main(["render", "box.txt", "--output", out]) == 3
         line = _one_line(capsys.readouterr().err, out)
         assert "cannot write the output" in line
     assert "3 environment error" in cli.EPILOG
-    assert cli.main(["render", "box.txt", "--out", "new/dir/x.exr", "--quiet"]) == 0
+    assert cli.main(["render", "box.txt", "--output", "new/dir/x.exr", "--quiet"]) == 0
     assert (tmp_path / "new" / "dir" / "x.exr").is_file()
 
 
@@ -422,7 +424,7 @@ def test_huge_spp_plans_at_once_and_ctrl_c_writes_the_passes_done(tmp_path):
             "--spp-per-pass", "1", "--json"]
     for stop_after, out in (("compiling", "early.exr"), ("compiled in", "late.exr")):
         t0 = time.perf_counter()
-        p = subprocess.Popen([*args, "--out", out], cwd=tmp_path,
+        p = subprocess.Popen([*args, "--output", out], cwd=tmp_path,
                              env=_env(JAXPT_CPU_DEVICES="1", JAXPT_CACHE_DIR=str(tmp_path / "cache")),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
@@ -464,11 +466,11 @@ def test_grad_errors_speak_in_flags(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("JAXPT_CACHE_DIR", "off")
     assert cli.main(["grad", "box.txt", "--wrt", "fovy", "--filter", "box"]) == 2
     err = capsys.readouterr().err
-    assert "--filter tent" in err and "--method naive" in err, err
+    assert "--filter tent" in err and "--gradient naive" in err, err
     assert "filter=" not in err and "gradient=" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.txt"]
     assert cli._cli_spelling("use method='naive' or spp=4 with focus_distance") == \
-        "use --method naive or --spp 4 with focal"
+        "use --gradient naive or --spp 4 with focus_distance"
 
 
 def test_check_without_a_scene_says_what_it_runs(capsys):

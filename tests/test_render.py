@@ -328,8 +328,8 @@ def test_a_bad_option_gives_one_message_at_every_entry_point():
     for name in ("gradient", "loop"):
         with pytest.raises(ValueError, match=message(name, "nope")):
             render(scene, spp=1, **{name: "nope"})
-    with pytest.raises(ValueError, match=message("method", "nope")):
-        camera_gradient(scene, "fovy", spp=1, method="nope")
+    with pytest.raises(ValueError, match=message("gradient", "nope")):
+        camera_gradient(scene, "fovy", spp=1, gradient="nope")
     with pytest.raises(ValueError, match=message("wrt", "zoom")):
         camera_gradient(scene, "zoom", spp=1)
     for name in ("filter", "variant", "rng"):

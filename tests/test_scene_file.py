@@ -71,7 +71,7 @@ def test_seed_file_loads():
     d = load_scene(SEED)
     assert len(d.materials) == 10 and len(d.objects) == 9
     c = d.camera
-    assert (c.width, c.height, c.fovy, c.spp, c.file) == (800, 800, 25.0, 5000, "test.bmp")
+    assert (c.width, c.height, c.fovy, c.spp, c.output) == (800, 800, 25.0, 5000, "test.bmp")
     assert (c.depth, c.focus_distance, c.aperture) == (8, 0.0, 0.0)
     f = c.frame(0)
     assert f.eye == (0.0, 4.5, 12.0) and f.view == (0.0, 0.0, -1.0) and f.up == (0.0, 1.0, 0.0)
@@ -497,7 +497,7 @@ def test_former_camera_names_still_work_with_a_warning():
     with pytest.warns(DeprecationWarning, match="iterations= is deprecated; use spp="):
         c2 = dataclasses.replace(c, iterations=7)
     with pytest.warns(DeprecationWarning, match="focal= is deprecated; use focus_distance="):
-        c3 = type(c)(c.width, c.height, c.fovy, 3, c.file, c.frames, focal=2.5)
+        c3 = type(c)(c.width, c.height, c.fovy, 3, c.output, c.frames, focal=2.5)
     with pytest.warns(DeprecationWarning, match="CameraDesc.focal is deprecated"):
         assert (c2.spp, c3.spp, c3.focus_distance, c3.focal) == (7, 3, 2.5, 2.5)
     with pytest.warns(DeprecationWarning, match="CameraDesc.iterations is deprecated"):

@@ -1,24 +1,28 @@
 """The ``jaxpt`` command line: a thin shell over the public API.
 
     jaxpt render [SCENE] [--spp N] [--depth D] [--resolution WxH] [--frame K | --all-frames]
-                 [--out PATH] [--seed S] [--filter box|tent|gaussian] [--no-nee]
+                 [--output PATH] [--key K] [--filter box|tent|gaussian] [--no-nee]
                  [--pool-size N] [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry]
                  [--light-sampling area|solid_angle] [--json] [--quiet]
                  [--devices N|all | --workers N] [--reduction psum|ordered] [--spp-per-pass K]
                  [--coordinator HOST:PORT --num-processes N --process-id I]
     jaxpt info [SCENE] [--json]
     jaxpt converge [SCENE] [--reference REF.exr] [--spp 1,2,4,...,1024] [--time-budget SECONDS]
-                   [--seed S] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
+                   [--key K] [--plot OUT.png] [--json] [--no-nee] [--resolution WxH]
                    [--variant regen|mask|compact|sort] [--rng sobol|hash|threefry] [--depth D]
                    [--filter box|tent|gaussian] [--devices N|all]
-    jaxpt grad [SCENE] --wrt focal|focus_distance|fovy [--spp N] [--seed S] [--method exact|naive]
-               [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--out D.exr] [--json]
+    jaxpt grad [SCENE] --wrt focus_distance|fovy [--spp N] [--key K] [--gradient exact|naive]
+               [--filter tent|gaussian|box] [--resolution WxH] [--depth D] [--output D.exr] [--json]
     jaxpt bench ...     (delegates to jaxpt.tools.bench; see ``jaxpt bench --help``)
     jaxpt check ...     (delegates to jaxpt.tools.check; see ``jaxpt check --help``)
 
 SCENE may be written ``scene=FILE`` (the seed program's form) and defaults to the bundled
-``cornell.txt``. Without a command, ``render`` is meant (``jaxpt scene=FILE`` works as the
-seed's program did); a bare ``jaxpt`` prints the usage and exits 2 without rendering.
+``cornell.txt``. The flags use the library's names (``--key`` is ``key=``, ``--gradient``
+``gradient=``, ``--output`` the camera's ``output``); the former spellings ``--seed``,
+``--out``, ``--method`` and ``--wrt focal`` still work, and the JSON reports keep their former
+keys (``"seed"``, ``"method"``) beside the current ones. Without a command, ``render`` is
+meant (``jaxpt scene=FILE`` works as the seed's program did); a bare ``jaxpt`` prints the
+usage and exits 2 without rendering.
 
 ``--help`` and argument errors import no JAX (the library is imported by the commands that
 need it). ``render``, ``converge`` and ``grad`` keep JAX's persistent compilation cache in
@@ -34,7 +38,7 @@ Exit status:
   2    a rejected scene (the :class:`SceneError` text, ``FILE:LINE: ...``) or bad arguments;
        nothing is rendered or written. ``converge --plot`` without matplotlib installed is
        reported here too, before anything is rendered, and so are ``grad --filter box`` with
-       ``--method exact`` (the exact derivative needs a smooth filter) and a ``grad --out``
+       ``--gradient exact`` (the exact derivative needs a smooth filter) and a ``grad --output``
        that is not .exr (the derivative is signed).
   3    an environment error: the output cannot be written (found before rendering where it
        can be), the disk is full, the memory is too small (an upfront estimate refuses a
@@ -194,6 +198,13 @@ def _spp_count(text: str) -> int:
     return v
 
 
+# ``--key`` (the library's ``key=``), also written ``--seed``: the random seed of render,
+# converge and grad.
+_KEY_FLAGS = ("--key", "--seed")
+_KEY_ARGS = dict(dest="key", type=int, default=0, metavar="K",
+                 help="random seed, the library's key= (default 0; also written --seed)")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, description="A physically based wavefront path tracer in JAX.",
@@ -217,12 +228,13 @@ def _parser() -> argparse.ArgumentParser:
                         help="render frame K (default 0), written to the output name")
     frames.add_argument("--all-frames", action="store_true",
                         help="render every frame, frame N written as name.N.ext")
-    r.add_argument("--out", metavar="PATH", help="output image, relative to the current directory "
-                   "(replaces FILE)")
+    r.add_argument("--output", "--out", dest="output", metavar="PATH",
+                   help="output image, relative to the current directory (replaces FILE; also "
+                        "written --out)")
     r.add_argument("--write-every", type=_positive_float, metavar="SECONDS",
                    help="also write the image so far after the first pass to end SECONDS or more after "
                         "the last write (each write replaces the whole file at once)")
-    r.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    r.add_argument(*_KEY_FLAGS, **_KEY_ARGS)
     r.add_argument("--filter", **_option("filter"), default=options.DEFAULT_FILTER,
                    help="pixel reconstruction filter (default box)")
     r.add_argument("--no-nee", dest="nee", action="store_false",
@@ -292,7 +304,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="spp points, strictly increasing (default 1,2,4,...,1024)")
     c.add_argument("--time-budget", type=_positive_float, metavar="SECONDS",
                    help="stop adding points once the cumulative render time exceeds this")
-    c.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    c.add_argument(*_KEY_FLAGS, **_KEY_ARGS)
     c.add_argument("--plot", metavar="OUT.png", help="write a log-log figure of relMSE against seconds "
                    "(needs matplotlib: the 'plot' extra)")
     c.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -328,22 +340,25 @@ def _parser() -> argparse.ArgumentParser:
                     "changes at silhouettes; it needs a smooth filter (tent or gaussian). The naive "
                     "method differentiates each ray and misses them. See docs/GRADIENTS.md.")
     g.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
-    g.add_argument("--wrt", **_option("wrt", ("focal", "focus_distance", "fovy")), required=True,
-                   help="the camera parameter: focal (FOCAL, the focus distance; also written "
-                        "focus_distance) or fovy (degrees)")
+    g.add_argument("--wrt", **_option("wrt", ("focus_distance", "fovy", "focal")), required=True,
+                   help="the camera parameter: focus_distance (the file's FOCAL; also written "
+                        "focal) or fovy (degrees)")
     g.add_argument("--spp", type=_spp_count, metavar="N",
                    help="samples per pixel (replaces ITERATIONS)")
-    g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
-    g.add_argument("--method", **_option("method"), default=options.DEFAULT_GRADIENT,
-                   help="exact (film reparametrisation, default) or naive (per-ray)")
+    g.add_argument(*_KEY_FLAGS, **_KEY_ARGS)
+    g.add_argument("--gradient", "--method", dest="gradient", **_option("gradient"),
+                   default=options.DEFAULT_GRADIENT,
+                   help="exact (film reparametrisation, default) or naive (per-ray); also written "
+                        "--method")
     g.add_argument("--filter", **_option("filter", ("tent", "gaussian", "box")), default="tent",
                    help="pixel reconstruction filter (default tent; box has no exact derivative)")
     g.add_argument("--resolution", type=_resolution, metavar="WxH", help="image size (replaces RES)")
     g.add_argument("--depth", type=_int_at_least(0), metavar="D", help="longest path in segments "
                    "(replaces DEPTH)")
-    g.add_argument("--out", metavar="D.exr", help="derivative image (.exr), relative to the current "
-                   "directory; the primal goes to D.primal.exr (default: STEM.d_WRT.exr from the "
-                   "scene's FILE)")
+    g.add_argument("--output", "--out", dest="output", metavar="D.exr",
+                   help="derivative image (.exr), relative to the current directory; the primal goes "
+                        "to D.primal.exr (default: STEM.d_WRT.exr from the scene's FILE; also written "
+                        "--out)")
     g.add_argument("--no-cache", action="store_true",
                    help="do not use the persistent compilation cache (see JAXPT_CACHE_DIR below)")
     g.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
@@ -416,8 +431,8 @@ def _with_overrides(desc: SceneDesc, args) -> SceneDesc:
         changes["spp"] = args.spp
     if args.depth is not None:
         changes["depth"] = args.depth
-    if args.out is not None:
-        changes["file"] = args.out
+    if args.output is not None:
+        changes["output"] = args.output
     return desc.with_camera(**changes)
 
 
@@ -534,7 +549,7 @@ def _render_frames(args, worker_pool) -> int:
     scenes = [build_scene(desc, frame=f) for f in frames]
     outputs = []
     for f in frames:
-        out, warning = output_path(cam.file, frame=f if args.all_frames else None)
+        out, warning = output_path(cam.output, frame=f if args.all_frames else None)
         if warning and not outputs:
             _note(f"warning: {warning}")
         if out.is_dir():
@@ -553,7 +568,7 @@ def _render_frames(args, worker_pool) -> int:
     runs = []
     interrupted = False
     checkpoints = 0
-    options = dict(key=args.seed, depth=cam.depth, filter=args.filter, nee=args.nee,
+    options = dict(key=args.key, depth=cam.depth, filter=args.filter, nee=args.nee,
                    pool_size=args.pool_size, variant=args.variant, spp_per_pass=args.spp_per_pass,
                    rng=args.rng, light_sampling=args.light_sampling)
     for f, scene, out in zip(frames, scenes, outputs, strict=True):
@@ -658,7 +673,8 @@ def _render_frames(args, worker_pool) -> int:
             "spp": runs[0]["spp"] if one else min(r["spp"] for r in runs),
             "spp_requested": cam.spp,
             "depth": cam.depth,
-            "seed": args.seed,
+            "key": args.key,
+            "seed": args.key,  # the former name of "key"
             "frame": runs[0]["frame"] if one else [r["frame"] for r in runs],
             "seconds": time.perf_counter() - t_start,
             "compile_seconds": sum(r["compile_seconds"] for r in runs),
@@ -759,7 +775,7 @@ def _info(args) -> int:
     for o in desc.objects:
         kinds[o.kind] = kinds.get(o.kind, 0) + 1
     lights = sum(1 for o in desc.objects if desc.materials[o.material].is_emitter)
-    out, warning = output_path(cam.file)
+    out, warning = output_path(cam.output)
     report = {
         "scene": str(scene_path),
         "width": cam.width,
@@ -767,7 +783,7 @@ def _info(args) -> int:
         "spp": cam.spp,
         "depth": cam.depth,
         "frames": desc.num_frames,
-        "file": cam.file,
+        "file": cam.output,  # FILE as written; "output": the path render writes
         "output": str(out),
         "materials": len(desc.materials),
         "objects": len(desc.objects),
@@ -786,7 +802,7 @@ def _info(args) -> int:
         ("spp", cam.spp),
         ("depth", cam.depth),
         ("frames", desc.num_frames),
-        ("output", cam.file if not warning else f"{cam.file} -> {out} (only .exr and .png are written)"),
+        ("output", cam.output if not warning else f"{cam.output} -> {out} (only .exr and .png are written)"),
         ("materials", len(desc.materials)),
         ("objects", f"{len(desc.objects)} ({by_kind})"),
         ("lights", lights),
@@ -818,7 +834,7 @@ def _converge(args) -> int:
     try:
         report = cv.convergence(
             desc, spp_points=args.spp or list(cv.DEFAULT_SPP_POINTS), reference=args.reference,
-            seed=args.seed, nee=args.nee, depth=args.depth, filter=args.filter, variant=args.variant,
+            key=args.key, nee=args.nee, depth=args.depth, filter=args.filter, variant=args.variant,
             resolution=args.resolution, time_budget=args.time_budget, spp_per_pass=args.spp_per_pass,
             pool_size=args.pool_size, rng=args.rng, devices=_pick_devices(args), progress=progress)
     except ValueError as e:
@@ -1002,10 +1018,9 @@ class _CompileClock:
 
 
 # The library's keyword arguments as the command line spells them, for its error messages.
-_FLAG_OF = {"filter": "--filter", "gradient": "--method", "method": "--method", "spp": "--spp",
-            "depth": "--depth", "wrt": "--wrt", "key": "--seed", "spp_per_pass": "--spp-per-pass",
+_FLAG_OF = {"filter": "--filter", "gradient": "--gradient", "method": "--gradient", "spp": "--spp",
+            "depth": "--depth", "wrt": "--wrt", "key": "--key", "spp_per_pass": "--spp-per-pass",
             "pool_size": "--pool-size", "variant": "--variant", "rng": "--rng"}
-_WORDS_OF = {"focus_distance": "focal"}
 
 
 def _cli_spelling(message: str) -> str:
@@ -1014,21 +1029,18 @@ def _cli_spelling(message: str) -> str:
         name = m.group(1)
         return f"{_FLAG_OF[name]} {m.group(2)}" if name in _FLAG_OF else m.group(0)
 
-    message = re.sub(r"\b(\w+)=['\"]?([\w.+-]+)['\"]?", flag, message)
-    for word, cli_word in _WORDS_OF.items():
-        message = re.sub(rf"\b{word}\b", cli_word, message)
-    return message
+    return re.sub(r"\b(\w+)=['\"]?([\w.+-]+)['\"]?", flag, message)
 
 
 def _grad_outputs(args, cam) -> tuple[Path, Path]:
-    if args.out is not None:
-        out = Path(args.out)
+    if args.output is not None:
+        out = Path(args.output)
     else:
-        stem = Path(cam.file)
+        stem = Path(cam.output)
         out = stem.with_name(f"{stem.stem}.d_{args.wrt}.exr")
     if out.suffix.lower() != ".exr":
         raise UsageError(f"output {str(out)!r}: the derivative is signed and is written as linear "
-                         "float .exr only; give --out NAME.exr")
+                         "float .exr only; give --output NAME.exr")
     primal = out.with_name(f"{out.stem}.primal{out.suffix}")
     for p in (out, primal):
         if p.is_dir():
@@ -1043,22 +1055,22 @@ def _grad(args) -> int:
 
     t_start = time.perf_counter()
     scene_path, desc = _load(args.scene)
-    # --out names the derivative, not FILE: the default name comes from FILE.
-    desc = _with_overrides(desc, argparse.Namespace(**{**vars(args), "out": None}))
+    # --output names the derivative, not FILE: the default name comes from FILE.
+    desc = _with_overrides(desc, argparse.Namespace(**{**vars(args), "output": None}))
     cam = desc.camera
     out, primal_out = _grad_outputs(args, cam)
     scene = build_scene(desc, frame=0)
     wrt = "focus_distance" if args.wrt == "focal" else args.wrt  # the library's name
     if wrt == "focus_distance" and not scene.features.thin_lens:
         _note("warning: the camera has no thin lens (APERTURE or FOCAL is 0): the derivative "
-              "with respect to focal is zero")
+              "with respect to the focus distance is zero")
     t_render = time.perf_counter()
     with _CompileClock() as clock:
         try:
             with warnings.catch_warnings():  # the CLI has said so in its own words above
                 warnings.filterwarnings("ignore", message="the scene is a pinhole camera")
-                img, d_img = camera_gradient(scene, wrt, spp=cam.spp, key=args.seed,
-                                             filter=args.filter, method=args.method, depth=cam.depth)
+                img, d_img = camera_gradient(scene, wrt, spp=cam.spp, key=args.key,
+                                             filter=args.filter, gradient=args.gradient, depth=cam.depth)
         except ValueError as e:
             if isinstance(e, SceneError):
                 raise
@@ -1072,13 +1084,15 @@ def _grad(args) -> int:
         report = {
             "scene": str(scene_path),
             "wrt": args.wrt,
-            "method": args.method,
+            "gradient": args.gradient,
+            "method": args.gradient,  # the former name of "gradient"
             "filter": args.filter,
             "spp": cam.spp,
             "width": cam.width,
             "height": cam.height,
             "depth": cam.depth,
-            "seed": args.seed,
+            "key": args.key,
+            "seed": args.key,  # the former name of "key"
             "output": str(written),
             "primal_output": str(written_primal),
             "seconds": time.perf_counter() - t_start,
@@ -1093,7 +1107,7 @@ def _grad(args) -> int:
         print(json.dumps(report, indent=2), flush=True)
     else:
         unit = "per degree" if args.wrt == "fovy" else "per unit of focus distance"
-        print(f"wrote {written} (d image / d {args.wrt}, {args.method}, {unit}; mean "
+        print(f"wrote {written} (d image / d {args.wrt}, {args.gradient}, {unit}; mean "
               f"{np.mean(d_img):.4g}, mean |d| {np.mean(np.abs(d_img)):.4g}) and {written_primal} "
               f"({cam.width}x{cam.height}, {cam.spp} spp, {total_render:.2f} s)", flush=True)
     return EXIT_OK

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import SceneError
+from ..options import FORMER_KEYWORDS, renamed
 
 Vec3 = tuple[float, float, float]
 
@@ -59,20 +60,8 @@ class CameraFrame:
 
 
 # Former names of CameraDesc fields: accepted as keywords and readable as attributes, with a
-# DeprecationWarning (the file's keywords keep their names: ITERATIONS, FOCAL).
-CAMERA_RENAMED = {"iterations": "spp", "focal": "focus_distance"}
-
-
-def _renamed_keywords(kw: dict, renamed: dict, what: str, stacklevel: int) -> dict:
-    """``kw`` with the former names in ``renamed`` replaced by the current ones, each with a
-    DeprecationWarning; a former name wins over the current one (``dataclasses.replace`` passes
-    every current field along with the caller's former name)."""
-    for old, new in renamed.items():
-        if old in kw:
-            warnings.warn(f"{what}: {old}= is deprecated; use {new}=", DeprecationWarning,
-                          stacklevel=stacklevel + 1)
-            kw[new] = kw.pop(old)
-    return kw
+# DeprecationWarning (the file's keywords keep their names: ITERATIONS, FOCAL, FILE).
+CAMERA_RENAMED = ("iterations", "focal", "file")
 
 
 def _accepts_renamed(cls):
@@ -82,10 +71,11 @@ def _accepts_renamed(cls):
 
     @functools.wraps(init)
     def __init__(self, *args, **kw):
-        init(self, *args, **_renamed_keywords(kw, CAMERA_RENAMED, cls.__name__, 2))
+        init(self, *args, **renamed(kw, CAMERA_RENAMED, cls.__name__))
 
     cls.__init__ = __init__
-    for old, new in CAMERA_RENAMED.items():
+    for old in CAMERA_RENAMED:
+        new = FORMER_KEYWORDS[old]
         def former(self, old=old, new=new):
             warnings.warn(f"{cls.__name__}.{old} is deprecated; use .{new}", DeprecationWarning,
                           stacklevel=2)
@@ -98,14 +88,15 @@ def _accepts_renamed(cls):
 @dataclass(frozen=True)
 class CameraDesc:
     """The ``CAMERA`` block, in the library's names: ``spp`` is the file's ITERATIONS,
-    ``focus_distance`` its FOCAL, ``width`` and ``height`` its RES (``iterations`` and
-    ``focal``, the former names, still work with a DeprecationWarning)."""
+    ``focus_distance`` its FOCAL, ``width`` and ``height`` its RES, ``output`` its FILE
+    (``iterations``, ``focal`` and ``file``, the former names, still work with a
+    DeprecationWarning)."""
 
     width: int
     height: int
     fovy: float  # vertical half-angle, degrees (FOVY)
     spp: int  # samples per pixel (ITERATIONS)
-    file: str
+    output: str  # the output image's path (FILE), as written
     frames: tuple[CameraFrame, ...]
     depth: int = 8  # longest path in segments (DEPTH)
     focus_distance: float = 0.0  # FOCAL: the thin lens's focus distance (0: a pinhole)
@@ -164,7 +155,7 @@ class SceneDesc:
         ``depth=``, ``spp=``, ...), validated; the scene itself when none are given."""
         if not changes:
             return self
-        changes = _renamed_keywords(dict(changes), CAMERA_RENAMED, "with_camera", 2)
+        changes = renamed(dict(changes), CAMERA_RENAMED, "with_camera")
         return dataclasses.replace(self, camera=dataclasses.replace(self.camera, **changes)).validate()
 
     @property

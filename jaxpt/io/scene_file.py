@@ -440,7 +440,7 @@ class _Parser:
             height=h,
             fovy=vals["FOVY"][0],
             spp=vals["ITERATIONS"][0],
-            file=vals["FILE"],
+            output=vals["FILE"],
             frames=tuple(cam_frames),
             depth=vals["DEPTH"][0] if "DEPTH" in vals else 8,
             focus_distance=vals["FOCAL"][0] if "FOCAL" in vals else 0.0,

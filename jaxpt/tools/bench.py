@@ -126,16 +126,19 @@ def bandwidth_bound(run: dict, lane_b: int, copy_bps: float) -> dict:
             "fraction_of_copy_bandwidth": need / copy_bps}
 
 
-def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0, devices=None,
+def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", key=0, devices=None,
                rng=DEFAULT_RNG, light_sampling="area", fences=None, workers=None, worker_pool=None,
-               keep_image=False):
+               keep_image=False, seed=None):
     """One timed render; returns a dict of measurements (compile excluded from rates).
+    ``key``: the random seed, as :class:`RenderSession`'s (``seed=``: its deprecated former name).
     ``keep_image``: also return the rendered image (``"image"``, a numpy array of all its spp).
     ``workers``: on CPU worker processes (:mod:`jaxpt.parallel.workers`) instead of ``devices``; their
     rate is that of the whole render (the workers report no warm-up pass apart).
     ``worker_pool``: a :class:`jaxpt.parallel.workers.WorkerPool` of ``workers`` processes to render on
     (default: processes of the run's own)."""
-    kw = dict(key=seed, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
+    if seed is not None:
+        key = options.renamed({"seed": seed}, ("seed",), "throughput")["key"]
+    kw = dict(key=key, nee=nee, variant=variant, pool_size=pool_size, filter=filter, rng=rng,
               light_sampling=light_sampling, fences=fences)
     if workers:
         from ..parallel.workers import WorkerSession
@@ -174,13 +177,15 @@ def throughput(scene, *, spp, nee, variant, pool_size=None, filter="box", seed=0
 
 
 def time_to_error(scene, reference, *, target=1e-2, nee=True, variant="regen", max_seconds=120.0,
-                  seed=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
-                  fences=None, workers=None, worker_pool=None):
+                  key=1, spp_per_pass=None, devices=None, rng=DEFAULT_RNG, light_sampling="area",
+                  fences=None, workers=None, worker_pool=None, seed=None):
     """Seconds of rendering (compile excluded) until relMSE(img, ref) <= target. ``workers``:
     on CPU worker processes: the error of each snapshot (:meth:`WorkerSession.snapshot`, taken
     while the workers go on), timed at the end of the last pass that the snapshot holds
-    (``worker_pool``: as for :func:`throughput`)."""
-    kw = dict(key=seed, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
+    (``worker_pool``, ``key``: as for :func:`throughput`)."""
+    if seed is not None:
+        key = options.renamed({"seed": seed}, ("seed",), "time_to_error")["key"]
+    kw = dict(key=key, nee=nee, variant=variant, spp_per_pass=spp_per_pass, rng=rng,
               light_sampling=light_sampling, fences=fences)
     if workers:
         from ..parallel.workers import WorkerSession

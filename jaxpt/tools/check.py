@@ -1358,8 +1358,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--alpha", type=float, default=RUN_ALPHA,
                     help=f"false-alarm rate of the whole run (default {RUN_ALPHA}): each of its N cases "
                          "tests its statistical comparison at ALPHA / N (Bonferroni)")
-    ap.add_argument("--seed", type=int, default=0,
-                    help="another independent seed set (every case's seeds derive from its name and this)")
+    ap.add_argument("--salt", "--seed", dest="salt", type=int, default=0,
+                    help="another independent seed set (every case's seeds derive from its name and this "
+                         "salt; default 0; also written --seed)")
     args = ap.parse_args(list(sys.argv[1:] if argv is None else argv))
     if not 0 < args.alpha < 1:
         ap.error(f"--alpha {args.alpha}: expected a rate between 0 and 1")
@@ -1385,14 +1386,15 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr, flush=True)
     rows = []
     for c in cases:
-        r = run_case(c, alpha=alpha, salt=args.seed)
+        r = run_case(c, alpha=alpha, salt=args.salt)
         rows.append(r)
         if not args.json:
             print(f"[{'PASS' if r['passed'] else 'FAIL'}] {c.name} ({r['seconds']} s)", file=sys.stderr,
                   flush=True)
     passed = all(r["passed"] for r in rows)
     if args.json:
-        print(json.dumps(dict(passed=passed, run_alpha=args.alpha, case_alpha=alpha, seed=args.seed,
+        print(json.dumps(dict(passed=passed, run_alpha=args.alpha, case_alpha=alpha, salt=args.salt,
+                              seed=args.salt,  # the former name of "salt"
                               cases=rows, pending=[dict(case=n, exposes=e, reason=r)
                                                    for n, e, r in PENDING]), indent=2))
     else:

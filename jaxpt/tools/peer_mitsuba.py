@@ -60,6 +60,7 @@ import numpy as np
 from ..build import medium_layout, object_to_world
 from ..converge import (REFERENCE_SPP_FACTOR, check_plot_available, desc_for, first_below, fit_slope,
                         format_report, load_reference, parse_spp_points, plot_convergence, point_metrics)
+from .. import options
 from ..io.description import MaterialDesc, SceneDesc
 from ..io.scene_file import load_scene
 
@@ -338,9 +339,13 @@ def peer_time_to_error(mi_scene, reference, *, increment: int, target=1e-2, max_
     return first_below(points(), reference, target, max_seconds)
 
 
-def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resolution=None, depth=None,
-                        variant="llvm_ad_rgb", time_budget=None, threads=None, progress=None) -> dict:
-    """The jaxpt ``convergence`` report, measured with Mitsuba 3 on the translated scene."""
+def mitsuba_convergence(scene_path, *, spp_points, reference=None, key=0, resolution=None, depth=None,
+                        variant="llvm_ad_rgb", time_budget=None, threads=None, progress=None,
+                        seed=None) -> dict:
+    """The jaxpt ``convergence`` report, measured with Mitsuba 3 on the translated scene; ``key``
+    (an int, ``seed=``: its deprecated former name) picks Mitsuba's seeds."""
+    if seed is not None:
+        key = options.renamed({"seed": seed}, ("seed",), "mitsuba_convergence")["key"]
     desc, _ = desc_for(scene_path, resolution, depth)
     w, h = desc.camera.width, desc.camera.height
     variant, notes = pick_variant(variant)
@@ -359,30 +364,30 @@ def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resol
 
     pts = list(spp_points)
     incs = [b - a for a, b in zip([0] + pts[:-1], pts, strict=True)]
-    ref_seed = ref_spp = ref_seconds = None
+    ref_key = ref_spp = ref_seconds = None
     if reference is not None:
         ref, ref_label = load_reference(reference, w, h)
 
     # Warm-up: the same increments once (JIT compilation, kernel caches, first calls).
     t0 = time.perf_counter()
-    _, warm_secs = render_mitsuba(scene, incs, seed0=10_000 + seed * 1000)
+    _, warm_secs = render_mitsuba(scene, incs, seed0=10_000 + key * 1000)
     warm_total = time.perf_counter() - t0
 
     if reference is None:
         ref_spp = REFERENCE_SPP_FACTOR * pts[-1]
-        ref_seed = 20_000 + seed
+        ref_key = 20_000 + key
         t0 = time.perf_counter()
-        ref = np.array(mi.render(scene, spp=ref_spp, seed=ref_seed), np.float64)[..., :3]
+        ref = np.array(mi.render(scene, spp=ref_spp, seed=ref_key), np.float64)[..., :3]
         ref_seconds = time.perf_counter() - t0
         ref_label = (f"mitsuba render at {ref_spp} spp ({REFERENCE_SPP_FACTOR}x the largest spp, "
-                     f"seed {ref_seed})")
+                     f"seed {ref_key})")
 
     acc = np.zeros((h, w, 3))
     total_s = 0.0
     points = []
     stopped = False
     for i, (p, n) in enumerate(zip(pts, incs, strict=True)):
-        (img,), (dt,) = render_mitsuba(scene, [n], seed0=seed * 1000 + i)
+        (img,), (dt,) = render_mitsuba(scene, [n], seed0=key * 1000 + i)
         acc += img * n
         total_s += dt
         pt = {"spp": p, "seconds": total_s, "samples_per_second": w * h * p / total_s,
@@ -409,11 +414,13 @@ def mitsuba_convergence(scene_path, *, spp_points, reference=None, seed=0, resol
         "renderer": f"mitsuba {mi.__version__} ({variant})",
         "width": w,
         "height": h,
-        "seed": seed,
+        "key": key,
+        "seed": key,  # the former name of "key"
         "depth": desc.camera.depth,
         "warmup_seconds": warm_total,
         "load_seconds": load_s,
-        "reference_seed": ref_seed,
+        "reference_key": ref_key,
+        "reference_seed": ref_key,  # the former name of "reference_key"
         "reference_spp": ref_spp,
         "reference_seconds": ref_seconds,
         "notes": notes,
@@ -431,7 +438,8 @@ def main(argv=None) -> int:
     p.add_argument("scene", help="a jaxpt scene file")
     p.add_argument("--reference", help="reference image (.exr); box-downsampled when an integer multiple")
     p.add_argument("--spp", default="1,2,4,8,16,32,64", help="spp points (default 1,2,4,...,64)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--key", "--seed", dest="key", type=int, default=0,
+                   help="random seed, as jaxpt converge's --key (default 0; also written --seed)")
     p.add_argument("--resolution", type=_resolution, metavar="WxH")
     p.add_argument("--depth", type=int)
     p.add_argument("--time-budget", type=float, metavar="SECONDS")
@@ -463,7 +471,7 @@ def main(argv=None) -> int:
             print(f"mitsuba: {pt['spp']} spp, {pt['seconds']:.2f} s, relMSE {pt['relmse']:.4g}",
                   file=sys.stderr)
 
-    rep = mitsuba_convergence(args.scene, spp_points=pts, reference=args.reference, seed=args.seed,
+    rep = mitsuba_convergence(args.scene, spp_points=pts, reference=args.reference, key=args.key,
                               resolution=args.resolution, depth=args.depth, variant=args.mi_variant,
                               time_budget=args.time_budget, threads=args.threads, progress=progress)
     if args.save_json:
