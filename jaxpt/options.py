@@ -83,6 +83,22 @@ DEFAULT_REDUCTION = DEFAULTS["reduction"]
 _SWITCH_ALIASES = {"1": "on", "true": "on", "yes": "on", "0": "off", "false": "off", "no": "off"}
 
 
+# Samples per pixel at most: a pixel's sample index is a 32-bit signed integer in the pass
+# arithmetic (and a Sobol point index).
+MAX_SPP = 2**31 - 1
+
+
+def check_spp(spp, name: str = "spp") -> int:
+    """``spp`` as an int if it lies in [1, :data:`MAX_SPP`], else ``ValueError`` in the words of
+    the scene file's ITERATIONS check (``name``: what the message calls it): the one check of
+    render's and RenderSession's ``spp`` and the command line's ``--spp``."""
+    v = int(spp)
+    if not 1 <= v <= MAX_SPP:
+        raise ValueError(f"{name} must be an integer in [1, {MAX_SPP}] (a pixel's sample index is a "
+                         f"32-bit integer), found {spp}")
+    return v
+
+
 def check(name: str, value, choices: tuple[str, ...] | None = None) -> str:
     """``value`` if it is one of option ``name``'s allowed values (``choices``, default
     ``CHOICES[name]``), else ``ValueError`` naming the option, the value and the allowed ones."""

@@ -21,7 +21,6 @@ import numpy as np
 from .kernels import sampling
 from . import options
 from .kernels.film import FilmLayout
-from .io.description import MAX_SPP
 from .metrics import PassNoise
 from .scene import Scene
 from .kernels.vecmath import round_up
@@ -321,11 +320,7 @@ _render_ad.defjvp(_render_ad_jvp, symbolic_zeros=True)
 
 
 def _check_spp(spp) -> None:
-    if int(spp) < 1:
-        raise ValueError(f"spp must be >= 1, got {spp}")
-    if int(spp) > MAX_SPP:
-        raise ValueError(f"spp must be at most {MAX_SPP} (2^31 - 1: a pixel's sample index is a 32-bit "
-                         f"integer), got {spp}")
+    options.check_spp(spp)
 
 
 @dataclass

@@ -8,6 +8,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -508,15 +509,17 @@ def test_worker_plans_do_not_grow_with_spp():
 
 def test_spp_beyond_the_sample_index_is_refused_before_anything_runs(tmp_path):
     """More samples per pixel than a 32-bit sample index holds: a usage error (exit 2) naming
-    the limit, before JAX starts; and from the library, a ValueError."""
+    the limit, before JAX starts; and from the library, a ValueError with the same words
+    (``jaxpt.options.check_spp``)."""
     (tmp_path / "box.txt").write_text(box_scene("box.exr", spp=1))
     r = subprocess.run([sys.executable, "-m", "jaxpt", "render", "box.txt", "--spp", "2147483648"],
                        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "at most 2147483647" in r.stderr, r.stderr
+    limit = "spp must be an integer in [1, 2147483647] (a pixel's sample index is a 32-bit integer)"
+    assert r.returncode == 2 and f"argument --spp: {limit}, found 2147483648" in r.stderr, r.stderr
     assert not (tmp_path / "box.exr").exists()
     from jaxpt.build import build_scene
     from jaxpt.io.scene_file import parse_scene
     from jaxpt.render import RenderSession
 
-    with pytest.raises(ValueError, match="at most 2147483647"):
+    with pytest.raises(ValueError, match=re.escape(f"{limit}, found 2147483648")):
         RenderSession(build_scene(parse_scene(box_scene("box.exr", spp=1))), spp=2**31)

@@ -188,14 +188,12 @@ def _option(name: str, choices: tuple[str, ...] | None = None) -> dict:
 
 
 def _spp_count(text: str) -> int:
-    """An argparse type: samples per pixel, 1 to MAX_SPP."""
-    from ..io.description import MAX_SPP
-
-    v = _int_at_least(1)(text)
-    if v > MAX_SPP:
-        raise argparse.ArgumentTypeError(f"expected at most {MAX_SPP} samples per pixel (a pixel's sample "
-                                         f"index is a 32-bit integer), found {v}")
-    return v
+    """An argparse type: samples per pixel, 1 to ``options.MAX_SPP`` (the library's check)."""
+    v = _int_at_least(-(2**63))(text)
+    try:
+        return options.check_spp(v)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 # ``--key`` (the library's ``key=``), also written ``--seed``: the random seed of render,
@@ -299,7 +297,7 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("scene", nargs="?", metavar="SCENE", help=scene_help)
     c.add_argument("--reference", metavar="REF", help="reference image (.exr linear); one whose size is "
                    "an integer multiple of the render's is box-downsampled. Default: a render with "
-                   "16x the largest spp and another seed")
+                   "16x the largest spp and another key")
     c.add_argument("--spp", type=_spp_points, default=None, metavar="1,2,4,...",
                    help="spp points, strictly increasing (default 1,2,4,...,1024)")
     c.add_argument("--time-budget", type=_positive_float, metavar="SECONDS",

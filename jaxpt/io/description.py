@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import SceneError
+from .. import options
 from ..options import FORMER_KEYWORDS, renamed
 
 Vec3 = tuple[float, float, float]
@@ -119,9 +120,7 @@ class TransformDesc:
 
 
 OBJECT_KINDS = ("sphere", "cube", "mesh")
-# Samples per pixel at most: a pixel's sample index is a 32-bit signed integer in the pass
-# arithmetic (and a Sobol point index).
-MAX_SPP = 2**31 - 1
+MAX_SPP = options.MAX_SPP  # samples per pixel at most (ITERATIONS, spp=, --spp)
 
 
 @dataclass(frozen=True)
