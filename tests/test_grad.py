@@ -65,7 +65,7 @@ K = 4  # replicates of every estimator
 def focus_case():
     sc = dof_scene()
     exact = [camera_gradient(sc, "focus_distance", spp=64, key=s)[1] for s in range(K)]
-    naive = [camera_gradient(sc, "focus_distance", spp=64, key=s, method="naive")[1] for s in range(K)]
+    naive = [camera_gradient(sc, "focus_distance", spp=64, key=s, gradient="naive")[1] for s in range(K)]
     fd_crn = [finite_difference(sc, "focus_distance", 6.0, 0.05, (100 + s, 100 + s)) for s in range(K)]
     fd_ind = [finite_difference(sc, "focus_distance", 6.0, 0.1, (100 + 2 * s, 101 + 2 * s))
               for s in range(K)]
@@ -101,7 +101,7 @@ def test_exact_fovy_derivative_matches_finite_differences():
     numbers); the naive derivative is rejected against the exact one."""
     sc = dof_scene()
     exact = [camera_gradient(sc, "fovy", spp=64, key=s)[1] for s in range(K)]
-    naive = [camera_gradient(sc, "fovy", spp=64, key=s, method="naive")[1] for s in range(K)]
+    naive = [camera_gradient(sc, "fovy", spp=64, key=s, gradient="naive")[1] for s in range(K)]
     fd = [finite_difference(sc, "fovy", 30.0, 0.1, (100 + s, 100 + s)) for s in range(K)]
     t, q = same_mean_stat(exact, fd)
     assert t < q, (t, q)
@@ -139,5 +139,5 @@ def test_naive_derivative_is_finite_with_grazing_light_samples():
 
     desc = load_scene(bundled_scene("dof.txt"))
     desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=96, height=96))
-    img, d = camera_gradient(build_scene(desc), "focus_distance", spp=8, key=1, method="naive")  # had 27 NaN
+    img, d = camera_gradient(build_scene(desc), "focus_distance", spp=8, key=1, gradient="naive")  # had 27 NaN
     assert np.all(np.isfinite(d)) and np.all(np.isfinite(img))
