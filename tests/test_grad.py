@@ -139,5 +139,6 @@ def test_naive_derivative_is_finite_with_grazing_light_samples():
 
     desc = load_scene(bundled_scene("dof.txt"))
     desc = dataclasses.replace(desc, camera=dataclasses.replace(desc.camera, width=96, height=96))
-    img, d = camera_gradient(build_scene(desc), "focus_distance", spp=8, key=1, gradient="naive")  # had 27 NaN
+    img, d = camera_gradient(build_scene(desc), "focus_distance", spp=8, key=1,
+                             gradient="naive")  # had 27 NaN
     assert np.all(np.isfinite(d)) and np.all(np.isfinite(img))
