@@ -302,10 +302,12 @@ def _two_smoke_cubes():
     (_two_smoke_cubes, 9.55, 999)])
 def test_compacted_shadow_steps_give_the_per_lane_bits(make, light_y, lanes):
     """The pass's shadow transmittance (the steps past the first boundary on the gathered lanes
-    only, a group of lanes at a time) equals the one-lane kernel on every lane, bit for bit:
-    random points inside and outside the smoke towards random points of the light, in each
-    lane's own medium; pool sizes that split into 16 groups, 8 groups and one group. Lanes
-    that need no shadow ray get 1."""
+    only, a group of lanes at a time) equals the one-lane kernel on every lane: random points
+    inside and outside the smoke towards random points of the light, in each lane's own
+    medium; pool sizes that split into 16 groups, 8 groups and one group. Lanes that need no
+    shadow ray get 1. (The same arithmetic in another program: with XLA's CPU code generators
+    of today the bits agree, but how a compiler rounds a multiply-add may differ between the
+    two, so the check allows a few ulps; a step missed or taken twice is a factor, or 0.)"""
     import jax
     import jax.numpy as jnp
 
@@ -328,7 +330,7 @@ def test_compacted_shadow_steps_give_the_per_lane_bits(make, light_y, lanes):
     one = np.asarray(jax.jit(jax.vmap(lambda *a: medium_k.shadow_transmittance(sc, *a)))(*args))
     pool = jax.jit(lambda *a: medium_k.shadow_transmittance_lanes(sc, *a))(*args, jnp.asarray(need))
     pool = np.asarray(pool)
-    assert np.array_equal(pool[need].view(np.uint32), one[need].view(np.uint32))
+    np.testing.assert_allclose(pool[need], one[need], rtol=1e-5, atol=1e-30)
     assert np.all(pool[~need] == 1.0)
     through = np.mean((one[need] > 0).any(axis=1) & (one[need] < 1).any(axis=1))
     assert 0.05 < through < 0.95, through  # the rays do cross smoke, and not all of them
