@@ -19,20 +19,61 @@ if (os.environ.get("JAXPT_TEST_CODEGEN", "fast") == "fast"
         and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "")):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_CODEGEN_FLAG).strip()
 
-# The CLI's persistent compilation cache ($JAXPT_CACHE_DIR, default ~/.cache/jaxpt/xla) goes to a
-# temporary directory of this test session, set before any CLI subprocess starts (they inherit
-# it) and removed at exit, so that the suite writes nothing into the user's cache; tests of the
-# cache set their own directory. The CLI tests of a session share it: a subprocess that renders
-# a program another one compiled loads it instead of compiling it.
-TEST_CACHE_DIR = tempfile.mkdtemp(prefix="jaxpt-test-cache-")
+# One compilation cache for the whole test run, in a temporary directory that is never the
+# user's ($JAXPT_CACHE_DIR, default ~/.cache/jaxpt/xla): JAX's persistent cache for the tests'
+# own compiles (below), and the CLI's cache for its subprocesses, which inherit $JAXPT_CACHE_DIR,
+# so that a program compiled once in the run (by either pytest-xdist worker) is loaded after
+# (tracing and lowering still run). The controlling process (pytest itself, or pytest-xdist's
+# controller, whose environment its workers inherit) makes the directory and removes it when
+# it exits, after its workers; a worker started without one makes and removes its own. Tests
+# of the caches set their own directories; `jax_cache_defaults` gives a test JAX's settings.
+_SHARED_CACHE_ENV = "JAXPT_TEST_SESSION_CACHE"
+if os.environ.get("PYTEST_XDIST_WORKER") and os.path.isdir(os.environ.get(_SHARED_CACHE_ENV, "")):
+    TEST_CACHE_DIR = os.environ[_SHARED_CACHE_ENV]
+else:
+    TEST_CACHE_DIR = tempfile.mkdtemp(prefix="jaxpt-test-cache-")
+    os.environ[_SHARED_CACHE_ENV] = TEST_CACHE_DIR
+    atexit.register(shutil.rmtree, TEST_CACHE_DIR, ignore_errors=True)
 os.environ["JAXPT_CACHE_DIR"] = TEST_CACHE_DIR
-atexit.register(shutil.rmtree, TEST_CACHE_DIR, ignore_errors=True)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# JAX's persistent cache for this process's compiles: programs that take half a second or more
+# to compile (the pass programs; the suite's ~1600 small programs of single operations would
+# cost about as much to write as their hits save). Beside test files sharing programs, it
+# serves one test compiling the same program twice by two routes, which JAX's in-memory caches
+# (keyed by the traced function, not by the program) miss: jax.grad after jax.jacfwd of a
+# render compiles the forward columns again, the same program. (A test that stores a program
+# with jaxpt's program cache must compile it there first: JAX's in-memory cache would hand it
+# the copy loaded from this cache, which serializes without its kernels.)
+TEST_CACHE_CONFIG = {"jax_compilation_cache_dir": TEST_CACHE_DIR,
+                     "jax_persistent_cache_min_compile_time_secs": 0.5,
+                     "jax_persistent_cache_min_entry_size_bytes": -1}
+for _name, _value in TEST_CACHE_CONFIG.items():
+    jax.config.update(_name, _value)
+
+
+@pytest.fixture
+def jax_cache_defaults():
+    """JAX's own cache settings (no persistent cache) for the test, the test run's after it."""
+    from jax._src import compilation_cache
+
+    defaults = {"jax_compilation_cache_dir": None, "jax_persistent_cache_min_compile_time_secs": 1.0,
+                "jax_persistent_cache_min_entry_size_bytes": 0}
+    saved = {name: getattr(jax.config, name) for name in defaults}
+    for name, value in defaults.items():
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()  # JAX decides once whether its cache is used; decide again
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            jax.config.update(name, value)
+        compilation_cache.reset_cache()
 
 
 def box_scene(*, res=(16, 16), spp=4, depth=8, extra_materials="", extra_objects="",

@@ -164,7 +164,7 @@ def test_public_names_load_on_first_use():
         jaxpt.no_such_name  # noqa: B018
 
 
-def test_library_does_not_turn_on_the_cache(tmp_path, monkeypatch, capsys):
+def test_library_does_not_turn_on_the_cache(tmp_path, monkeypatch, capsys, jax_cache_defaults):
     """``jaxpt.render`` leaves JAX's persistent cache alone; ``cli.main`` in a process turns it on
     for the command only, then restores JAX's settings."""
     assert jax.config.jax_compilation_cache_dir is None
