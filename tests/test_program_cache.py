@@ -29,7 +29,10 @@ def _args(n=64):
 
 
 @pytest.fixture
-def cache(tmp_path):
+def cache(tmp_path, jax_cache_defaults):
+    # (JAX's own persistent cache off, as in a process that has not turned it on: the test
+    # run's shared one would make the program cache refuse JAX's in-memory copies of programs
+    # these tests compiled before, which it stores when JAX's cache is off.)
     pc._LOADED.clear()
     with pc.active(tmp_path):
         yield tmp_path
@@ -144,3 +147,35 @@ def test_session_recovers_from_a_loaded_program_that_fails(cache, monkeypatch):
         pass
     assert s.program_loaded is False and not entry.exists()
     np.testing.assert_array_equal(s.image(), ref.image())
+
+
+def test_an_executable_from_jaxs_own_cache_is_not_stored(cache, tmp_path_factory):
+    """A process that uses JAX's persistent cache itself and has loaded a program from it
+    before: the same program compiled under the program cache is JAX's in-memory copy of the
+    loaded one (which, on the CPU, serializes without its kernels). It must not be stored as
+    if compiled; whatever is stored must run in a fresh process (here: after forgetting what
+    this one loaded)."""
+    from jax._src import compilation_cache as cc
+
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes", "jax_enable_compilation_cache")
+    saved = {n: getattr(jax.config, n) for n in names}
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax-cache")))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        jax.config.update("jax_enable_compilation_cache", True)
+        cc.reset_cache()
+        jax.clear_caches()
+        _step.lower(*_args(48), scale=3.0).compile()  # compiled, written to JAX's cache
+        jax.clear_caches()
+        _step.lower(*_args(48), scale=3.0).compile()  # loaded from JAX's cache
+        _compile(_args(48), scale=3.0)  # the same program, now under the program cache
+    finally:
+        for n, v in saved.items():
+            jax.config.update(n, v)
+        cc.reset_cache()
+    pc._LOADED.clear()  # as in a fresh process
+    compiled, _ = _compile(_args(48), scale=3.0)
+    out = compiled(*_args(48))
+    np.testing.assert_allclose(np.asarray(out[0]), 1.0 + 3.0 * np.sin(np.linspace(0.0, 1.0, 48)), rtol=1e-6)

@@ -256,15 +256,18 @@ def discard(compiled) -> bool:
 
 
 _HIT = "/jax/compilation_cache/cache_hits"
+_BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"  # XLA compiled (or JAX's cache
+# answered): JAX's in-memory copy of an executable comes back without it
 
 
 @contextlib.contextmanager
 def _compiled_afresh():
     """Around a compile: yields a function that tells whether the executable was compiled,
-    not loaded from JAX's persistent cache. Only such an executable is stored: on the CPU
-    (jaxlib 0.10), an executable that JAX deserialized from its cache serializes without its
-    kernels ("Function ... not found" when the copy runs). So JAX's cache is bypassed for
-    this compile, where this JAX allows it, and its hits are watched, where it reports them."""
+    not loaded from JAX's persistent cache, nor JAX's in-memory copy of one it loaded earlier
+    in the process. Only such an executable is stored: on the CPU (jaxlib 0.10), an executable
+    that JAX deserialized from its cache serializes without its kernels ("Function ... not
+    found" when the copy runs). So JAX's cache is bypassed for this compile, where this JAX
+    allows it, its hits are watched, where it reports them, and so are its compiles."""
     import jax
 
     bypassed = False
@@ -279,27 +282,41 @@ def _compiled_afresh():
     except Exception:  # noqa: BLE001
         if saved is not None:
             jax.config.update("jax_enable_compilation_cache", saved)
-    hits = []
+    hits, compiles = [], []
 
     def listener(event, *a, **kw):
         if event == _HIT:
             hits.append(event)
 
-    watching = False
+    def durations(event, *a, **kw):
+        if event == _BACKEND_COMPILE:
+            compiles.append(event)
+
+    watching = timing = False
     try:
         import jax.monitoring
 
         if hasattr(jax.monitoring, "unregister_event_listener"):
             jax.monitoring.register_event_listener(listener)
             watching = True
+        if hasattr(jax.monitoring, "unregister_event_duration_listener"):
+            jax.monitoring.register_event_duration_secs_listener(durations)
+            timing = True
     except (ImportError, AttributeError):
         pass
     try:
-        yield lambda: (bypassed or watching) and not hits
+        # An executable JAX keeps in memory comes back with neither event. Where JAX's own cache
+        # is on, it may be one JAX loaded from there earlier: then (where compile events are
+        # reported) only this compile's own executable is stored.
+        jax_cache = bool(getattr(jax.config, "jax_compilation_cache_dir", None)) and saved is not False
+        yield lambda: (bypassed or watching) and not hits and (compiles or not timing or not jax_cache)
     finally:
         if watching:
             with contextlib.suppress(Exception):
                 jax.monitoring.unregister_event_listener(listener)
+        if timing:
+            with contextlib.suppress(Exception):
+                jax.monitoring.unregister_event_duration_listener(durations)
         if bypassed:
             jax.config.update("jax_enable_compilation_cache", saved)
             cc.reset_cache()
