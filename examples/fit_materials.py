@@ -56,7 +56,8 @@ def main(argv=None):
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=160)
-    ap.add_argument("--res", type=int, default=32, help="image width and height (default 32)")
+    ap.add_argument("--resolution", "--res", dest="res", type=int, default=32,
+                    help="image width and height (default 32; --res is the former name)")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel per step (default 16)")
     ap.add_argument("--target-spp", type=int, default=1024)
     ap.add_argument("--lr", type=float, default=0.06,
