@@ -29,7 +29,7 @@ def on_lanes(fn, mask, carry, args=(), groups: int = GROUPS):
     P = mask.shape[0]
     size = group_size(P, groups)
     n = jnp.sum(mask, dtype=jnp.int32)
-    pos = jnp.where(mask, jnp.cumsum(mask) - 1, n + jnp.cumsum(~mask) - 1)
+    pos = jnp.where(mask, jnp.cumsum(mask, dtype=jnp.int32) - 1, n + jnp.cumsum(~mask, dtype=jnp.int32) - 1)
     order = jnp.zeros((P,), jnp.int32).at[pos].set(jnp.arange(P, dtype=jnp.int32))
     n_groups = (n + size - 1) // size
     tree = jax.tree_util.tree_map
