@@ -61,11 +61,14 @@ def test_stopping_keeps_the_samples_done():
 
 def test_a_worker_that_dies_fails_the_render_and_ends_the_others():
     """A worker killed mid-render (as the OOM killer would): iterating the passes raises with
-    its exit status, and no worker is left running."""
+    its exit status, and no worker is left running. (A worker renders from its compile on, so
+    while the other still compiles it may finish a short render: the render is long enough
+    that the kill always finds it rendering.)"""
     from jaxpt.parallel.workers import WorkerSession
 
-    s = WorkerSession(_scene(), spp=4000, workers=2, key=1, spp_per_pass=2)
+    s = WorkerSession(_scene(), spp=2_000_000, workers=2, key=1, spp_per_pass=2)
     s.compile()
+    assert s._procs[1].is_alive() and 1 not in s._totals
     s._procs[1].kill()
     with pytest.raises(RuntimeError, match="render worker 1 exited with status -9"):
         for _ in s.passes():
