@@ -1,7 +1,8 @@
 """Work on a subset of the lanes: gather the lanes of a mask to the front (a cumsum gather) and
 run a batched function on them a fixed-size group at a time, in a while loop over as many groups
-as hold such lanes. Every lane's arithmetic is what the function does on the whole batch, so the
-results are the same bits; lanes outside the mask keep their values.
+as hold such lanes. Every lane's arithmetic is what the function does on the whole batch (the
+same bits wherever XLA rounds it alike in both programs, as its CPU backend does at its default
+optimisation level); lanes outside the mask keep their values.
 
 The loop's length is traced, so what runs through it can be differentiated in forward mode
 only; callers whose stages are transposed (path replay) run the function on every lane instead.
