@@ -47,9 +47,10 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # cost about as much to write as their hits save). Beside test files sharing programs, it
 # serves one test compiling the same program twice by two routes, which JAX's in-memory caches
 # (keyed by the traced function, not by the program) miss: jax.grad after jax.jacfwd of a
-# render compiles the forward columns again, the same program. (A test that stores a program
-# with jaxpt's program cache must compile it there first: JAX's in-memory cache would hand it
-# the copy loaded from this cache, which serializes without its kernels.)
+# render compiles the forward columns again, the same program. (Where JAX's cache is on, jaxpt's
+# program cache stores only what XLA compiled in that very call, never JAX's in-memory copy of
+# a program compiled or loaded before: a test that expects it to store a program it compiled
+# earlier runs with `jax_cache_defaults`, as tests/test_program_cache.py does.)
 TEST_CACHE_CONFIG = {"jax_compilation_cache_dir": TEST_CACHE_DIR,
                      "jax_persistent_cache_min_compile_time_secs": 0.5,
                      "jax_persistent_cache_min_entry_size_bytes": -1}
